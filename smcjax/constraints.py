@@ -56,7 +56,7 @@ class Constraint(eqx.Module):
     @property
     @abc.abstractmethod
     def is_holonomic(self) -> tuple[bool, ...]:
-        """One flag per constraint row."""
+        """One flag per constraint object (holonomic or not), in stacking order."""
 
 
 def _as_vector(x) -> Array:
