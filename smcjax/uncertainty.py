@@ -1,0 +1,143 @@
+"""Uncertainty sets of the actual system's parameters, and reproducible draws from them.
+
+The paper (Sect. 3) treats the actual parameters as unknown but bounded; Sect. 4.2 states the
+set explicitly (±10 % on m₁, m₂, m₃ and ±5 % on g around the nominal values), Sect. 4.1 only
+gives one actual draw (m_a = 6, g_a = 9.81, C_D,a = 0.47 against 5, 9, 0.6: "about 20 %" on m
+and C_D and 9 % on g).  A draw of parameter j is
+
+    p_j = c_j (1 + f_j ξ_j),   ξ_j ~ U(−1, 1)            (``dist="uniform"``, f_j = half-width)
+                               ξ_j ~ N(0, 1) cut at ±3     (``dist="normal"``,  f_j = std. dev.)
+
+with c_j the nominal value.  Draw i depends on (seed, i, j) only: its random bits come from
+``fold_in(fold_in(key(seed), i), j)`` (threefry), so the chunk size, the number of devices and
+resuming can never change a draw.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import statistics
+from collections.abc import Mapping, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+DISTRIBUTIONS: tuple[str, ...] = ("uniform", "normal")
+#: the normal distribution is truncated at ± this many standard deviations
+NORMAL_TRUNCATION = 3.0
+#: a spread per paper system that contains the paper's own actual draw (Sects. 4.1, 4.2)
+DEFAULT_SPREADS: dict[str, dict[str, float]] = {
+    "spherical-pendulum": {"m": 0.2, "g": 0.1, "cd": 0.25},
+    "triple-pendulum": {"m1": 0.1, "m2": 0.1, "m3": 0.1, "g": 0.05},
+}
+MAX_SEED = 2**31 - 1
+
+
+def check_seed(seed) -> int:
+    if isinstance(seed, bool) or int(seed) != seed or not 0 <= int(seed) <= MAX_SEED:
+        raise ValueError(f"seed must be an integer in [0, {MAX_SEED}], got {seed!r}")
+    return int(seed)
+
+
+@dataclasses.dataclass(frozen=True)
+class UncertaintySet:
+    """Box (uniform) or truncated-normal uncertainty around ``center`` (see the module docstring).
+
+    ``names`` lists every actual parameter of the system in a fixed order (the order fixes the
+    random stream of each parameter); parameters without a spread stay at their ``center`` value.
+    """
+
+    names: tuple[str, ...]
+    center: Mapping[str, float]
+    spread: Mapping[str, float]
+    dist: str = "uniform"
+
+    def __post_init__(self):
+        object.__setattr__(self, "names", tuple(self.names))
+        object.__setattr__(self, "center", {k: float(self.center[k]) for k in self.names})
+        object.__setattr__(self, "spread", {k: float(v) for k, v in self.spread.items()})
+        if self.dist not in DISTRIBUTIONS:
+            raise ValueError(f"dist must be one of {', '.join(DISTRIBUTIONS)}, got {self.dist!r}")
+        unknown = sorted(set(self.spread) - set(self.names))
+        if unknown:
+            raise ValueError(
+                f"--spread: unknown parameter(s) {', '.join(unknown)}; allowed: {', '.join(self.names)}"
+            )
+        reach = NORMAL_TRUNCATION if self.dist == "normal" else 1.0
+        for k, f in self.spread.items():
+            if not (np.isfinite(f) and 0.0 <= f * reach < 1.0):
+                bound = "1" if reach == 1.0 else f"1/{NORMAL_TRUNCATION:g}"
+                raise ValueError(
+                    f"--spread {k}={f}: the fraction must lie in [0, {bound}) for dist={self.dist} "
+                    f"so that every draw keeps the sign of the nominal value"
+                )
+        for k in self.names:
+            if not np.isfinite(self.center[k]):
+                raise ValueError(f"center value of {k} must be finite, got {self.center[k]}")
+
+    @property
+    def drawn(self) -> tuple[str, ...]:
+        """The parameters that actually vary (spread > 0), in ``names`` order."""
+        return tuple(k for k in self.names if self.spread.get(k, 0.0) > 0)
+
+    def bounds(self) -> dict[str, tuple[float, float]]:
+        """Support of each parameter (the box for uniform; ±3σ for the truncated normal)."""
+        reach = NORMAL_TRUNCATION if self.dist == "normal" else 1.0
+        out = {}
+        for k in self.names:
+            c, f = self.center[k], self.spread.get(k, 0.0)
+            lo, hi = c * (1 - f * reach), c * (1 + f * reach)
+            out[k] = (min(lo, hi), max(lo, hi))
+        return out
+
+    def sample(self, seed: int, indices: Sequence[int] | np.ndarray) -> dict[str, np.ndarray]:
+        """Parameter values (float64 NumPy arrays) of the draws with these indices."""
+        xi = standard_draws(seed, indices, len(self.names), self.dist)
+        return {k: self.center[k] * (1.0 + self.spread.get(k, 0.0) * xi[:, j])
+                for j, k in enumerate(self.names)}
+
+    def to_dict(self) -> dict:
+        return {"names": list(self.names), "center": dict(self.center),
+                "spread": dict(self.spread), "dist": self.dist}
+
+
+@jax.jit
+def _bits(key, indices, params):
+    def one(i):
+        k = jax.random.fold_in(key, i)
+        return jax.vmap(lambda j: jax.random.bits(jax.random.fold_in(k, j), (2,), jnp.uint32))(params)
+
+    return jax.vmap(one)(indices)
+
+
+def unit_uniforms(seed: int, indices, n_params: int) -> np.ndarray:
+    """u ∈ (0, 1) with 53 random bits, shape (len(indices), n_params); depends on (seed, i, j) only."""
+    seed = check_seed(seed)
+    idx = np.asarray(indices, dtype=np.int64)
+    if idx.ndim != 1 or (idx.size and (idx.min() < 0 or idx.max() >= 2**32)):
+        raise ValueError("draw indices must be a 1-D array of integers in [0, 2**32)")
+    if idx.size == 0:
+        return np.zeros((0, n_params))
+    key = jax.random.key(seed, impl="threefry2x32")
+    bits = np.asarray(_bits(key, jnp.asarray(idx.astype(np.uint32)), jnp.arange(n_params, dtype=jnp.uint32)))
+    hi = (bits[..., 0] >> np.uint32(5)).astype(np.float64)  # 27 bits
+    lo = (bits[..., 1] >> np.uint32(6)).astype(np.float64)  # 26 bits
+    return (hi * 2.0**26 + lo + 0.5) / 2.0**53
+
+
+def standard_draws(seed: int, indices, n_params: int, dist: str) -> np.ndarray:
+    """ξ: U(−1, 1) or N(0, 1) truncated at ±3, by inversion of the uniforms of :func:`unit_uniforms`."""
+    u = unit_uniforms(seed, indices, n_params)
+    if dist == "uniform":
+        return 2.0 * u - 1.0
+    if dist == "normal":
+        nd = statistics.NormalDist()
+        lo, hi = nd.cdf(-NORMAL_TRUNCATION), nd.cdf(NORMAL_TRUNCATION)
+        inv = np.vectorize(nd.inv_cdf, otypes=[float])
+        return inv(lo + u * (hi - lo)) if u.size else u
+    raise ValueError(f"dist must be one of {', '.join(DISTRIBUTIONS)}, got {dist!r}")
+
+
+__all__ = ["DEFAULT_SPREADS", "DISTRIBUTIONS", "NORMAL_TRUNCATION", "UncertaintySet",
+           "standard_draws", "unit_uniforms"]
