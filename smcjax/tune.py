@@ -1,0 +1,492 @@
+"""Gradient-based tuning of the sliding-mode gains over a batch of uncertain draws (optax).
+
+The paper picks B = diag(b), K = diag(k) (Eq. (23)), η (Eq. (37)) and the boundary ε (Eq. (32))
+by hand.  Here they are tuned by ``jax.grad`` through the closed-loop simulation of Eqs. (13),
+(16) for a *batch* of actual systems drawn around the nominal one (like the paper's single actual
+draw, Sects. 4.1/4.2), with a loss that combines
+
+* tracking error: ISE Σ_i ∫ e_i² dt (smooth) and/or max_t |e_i| (a max: piecewise smooth),
+* control effort ΔE = Σ_i ∫|u_i| dt (Eq. (58)), as a weight and/or as a constraint
+  ``ΔE ≤ effort_limit · ΔE(paper gains)`` enforced by a quadratic penalty,
+* chattering: the total variation Σ_k |u(t_{k+1}) − u(t_k)|,
+
+each normalised by its value for the initial (paper) gains on the training draws, weighted, and
+reduced over draws by the mean or by CVaR_α (the mean of the worst (1 − α) fraction).
+
+**Valid gains by construction.**  The optimiser moves unconstrained parameters θ and the gains are
+``b = exp θ_b``, ``k = exp θ_k`` (B > 0, K ≥ 0, Eq. (23)), ``Γ = exp θ_Γ`` (Eq. (21)),
+``μ_m = exp θ_m``, ``μ_M = μ_m (1 + 10⁻⁹ + exp θ_M)`` (0 < μ_m < μ_M, Eq. (28)), ``λ_M = exp θ_λ``
+(Eq. (41)), PID gains ``= −exp θ`` (≤ 0, Eq. (57)), ``η = softplus θ_η`` (η ≥ 0, Eq. (37)) and
+``ε = ε_floor + exp θ_ε`` (ε > 0).  Every θ is a valid controller (θ is clipped to
+[−300, 300] so that exp neither overflows nor underflows; the gradient is zero beyond).
+
+**Fast-rate cap.**  With u_i = −(1/m_i)[Γ/(ε μ_m) s_i + …] (Eq. (34)) the surface s relaxes at
+about c/m_a with c = Γ/(ε μ_m) + η (the coefficient of s in Eq. (38); λ_M Γ/ε + η in Eq. (47)).
+Lowering ε always shrinks the error bound (Eq. (32)) at almost no extra effort (the paper's
+Table 1), so an unconstrained optimiser drives c up until the explicit integrator goes unstable
+(Dormand–Prince 5 needs h·c/m_a ≲ 3.3).  ``max_s_gain`` = c_max keeps c ≤ c_max by construction:
+η = (c_max/2)·sigmoid θ_η and ε_floor = Γ/(μ_m (c_max − η)) (resp. λ_M Γ/(c_max − η)), so
+Γ/(ε μ_m) + η ≤ c_max for every θ.  Read c_max as the bandwidth the actuator/integrator allows.
+
+**What the gradient means at the discontinuities.**  The controllers contain ``jnp.where``
+switches (D_i of Eq. (35)), ``sign`` (Eqs. (30), super-twisting), ``clip`` (boundary layer),
+``‖·‖∞`` (Eq. (42)) and the loss may contain ``max_t``.  The simulation is a fixed-step (or
+adaptive) map θ ↦ trajectory that is *piecewise smooth*: inside a region of θ where every
+switch evaluated by the solver keeps its branch (and the same step attains each max), the map is
+smooth and reverse-mode AD returns its exact derivative (the derivative of the active branch).
+The switching times themselves move with θ, and that motion is *not* seen by AD (the derivative
+of a branch selection is 0 a.e.).  For the continuous controllers (diag-smc, matrix-smc,
+boundary-layer) u is continuous across most switches — D_i switches where w = B ė + K e changes
+sign, where w/D is continuous — except where s_i = 0 with w_i ≠ 0; the jump of w/D there is
+O(|w|), and the crossings are transversal, so the loss is continuous with a.e. gradient equal to
+AD's, and ISE (an integral of a smooth function of the state) is the smooth objective to tune.
+max|e| has kinks where the argmax jumps (a.e. gradient = that of the current maximiser).  For
+sign-smc the pathwise AD gradient ignores the change of the switching pattern, which is where
+almost all of the sensitivity lives; do not tune sign-smc by gradients (tests show the mismatch).
+
+Gradients flow through ``diffrax.RecursiveCheckpointAdjoint`` (bounded, checkpointed memory;
+pass ``checkpoints``).  Use a short horizon and a step where the gains stay stable.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import resource
+import time
+from collections.abc import Callable, Mapping, Sequence
+
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from smcjax.batch import example_builder, simulate_batch
+from smcjax.controllers import controller_gain_keys, make_controller
+
+#: Gains tuned by default for each controller (the issue's B, K, η, ε).
+DEFAULT_TUNED: dict[str, tuple[str, ...]] = {
+    "diag-smc": ("b", "k", "eps", "eta"),
+    "matrix-smc": ("b", "k", "eps", "eta"),
+    "boundary-layer-smc": ("b", "k", "eps"),
+    "sign-smc": ("b", "k", "gamma"),
+    "super-twisting": ("b", "k", "gamma"),
+    "pid": ("kp", "ki", "kd"),
+}
+
+#: Relative half-widths of the uniform draws of the actual parameters around the nominal ones.
+#: Spherical: the box whose corner is the paper's actual draw (m 5→6 = +20 %, g 9→9.81 = +9 %,
+#: C_D 0.6→0.47 = −22 %, Sect. 4.1); triple: ±10 % masses, ±5 % g (Sect. 4.2).
+DRAW_SPREAD: dict[str, dict[str, float]] = {
+    "spherical-pendulum": {"m": 0.20, "g": 0.09, "cd": 0.22},
+    "triple-pendulum": {"m1": 0.10, "m2": 0.10, "m3": 0.10, "g": 0.05},
+}
+
+#: Loss terms (the ``--loss`` keys) -> how they are read off the batched metrics (summed over i).
+LOSS_TERMS: dict[str, str] = {
+    "ise": "integral_squared_error",
+    "max_error": "max_abs_error",
+    "effort": "control_cost",
+    "chattering": "total_variation",
+}
+
+_THETA_BOUND = 300.0  # |θ| is clipped here so that exp(θ) neither overflows nor underflows
+_MU_GAP = 1e-9  # μ_M ≥ μ_m (1 + 1e-9) so that μ_m < μ_M survives rounding
+_POSITIVE = ("b", "k", "gamma", "mu_min", "lambda_max", "c1", "c2")
+_NONPOSITIVE = ("kp", "ki", "kd")
+
+
+def sample_draws(system: str, n: int, seed: int, spread: Mapping[str, float] | None = None,
+                 nominal: Mapping[str, float] | None = None) -> dict[str, jax.Array]:
+    """``n`` actual-parameter draws, uniform in nominal·(1 ± spread) (see :data:`DRAW_SPREAD`)."""
+    from smcjax.systems import get_example
+
+    ex = get_example(system)
+    spread = dict(DRAW_SPREAD[ex.name] if spread is None else spread)
+    nominal = dict(ex.nominal_params if nominal is None else nominal)
+    if n < 1:
+        raise ValueError(f"sample_draws: n (the number of draws) must be >= 1, got {n}")
+    bad = sorted(set(spread) - set(ex.actual_keys))
+    if bad:
+        raise ValueError(f"sample_draws: unknown parameter(s) {bad}; allowed: {list(ex.actual_keys)}")
+    for key, s in spread.items():
+        if not 0 <= s < 1:
+            raise ValueError(f"sample_draws: spread[{key!r}] = {s} must be in [0, 1)")
+    keys = jax.random.split(jax.random.PRNGKey(seed), len(spread))
+    return {
+        name: nominal[name] * (1.0 + s * jax.random.uniform(kk, (n,), minval=-1.0, maxval=1.0,
+                                                             dtype=jnp.result_type(float)))
+        for kk, (name, s) in zip(keys, spread.items())
+    }
+
+
+def _softplus_inv(y):
+    y = np.asarray(y, dtype=float)
+    return y + np.log(-np.expm1(-y))
+
+
+def _logit(p):
+    p = np.asarray(p, dtype=float)
+    return np.log(p) - np.log1p(-p)
+
+
+class GainParametrisation(eqx.Module):
+    """Unconstrained θ (a dict of arrays) <-> valid gains of one controller (see module docstring).
+
+    ``fixed`` are the gains kept at their given values; ``tuned`` are optimised; ``max_s_gain``
+    (c_max) caps the coefficient of s (diag-smc: Γ/(ε μ_m) + η, Eq. (38); matrix-smc:
+    λ_M Γ/ε + η, Eq. (47)) when ε is tuned; ``None`` = no cap.
+    """
+
+    controller_name: str = eqx.field(static=True)
+    tuned: tuple[str, ...] = eqx.field(static=True)
+    fixed: dict = eqx.field(static=True)
+    max_s_gain: float | None = eqx.field(static=True, default=None)
+
+    def __check_init__(self):
+        allowed = controller_gain_keys(self.controller_name)
+        bad = [g for g in self.tuned if g not in allowed]
+        if bad:
+            raise ValueError(f"tune: controller {self.controller_name!r} has no gain(s) {bad}; "
+                             f"its gains are {list(allowed)}")
+        if self.max_s_gain is not None and not self.max_s_gain > 0:
+            raise ValueError(f"tune: max_s_gain must be > 0 (or None), got {self.max_s_gain}")
+
+    @property
+    def capped(self) -> bool:
+        return (self.max_s_gain is not None and "eps" in self.tuned
+                and self.controller_name in ("diag-smc", "matrix-smc"))
+
+    def _s_gain_scale(self, g):
+        """The factor a with c = a/ε + η: Γ/μ_m (Eq. (38)) or λ_M Γ (Eq. (47))."""
+        if self.controller_name == "diag-smc":
+            return g["gamma"] / g["mu_min"]
+        return g["lambda_max"] * g["gamma"]
+
+    def gains(self, theta: Mapping[str, jax.Array]) -> dict:
+        """θ -> gains (every finite θ gives valid gains)."""
+        g = dict(self.fixed)
+        theta = {k: jnp.clip(v, -_THETA_BOUND, _THETA_BOUND) for k, v in theta.items()}
+        for name in self.tuned:
+            th = theta[name]
+            if name in _POSITIVE:
+                g[name] = jnp.exp(th)
+            elif name in _NONPOSITIVE:
+                g[name] = -jnp.exp(th)
+        if "mu_max" in self.tuned:
+            g["mu_max"] = g["mu_min"] * (1.0 + _MU_GAP + jnp.exp(theta["mu_max"]))
+        if "eta" in self.tuned:
+            if self.capped:
+                g["eta"] = 0.5 * self.max_s_gain * jax.nn.sigmoid(theta["eta"])
+            else:
+                g["eta"] = jax.nn.softplus(theta["eta"])
+        if "eps" in self.tuned:
+            floor = 0.0
+            if self.capped:
+                floor = self._s_gain_scale(g) / (self.max_s_gain - g.get("eta", 0.0))
+            g["eps"] = floor + jnp.exp(theta["eps"])
+        return g
+
+    def theta(self, gains: Mapping[str, float]) -> dict[str, jax.Array]:
+        """Inverse map for initialisation; η = 0 is moved to η = 1e-3 (softplus never reaches 0)."""
+        g = {**self.fixed, **{k: np.asarray(v, dtype=float) for k, v in gains.items()}}
+        th = {}
+        for name in self.tuned:
+            v = np.asarray(g[name], dtype=float)
+            if name in _POSITIVE:
+                th[name] = np.log(v)
+            elif name in _NONPOSITIVE:
+                th[name] = np.log(-v)
+            elif name == "mu_max":
+                th[name] = np.log(v / np.asarray(g["mu_min"], dtype=float) - 1.0 - _MU_GAP)
+            elif name == "eta":
+                eta = np.maximum(v, 1e-3)
+                g["eta"] = eta
+                th[name] = (_logit(eta / (0.5 * self.max_s_gain)) if self.capped
+                            else _softplus_inv(eta))
+        if "eps" in self.tuned:
+            floor = 0.0
+            if self.capped:
+                c = self._s_gain_scale(g) / g["eps"] + g.get("eta", 0.0)
+                if not np.all(c < self.max_s_gain) or not np.all(g.get("eta", 0.0) < 0.5 * self.max_s_gain):
+                    raise ValueError(
+                        f"tune: the initial gains have s-gain c = {np.asarray(c).tolist()} (and "
+                        f"eta) not below max_s_gain = {self.max_s_gain} (eta < max_s_gain/2); "
+                        "raise max_s_gain or start from gains with a larger eps")
+                floor = self._s_gain_scale(g) / (self.max_s_gain - g.get("eta", 0.0))
+            th["eps"] = np.log(np.asarray(g["eps"], dtype=float) - floor)
+        return {k: jnp.asarray(v) for k, v in th.items()}
+
+    def controller(self, theta):
+        """The controller for θ (construction checks are skipped for tracers inside jit/grad)."""
+        return make_controller(self.controller_name, self.gains(theta))
+
+
+def s_gain(controller_name: str, gains: Mapping[str, float]) -> float:
+    """c = Γ/(ε μ_m) + η (diag-smc, Eq. (38)) or λ_M Γ/ε + η (matrix-smc, Eq. (47)), max over i."""
+    g = gains
+    if controller_name == "diag-smc":
+        c = np.asarray(g["gamma"]) / (np.asarray(g["eps"]) * np.asarray(g["mu_min"]))
+    elif controller_name == "matrix-smc":
+        c = np.asarray(g["lambda_max"]) * np.asarray(g["gamma"]) / np.asarray(g["eps"])
+    else:
+        raise ValueError(f"s_gain: defined for diag-smc and matrix-smc, not {controller_name!r}")
+    return float(np.max(c + np.asarray(g.get("eta", 0.0))))
+
+
+@dataclasses.dataclass(frozen=True)
+class LossSpec:
+    """Weights of the per-draw loss terms (keys of :data:`LOSS_TERMS`) and the reduction over draws.
+
+    Each term is Σ_i metric_i for a draw divided by the batch mean of the same term for the
+    reference (initial) gains.  ``effort_limit`` (ratio to the reference's reduced ΔE) adds
+    ``effort_penalty · max(0, ΔE/ΔE_ref − effort_limit)²``; ``None`` disables it.
+    ``reduce``: ``"mean"`` or ``"cvar"`` (mean of the ⌈(1 − α) N⌉ largest per-draw losses).
+    """
+
+    weights: Mapping[str, float] = dataclasses.field(default_factory=lambda: {"ise": 1.0})
+    reduce: str = "mean"
+    alpha: float = 0.75
+    effort_limit: float | None = 1.0
+    effort_penalty: float = 1000.0
+
+    def __post_init__(self):
+        bad = sorted(set(self.weights) - set(LOSS_TERMS))
+        if bad:
+            raise ValueError(f"loss: unknown term(s) {bad}; choose from {list(LOSS_TERMS)}")
+        if not self.weights or any(not (w >= 0 and math.isfinite(w)) for w in self.weights.values()):
+            raise ValueError(f"loss: weights must be finite and >= 0 (at least one), got {dict(self.weights)}")
+        if self.reduce not in ("mean", "cvar"):
+            raise ValueError(f"loss: reduce must be 'mean' or 'cvar', got {self.reduce!r}")
+        if not 0 <= self.alpha < 1:
+            raise ValueError(f"loss: CVaR alpha must be in [0, 1), got {self.alpha}")
+        if self.effort_limit is not None and not self.effort_limit > 0:
+            raise ValueError(f"loss: effort_limit must be > 0 or None, got {self.effort_limit}")
+
+
+def per_draw_terms(metrics) -> dict[str, jax.Array]:
+    """Σ_i of each loss term per draw, from batched :class:`~smcjax.metrics.Metrics`."""
+    return {name: jnp.sum(getattr(metrics, field), axis=-1) for name, field in LOSS_TERMS.items()}
+
+
+def reduce_draws(x: jax.Array, reduce: str, alpha: float) -> jax.Array:
+    """Mean over draws, or CVaR_α: the mean of the ⌈(1 − α) N⌉ largest values (a.e. differentiable)."""
+    if reduce == "mean":
+        return jnp.mean(x)
+    n = x.shape[0]
+    k = max(1, int(math.ceil((1.0 - alpha) * n)))
+    return jnp.mean(jnp.sort(x)[n - k:])
+
+
+def combine_loss(terms: Mapping[str, jax.Array], scales: Mapping[str, float], spec: LossSpec):
+    """The scalar loss and its parts from per-draw terms and the reference scales."""
+    per_draw = sum(w * terms[k] / scales[k] for k, w in spec.weights.items() if w != 0)
+    loss = reduce_draws(per_draw, spec.reduce, spec.alpha)
+    effort = reduce_draws(terms["effort"] / scales["effort"], spec.reduce, spec.alpha)
+    penalty = jnp.zeros(())
+    if spec.effort_limit is not None:
+        penalty = spec.effort_penalty * jnp.maximum(effort - spec.effort_limit, 0.0) ** 2
+    return loss + penalty, {"objective": loss, "effort_ratio": effort, "penalty": penalty}
+
+
+@dataclasses.dataclass
+class TuningResult:
+    """What :func:`tune` returns (all plain Python / NumPy)."""
+
+    controller: str
+    tuned: tuple[str, ...]
+    initial_gains: dict
+    gains: dict  # best gains seen (lowest training loss)
+    history: list  # per step: loss, objective, effort_ratio, penalty, gains, accepted
+    scales: dict
+    seconds_per_step: float
+    compile_seconds: float
+    peak_rss_mb: float
+    xla_temp_mb: float | None
+    settings: dict
+
+
+def _to_py(x):
+    a = np.asarray(x, dtype=float)
+    return float(a) if a.ndim == 0 else a.tolist()
+
+
+def _optimizer(name: str, lr: float):
+    import optax
+
+    if not lr > 0:
+        raise ValueError(f"tune: lr must be > 0, got {lr}")
+    table = {"adam": optax.adam, "sgd": optax.sgd, "adamw": optax.adamw, "rmsprop": optax.rmsprop}
+    if name not in table:
+        raise ValueError(f"tune: unknown optimizer {name!r}; choose one of {list(table)}")
+    return table[name](lr)
+
+
+def make_batch_loss(system: str, param: GainParametrisation, spec: LossSpec, scales, *,
+                    sim_kwargs: Mapping):
+    """``loss(θ, draws) -> (scalar, aux)``: simulate the batch (Eqs. (13), (16)) and combine terms.
+
+    Not jitted; wrap with ``jax.jit(jax.value_and_grad(loss, has_aux=True))``.
+    """
+    from smcjax.systems import get_example
+
+    build = example_builder(get_example(system))
+    sim_kwargs = dict(sim_kwargs)
+
+    def loss(theta, draws):
+        res = simulate_batch(build, draws, param.controller(theta), **sim_kwargs)
+        terms = per_draw_terms(res.metrics)
+        value, aux = combine_loss(terms, scales, spec)
+        aux = {**aux, "terms": terms, "diverged": res.diverged}
+        return value, aux
+
+    return loss
+
+
+def reference_scales(system: str, controller_name: str, gains, draws, sim_kwargs) -> dict:
+    """Batch means of the loss terms for ``gains`` (the normalisation; also 'before' numbers)."""
+    from smcjax.systems import get_example
+
+    res = simulate_batch(example_builder(get_example(system)), draws,
+                         make_controller(controller_name, gains), **sim_kwargs)
+    if bool(jnp.any(res.diverged)):
+        raise ValueError("tune: the initial gains diverge on some training draws; "
+                         "choose a smaller dt or other initial gains")
+    terms = per_draw_terms(res.metrics)
+    return {k: float(jnp.mean(v)) for k, v in terms.items()}
+
+
+def tune(
+    system: str,
+    controller_name: str | None = None,
+    *,
+    draws: int = 8,
+    steps: int = 30,
+    optimizer: str = "adam",
+    lr: float = 0.1,
+    loss: LossSpec | None = None,
+    seed: int = 0,
+    tuned: Sequence[str] | None = None,
+    initial_gains: Mapping[str, float] | None = None,
+    max_s_gain: float | None = None,
+    t1: float = 1.0,
+    dt: float = 2e-4,
+    checkpoints: int | None = None,
+    per_coordinate: Sequence[str] = (),
+    callback: Callable[[int, dict], None] | None = None,
+) -> TuningResult:
+    """Tune ``tuned`` gains of ``controller_name`` on ``draws`` draws (seed ``seed``) with optax.
+
+    ``per_coordinate`` (subset of ``("b", "k")``) tunes the diagonals of B, K entry by entry
+    (Eq. (23)); otherwise B = b I, K = k I as in the paper.
+    Each step is one ``jax.value_and_grad`` of the batch loss through ``simulate_batch`` (fixed-step
+    Dormand–Prince 5, step ``dt``, horizon ``t1``, checkpointed adjoint) and one optimiser update
+    of θ.  A step whose loss or gradient is not finite (a draw diverged) is rejected and the
+    learning rate halved.  Returns the best gains seen (lowest training loss).
+    """
+    import optax
+
+    from smcjax.systems import get_example
+
+    ex = get_example(system)
+    name = controller_name or ex.default_controller
+    spec = LossSpec() if loss is None else loss
+    tuned = tuple(DEFAULT_TUNED.get(name, ()) if tuned is None else tuned)
+    if not tuned:
+        raise ValueError(f"tune: nothing to tune for controller {name!r}")
+    if steps < 0:
+        raise ValueError(f"tune: steps must be >= 0, got {steps}")
+    init = {**ex.gains.get(name, {}), **dict(initial_gains or {})}
+    fixed = {k: float(v) for k, v in init.items() if k not in tuned}
+    param = GainParametrisation(name, tuned, fixed, max_s_gain)
+    theta = param.theta({k: init[k] for k in tuned})
+    n = ex.problem().n
+    for k in per_coordinate:
+        if k not in ("b", "k") or k not in tuned:
+            raise ValueError(f"tune: per_coordinate gains must be tuned 'b'/'k', got {k!r}")
+        theta[k] = jnp.broadcast_to(theta[k], (n,))
+    start_gains = {k: _to_py(v) for k, v in param.gains(theta).items()}
+    draw_params = sample_draws(ex.name, draws, seed)
+    adjoint = diffrax.RecursiveCheckpointAdjoint(checkpoints=checkpoints)
+    sim_kwargs = dict(t1=t1, dt=dt, adjoint=adjoint)
+    scales = reference_scales(ex.name, name, start_gains, draw_params, dict(t1=t1, dt=dt))
+    loss_fn = make_batch_loss(ex.name, param, spec, scales, sim_kwargs=sim_kwargs)
+    vg = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))
+    t0 = time.perf_counter()
+    compiled = vg.lower(theta, draw_params).compile()
+    compile_s = time.perf_counter() - t0
+    try:
+        xla_temp_mb = compiled.memory_analysis().temp_size_in_bytes / 2**20
+    except Exception:  # noqa: BLE001 - not every backend reports it
+        xla_temp_mb = None
+
+    opt = _optimizer(optimizer, lr)
+    state = opt.init(theta)
+    history, best, best_loss, step_times = [], theta, math.inf, []
+    scale_lr = 1.0
+    for step in range(steps + 1):
+        t0 = time.perf_counter()
+        (value, aux), grad = jax.block_until_ready(compiled(theta, draw_params))
+        step_times.append(time.perf_counter() - t0)
+        finite = bool(jnp.isfinite(value)) and all(
+            bool(jnp.all(jnp.isfinite(g))) for g in jax.tree_util.tree_leaves(grad))
+        rec = {"step": step, "loss": float(value), "objective": float(aux["objective"]),
+               "effort_ratio": float(aux["effort_ratio"]), "penalty": float(aux["penalty"]),
+               "diverged_draws": int(jnp.sum(aux["diverged"])), "accepted": finite,
+               "gains": {k: _to_py(v) for k, v in param.gains(theta).items() if k in tuned},
+               "grad": {k: _to_py(v) for k, v in grad.items()}}
+        history.append(rec)
+        if callback is not None:
+            callback(step, rec)
+        if finite and float(value) < best_loss:
+            best_loss, best = float(value), theta
+        if step == steps:
+            break
+        if not finite:  # back off from the last good point with a smaller step
+            theta, scale_lr = best, scale_lr * 0.5
+            state = opt.init(theta)
+            continue
+        updates, state = opt.update(grad, state, theta)
+        theta = optax.apply_updates(theta, jax.tree_util.tree_map(lambda u: scale_lr * u, updates))
+
+    gains = {k: _to_py(v) for k, v in param.gains(best).items()}
+    return TuningResult(
+        controller=name, tuned=tuned, initial_gains=start_gains, gains=gains, history=history,
+        scales=scales,
+        seconds_per_step=float(np.median(step_times[1:] if len(step_times) > 1 else step_times)),
+        compile_seconds=compile_s,
+        peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        xla_temp_mb=xla_temp_mb,
+        settings=dict(system=ex.name, draws=draws, steps=steps, optimizer=optimizer, lr=lr,
+                      seed=seed, t1=t1, dt=dt, checkpoints=checkpoints, max_s_gain=max_s_gain,
+                      loss=dataclasses.asdict(spec) | {"weights": dict(spec.weights)}),
+    )
+
+
+def evaluate(system: str, controller_name: str, gains: Mapping, draws, *, save_ts=None,
+             **sim_kwargs):
+    """Forward-only batch simulation for held-out evaluation: (per-draw terms, result)."""
+    from smcjax.systems import get_example
+
+    res = simulate_batch(example_builder(get_example(system)), draws,
+                         make_controller(controller_name, dict(gains)), save_ts=save_ts,
+                         **sim_kwargs)
+    return {k: np.asarray(v) for k, v in per_draw_terms(res.metrics).items()}, res
+
+
+def gains_command(system: str, controller_name: str, gains: Mapping) -> str | None:
+    """The ``smcjax run`` command line for scalar gains (``None`` if some gain is a vector)."""
+    parts = ["smcjax", "run", system, "--controller", controller_name]
+    for k, v in gains.items():
+        if np.ndim(v) != 0:
+            return None
+        parts += ["--gain", f"{k}={float(v):.17g}"]
+    return " ".join(parts)
+
+
+__all__ = [
+    "DEFAULT_TUNED", "DRAW_SPREAD", "LOSS_TERMS", "GainParametrisation", "LossSpec", "TuningResult",
+    "combine_loss", "evaluate", "gains_command", "make_batch_loss", "per_draw_terms",
+    "reduce_draws", "reference_scales", "s_gain", "sample_draws", "tune",
+]

@@ -1,0 +1,170 @@
+"""Gain tuning (smcjax.tune): AD gradients vs central finite differences, descent, valid gains.
+
+Small problems only (2 draws, 0.2 s horizon, dt = 2e-4): one value_and_grad compile is shared by
+the tests through the module-scoped ``tuned`` fixture.
+"""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from smcjax.controllers import make_controller
+from smcjax.tune import (
+    GainParametrisation,
+    LossSpec,
+    combine_loss,
+    make_batch_loss,
+    reduce_draws,
+    s_gain,
+    sample_draws,
+    tune,
+)
+
+SYSTEM = "spherical-pendulum"
+SIM = dict(t1=0.2, dt=2e-4)
+CAP = 5e4
+
+
+@pytest.fixture(scope="module")
+def tuned():
+    spec = LossSpec(weights={"ise": 1.0, "effort": 0.1})
+    # η = 2000 (paper: 0) so that dL/dθ_η is large enough to compare with finite differences
+    return tune(SYSTEM, "diag-smc", draws=2, steps=3, lr=0.2, loss=spec, seed=3,
+                initial_gains={"eta": 2000.0}, max_s_gain=CAP, **SIM), spec
+
+
+def test_short_optimisation_lowers_the_loss(tuned):
+    res, _ = tuned
+    losses = [h["loss"] for h in res.history]
+    assert all(h["accepted"] for h in res.history)
+    assert losses[0] == pytest.approx(1.1, rel=1e-6)  # normalised: ise 1 + 0.1 effort 1
+    assert losses[-1] < 0.8 * losses[0]
+    assert all(b < a for a, b in zip(losses, losses[1:]))
+    # the effort constraint is respected (within the penalty's slack)
+    assert res.history[-1]["effort_ratio"] < 1.0 + 1e-2
+    assert res.seconds_per_step > 0 and res.peak_rss_mb > 0
+
+
+def test_batch_loss_gradient_matches_central_differences(tuned):
+    """dL/dθ from reverse-mode AD through diffrax == central FD, for each tuned gain (smooth loss)."""
+    res, spec = tuned
+    param = GainParametrisation("diag-smc", res.tuned,
+                                {k: v for k, v in res.initial_gains.items() if k not in res.tuned},
+                                CAP)
+    theta0 = param.theta({k: res.initial_gains[k] for k in res.tuned})
+    draws = sample_draws(SYSTEM, 2, 3)
+    loss = make_batch_loss(SYSTEM, param, spec, res.scales, sim_kwargs=SIM)
+    f = jax.jit(lambda th: loss(th, draws)[0])
+    assert float(f(theta0)) == pytest.approx(res.history[0]["loss"], rel=1e-8)
+    # h = 1e-3 in log-space: truncation error ~1e-6 relative.  Much smaller h (1e-6) picks up the
+    # tiny jumps of the discrete map where a D_i switch (Eq. (35)) or |u| changes branch at some
+    # solver stage (the loss is piecewise smooth), and the FD quotient gets noisy (~1e-4).
+    h = 1e-3
+    for name in res.tuned:
+        plus = {**theta0, name: theta0[name] + h}
+        minus = {**theta0, name: theta0[name] - h}
+        fd = (float(f(plus)) - float(f(minus))) / (2 * h)
+        ad = res.history[0]["grad"][name]
+        assert ad == pytest.approx(fd, rel=2e-4, abs=1e-9), name
+    # not a vacuous check: the gradient is far from zero for b and eps
+    for name in res.tuned:
+        assert abs(res.history[0]["grad"][name]) > 1e-3, name
+
+
+@pytest.mark.parametrize("name", ["diag-smc", "matrix-smc", "pid", "boundary-layer-smc"])
+def test_extreme_parameters_still_give_valid_controllers(name):
+    """Any finite θ maps to gains the controllers accept; the s-gain cap holds by construction."""
+    from smcjax.systems import get_example
+
+    ex = get_example(SYSTEM)
+    tuned_names = {
+        "diag-smc": ("b", "k", "eps", "eta", "gamma", "mu_min", "mu_max"),
+        "matrix-smc": ("b", "k", "eps", "eta", "gamma", "lambda_max"),
+        "pid": ("kp", "ki", "kd"),
+        "boundary-layer-smc": ("b", "k", "eps", "mu_min", "mu_max", "gamma"),
+    }[name]
+    fixed = {k: v for k, v in ex.gains[name].items() if k not in tuned_names}
+    cap = CAP if name in ("diag-smc", "matrix-smc") else None
+    param = GainParametrisation(name, tuned_names, fixed, cap)
+    rng = np.random.default_rng(0)
+    thetas = [{k: jnp.asarray(v) for k, v in zip(tuned_names, row)}
+              for row in [*rng.normal(0, 15, (20, len(tuned_names))),
+                          np.full(len(tuned_names), 30.0), np.full(len(tuned_names), -30.0)]]
+    for th in thetas:
+        g = {k: float(v) for k, v in param.gains(th).items()}
+        make_controller(name, g)  # raises ValueError on an invalid gain
+        if "mu_max" in g:
+            assert g["mu_min"] < g["mu_max"]
+        if cap is not None:
+            assert s_gain(name, g) <= cap * (1 + 1e-12)
+    # round trip from the paper's gains
+    init = {k: ex.gains[name].get(k, 1e-3) for k in tuned_names}
+    th = param.theta(init)
+    back = param.gains(th)
+    for k in tuned_names:
+        want = max(init[k], 1e-3) if k == "eta" else init[k]
+        assert float(back[k]) == pytest.approx(want, rel=1e-10)
+
+
+def test_cap_rejects_initial_gains_above_it():
+    param = GainParametrisation("diag-smc", ("b", "k", "eps", "eta"),
+                                {"gamma": 2.0, "mu_min": 0.1, "mu_max": 0.3}, 1e4)
+    with pytest.raises(ValueError, match="max_s_gain"):
+        param.theta({"b": 10.0, "k": 5.0, "eps": 1e-3, "eta": 0.0})  # c = 2e4 > 1e4
+
+
+def test_cvar_and_loss_spec():
+    x = jnp.array([1.0, 5.0, 2.0, 4.0])
+    assert float(reduce_draws(x, "mean", 0.5)) == pytest.approx(3.0)
+    assert float(reduce_draws(x, "cvar", 0.5)) == pytest.approx(4.5)  # mean of the worst 2
+    assert float(reduce_draws(x, "cvar", 0.9)) == pytest.approx(5.0)
+    terms = {"ise": x, "max_error": x, "effort": 2 * x, "chattering": x}
+    scales = {"ise": 3.0, "max_error": 1.0, "effort": 6.0, "chattering": 1.0}
+    val, aux = combine_loss(terms, scales, LossSpec(weights={"ise": 1.0}, effort_limit=0.5,
+                                                    effort_penalty=10.0))
+    assert float(aux["effort_ratio"]) == pytest.approx(1.0)
+    assert float(val) == pytest.approx(1.0 + 10.0 * 0.5**2)
+    with pytest.raises(ValueError, match="unknown term"):
+        LossSpec(weights={"iae": 1.0})
+    with pytest.raises(ValueError, match="alpha"):
+        LossSpec(reduce="cvar", alpha=1.0)
+
+
+def test_draws_stay_in_the_box_and_depend_on_the_seed():
+    a = sample_draws(SYSTEM, 200, 0)
+    b = sample_draws(SYSTEM, 200, 1)
+    assert np.all(np.abs(np.asarray(a["m"]) / 5.0 - 1) <= 0.2)
+    assert np.all(np.abs(np.asarray(a["g"]) / 9.0 - 1) <= 0.09)
+    assert np.all(np.abs(np.asarray(a["cd"]) / 0.6 - 1) <= 0.22)
+    assert not np.allclose(a["m"], b["m"])
+    assert np.ptp(np.asarray(a["m"])) > 1.5  # spans most of [4, 6]
+    t = sample_draws("triple-pendulum", 50, 0)
+    assert set(t) == {"m1", "m2", "m3", "g"}
+    assert np.all(np.abs(np.asarray(t["g"]) / 9.81 - 1) <= 0.05)
+
+
+def test_sign_smc_gradient_is_only_pathwise():
+    """Non-smooth case, shown honestly: with sgn(s) (Eq. (30)) the loss is a staircase in Γ at the
+    scale of the switching pattern, so central differences do not settle as h shrinks, and the AD
+    (pathwise, branch-frozen) gradient is not the slope of the secant.  The same check on the
+    continuous diag-smc (above) agrees to 2e-4."""
+    param = GainParametrisation("sign-smc", ("gamma",),
+                                {"b": 10.0, "k": 5.0, "mu_min": 0.1, "mu_max": 0.3}, None)
+    draws = sample_draws(SYSTEM, 1, 0)
+    spec = LossSpec(weights={"ise": 1.0}, effort_limit=None)
+    scales = {k: 1.0 for k in ("ise", "max_error", "effort", "chattering")}
+    loss = make_batch_loss(SYSTEM, param, spec, scales, sim_kwargs=dict(t1=0.05, dt=2e-4))
+    th0 = param.theta({"gamma": 2.0})
+    f = jax.jit(lambda th: loss(th, draws)[0])
+    ad = float(jax.jit(jax.grad(lambda th: loss(th, draws)[0]))(th0)["gamma"])
+    fds = []
+    for h in (1e-2, 1e-3, 1e-4, 1e-5):
+        fp = float(f({"gamma": th0["gamma"] + h}))
+        fm = float(f({"gamma": th0["gamma"] - h}))
+        fds.append((fp - fm) / (2 * h))
+    assert all(math.isfinite(v) for v in [ad, *fds])
+    spread = (max(fds) - min(fds)) / abs(np.median(fds))
+    assert spread > 0.05, (ad, fds)
