@@ -18,7 +18,7 @@ from collections.abc import Sequence
 
 #: Modules that contribute a subcommand: each defines ``add_cli(subparsers)`` and sets
 #: ``func`` on its parser (``func(args) -> int``).
-SUBCOMMAND_MODULES: tuple[str, ...] = ("smcjax.sweep",)
+SUBCOMMAND_MODULES: tuple[str, ...] = ("smcjax.sweep", "smcjax.reproduce")
 
 
 def parse_key_values(pairs: Sequence[str] | None, option: str) -> dict[str, float]:
@@ -27,11 +27,11 @@ def parse_key_values(pairs: Sequence[str] | None, option: str) -> dict[str, floa
     for item in pairs or []:
         key, sep, value = item.partition("=")
         if not sep or not key:
-            raise SystemExit(f"error: {option} expects KEY=VALUE, got {item!r}")
+            raise ValueError(f"{option} expects KEY=VALUE, got {item!r}")
         try:
             out[key.strip()] = float(value)
         except ValueError:
-            raise SystemExit(f"error: {option} {key}: {value!r} is not a number") from None
+            raise ValueError(f"{option} {key}: {value!r} is not a number") from None
     return out
 
 
@@ -144,8 +144,8 @@ def _run(args) -> int:
         "diverged": bool(result.diverged),
         "solver": solver,
     }
-    print(f"{ex.name} / {s['controller_name']}  t1={sim['t1']} s  "
-          f"{solver['name']} {'dt=' + str(sim['dt']) if 'rtol' not in sim else 'rtol=%g atol=%g' % (sim['rtol'], sim['atol'])}"
+    stepping = f"dt={sim['dt']}" if "rtol" not in sim else f"rtol={sim['rtol']:g} atol={sim['atol']:g}"
+    print(f"{ex.name} / {s['controller_name']}  t1={sim['t1']} s  {solver['name']} {stepping}"
           f"  steps={solver['steps']}  status={solver['status']}  ({wall:.1f} s incl. compile)")
     coords = ",".join(ex.coordinates)
     for key in ("max_abs_error", "max_abs_error_rate", "control_cost", "max_abs_control",

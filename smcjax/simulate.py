@@ -19,11 +19,11 @@ import math
 from typing import NamedTuple
 
 import diffrax
-import optimistix as optx
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optimistix as optx
 from jaxtyping import Array, ArrayLike, Float
 
 from smcjax.constraints import Constraint, check_constraint

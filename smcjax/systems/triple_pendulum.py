@@ -64,10 +64,10 @@ class TriplePendulum(MechanicalSystem):
 
 def lagrangian(q, qd, t, p):
     """L = T − V of the triple pendulum (datum OX, y up), for the autodiff cross-check."""
-    x = jnp.cumsum(jnp.stack([p["l1"], p["l2"], p["l3"]]) * jnp.sin(q))
-    y = -jnp.cumsum(jnp.stack([p["l1"], p["l2"], p["l3"]]) * jnp.cos(q))
-    xd = jnp.cumsum(jnp.stack([p["l1"], p["l2"], p["l3"]]) * jnp.cos(q) * qd)
-    yd = jnp.cumsum(jnp.stack([p["l1"], p["l2"], p["l3"]]) * jnp.sin(q) * qd)
+    lengths = jnp.stack([p["l1"], p["l2"], p["l3"]])
+    y = -jnp.cumsum(lengths * jnp.cos(q))  # heights of the masses
+    xd = jnp.cumsum(lengths * jnp.cos(q) * qd)
+    yd = jnp.cumsum(lengths * jnp.sin(q) * qd)
     m = jnp.stack([p["m1"], p["m2"], p["m3"]])
     return 0.5 * jnp.sum(m * (xd**2 + yd**2)) - p["g"] * jnp.sum(m * y)
 
