@@ -15,7 +15,6 @@ from smcjax.constraints import HolonomicConstraint
 from smcjax.mechanics import MechanicalSystem
 
 
-
 class SphericalPendulum(MechanicalSystem):
     """Bob of mass m on a massless rod of length L with quadratic drag (Eq. (49)).
 
