@@ -1,0 +1,32 @@
+"""Regenerate every figure of Sect. 4, Table 1, results.json and REPORT.md (Cho et al. 2018).
+
+    python studies/paper_reproduction.py [--out DIR] [--quick]
+
+A thin wrapper around :func:`smcjax.reproduce.reproduce` (the same as ``smcjax reproduce``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--out", default="paper-reproduction", metavar="DIR")
+    p.add_argument("--quick", action="store_true", help="shorter horizons (a few minutes)")
+    p.add_argument("--no-figures", action="store_true")
+    args = p.parse_args(argv)
+
+    import jax
+
+    jax.config.update("jax_enable_x64", True)
+    from smcjax.reproduce import Settings, reproduce
+
+    reproduce(args.out, Settings.quick() if args.quick else Settings.full(),
+              figures=not args.no_figures)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
