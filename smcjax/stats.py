@@ -40,7 +40,7 @@ def describe(x) -> dict[str, float]:
         return out
     out["mean"] = float(np.mean(x))
     out["std"] = float(np.std(x))
-    for q, v in zip(QUANTILES, np.quantile(x, [q / 100 for q in QUANTILES])):
+    for q, v in zip(QUANTILES, np.quantile(x, [q / 100 for q in QUANTILES]), strict=True):
         out[f"q{q}"] = float(v)
     out["max"] = float(np.max(x))
     out["cvar95"] = cvar(x)

@@ -62,6 +62,10 @@ EXTRA_INFO: dict[str, tuple[str, str]] = {
                             "at t0 and t1"),
     "assumptions_held": ("bool", "assume_gamma and assume_mass and not diverged"),
 }
+#: every device's share of a chunk is padded to a multiple of this many draws: XLA's vectorised
+#: CPU loops then run every draw through the same instructions, so results are bit-identical for
+#: any chunk size and device count (a batch with a scalar remainder can differ in the last ulp)
+LANES = 8
 CHUNK_KEYS = ("draw_index", "diverged", "nonfinite", "status", "num_steps", "mass_inv_diag_min",
               "mass_inv_diag_max", "mass_norm2", "mass_offdiag_rel", *METRIC_INFO)
 
@@ -87,8 +91,11 @@ def sim_settings(example, *, t1=None, dt=None, rtol=None, atol=None, solver=None
     sim["t1"] = float(example.t1 if t1 is None else t1)
     if not sim["t1"] > 0:
         raise ValueError(f"--t1 must be > 0, got {sim['t1']}")
-    if solver is not None:
-        sim["solver"] = solver
+    if solver is None:
+        import diffrax
+
+        solver = diffrax.Dopri5()  # simulate's default, made explicit
+    sim["solver"] = solver
     if max_steps is not None:
         if int(max_steps) < 1:
             raise ValueError(f"max_steps must be >= 1, got {max_steps}")
@@ -116,8 +123,9 @@ def _mass_bounds(example, params, qc1, t1):
 class ChunkEvaluator:
     """One compiled computation for a chunk of draws, sharded over ``jax.devices()``.
 
-    Every chunk is padded (with copies of its last draw) to ``size``, a multiple of the device
-    count, so the whole sweep compiles once.  ``save_ts`` adds e(t) and u(t) at those times.
+    Every chunk is padded (with copies of its last draw) to ``size`` = n_devices × a multiple of
+    :data:`LANES`, so the whole sweep compiles once and a draw's result does not depend on the
+    chunk size or on the device count.  ``save_ts`` adds e(t) and u(t) at those times.
     """
 
     def __init__(self, example, controller, sim: dict, chunk: int, names, *, save_ts=None,
@@ -129,7 +137,8 @@ class ChunkEvaluator:
 
         self.devices = jax.devices()
         self.n_devices = len(self.devices)
-        self.size = int(math.ceil(chunk / self.n_devices)) * self.n_devices
+        per_device = int(math.ceil(chunk / self.n_devices / LANES)) * LANES
+        self.size = per_device * self.n_devices
         self.names = tuple(names)
         self.mesh = Mesh(np.array(self.devices), ("draws",))
         self.sharding = NamedSharding(self.mesh, PartitionSpec("draws"))
@@ -474,7 +483,7 @@ def run_sweep(
         "chunk": chunk,
         "simulation": {"t1": sim["t1"], "dt": sim.get("dt"), "rtol": sim.get("rtol"),
                        "atol": sim.get("atol"),
-                       "solver": type(sim["solver"]).__name__ if "solver" in sim else "Dopri5",
+                       "solver": type(sim["solver"]).__name__,
                        "max_steps": sim.get("max_steps"), "method": method},
         "trajectories": {"count": trajectories, "points": int(traj_points)},
         "coordinates": list(ex.coordinates),
@@ -519,6 +528,7 @@ def run_sweep(
     bar = tqdm(total=n_draws, initial=done, unit="draw", disable=not progress,
                desc=f"sweep {ex.name}/{name}", file=sys.stderr, dynamic_ncols=True)
     computed = 0
+    compile_s = 0.0
     computed_draws = 0
     run_s = 0.0
     chunk_times = []
@@ -533,8 +543,11 @@ def run_sweep(
             idx = np.arange(c * chunk, min(n_draws, (c + 1) * chunk), dtype=np.int64)
             p = chunk_params(idx)
             if evaluator is None:
-                evaluator = ChunkEvaluator(ex, ctrl, sim, chunk, names, method=method)
+                evaluator = _evaluator(ex, name, all_gains, ctrl, sim, chunk, names, method)
+                compile_s = 0.0 if evaluator._compiled is not None else None
             res = evaluator(p)
+            if compile_s is None:
+                compile_s = evaluator.compile_s
             dt_chunk = evaluator.last_run_s
             chunk_times.append(dt_chunk)
             run_s += dt_chunk
@@ -551,7 +564,7 @@ def run_sweep(
         bar.close()
 
     timing = {
-        "compile_s": evaluator.compile_s if evaluator else 0.0,
+        "compile_s": compile_s,
         "run_s": run_s,
         "chunks_computed": computed,
         "draws_computed": computed_draws,
@@ -580,8 +593,9 @@ def run_sweep(
 
     traj = None
     if trajectories:
-        traj = _trajectories(ex, ctrl, sim, names, chunk_params, trajectories, int(traj_points),
-                             method, out if writer else None, resume and out is not None)
+        traj = _trajectories(ex, name, all_gains, ctrl, sim, names, chunk_params, trajectories,
+                             int(traj_points), method, out if writer else None,
+                             resume and out is not None)
     summary = summarize_sweep(arrays, metadata, tolerances)
     if writer:
         _save_npz_atomic(os.path.join(out, "results.npz"),
@@ -589,6 +603,29 @@ def run_sweep(
         _write_json(os.path.join(out, "metadata.json"), metadata)
         _write_json(os.path.join(out, "summary.json"), summary)
     return SweepResult(arrays, metadata, summary, traj, out, complete=True)
+
+
+_EVALUATORS: dict[str, ChunkEvaluator] = {}
+_MAX_EVALUATORS = 8
+
+
+def _evaluator(ex, ctrl_name, gains, ctrl, sim, chunk, names, method, ts=None) -> ChunkEvaluator:
+    """A compiled chunk evaluator, reused while the sweep set-up is unchanged (same process)."""
+    import jax
+    import jax.numpy as jnp
+
+    key = json.dumps([ex.name, ctrl_name, {k: np.asarray(v).tolist() for k, v in gains.items()},
+                      {k: repr(v) for k, v in sorted(sim.items())}, int(chunk), list(names),
+                      method, None if ts is None else np.asarray(ts).tolist(),
+                      [str(d) for d in jax.devices()], str(jnp.zeros(()).astype(float).dtype)])
+    ev = _EVALUATORS.get(key)
+    if ev is None:
+        save_ts = None if ts is None else jnp.asarray(ts)
+        ev = ChunkEvaluator(ex, ctrl, sim, chunk, names, save_ts=save_ts, method=method)
+        if len(_EVALUATORS) >= _MAX_EVALUATORS:
+            _EVALUATORS.pop(next(iter(_EVALUATORS)))
+        _EVALUATORS[key] = ev
+    return ev
 
 
 def _chunk_path(chunk_dir: str, c: int) -> str:
@@ -613,9 +650,9 @@ def _process_count() -> int:
     return jax.process_count()
 
 
-def _trajectories(ex, ctrl, sim, names, chunk_params, count, points, method, out, resume):
+def _trajectories(ex, ctrl_name, gains, ctrl, sim, names, chunk_params, count, points, method,
+                  out, resume):
     """e(t), u(t) of draws 0..count−1 at ``points`` equally spaced times (for the figures)."""
-    import jax.numpy as jnp
 
     idx = np.arange(count, dtype=np.int64)
     t0 = ex.problem().t0
@@ -625,7 +662,7 @@ def _trajectories(ex, ctrl, sim, names, chunk_params, count, points, method, out
         old = _load_chunk(path, idx, ("draw_index", "ts", "e", "u"))
         if old is not None and np.array_equal(old["ts"], ts):
             return old
-    ev = ChunkEvaluator(ex, ctrl, sim, count, names, save_ts=jnp.asarray(ts), method=method)
+    ev = _evaluator(ex, ctrl_name, gains, ctrl, sim, count, names, method, ts)
     res = ev(chunk_params(idx))
     data = {"draw_index": idx, "ts": ts, "e": res["e"], "u": res["u"], "diverged": res["diverged"]}
     if path is not None:
