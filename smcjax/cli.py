@@ -18,7 +18,7 @@ from collections.abc import Sequence
 
 #: Modules that contribute a subcommand: each defines ``add_cli(subparsers)`` and sets
 #: ``func`` on its parser (``func(args) -> int``).
-SUBCOMMAND_MODULES: tuple[str, ...] = ("smcjax.sweep", "smcjax.reproduce")
+SUBCOMMAND_MODULES: tuple[str, ...] = ("smcjax.sweep", "smcjax.reproduce", "smcjax.tune")
 
 
 def parse_key_values(pairs: Sequence[str] | None, option: str) -> dict[str, float]:

@@ -51,6 +51,7 @@ pass ``checkpoints``).  Use a short horizon and a step where the gains stay stab
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import math
 import resource
 import time
@@ -64,6 +65,7 @@ import numpy as np
 
 from smcjax.batch import example_builder, simulate_batch
 from smcjax.controllers import controller_gain_keys, make_controller
+from smcjax.uncertainty import DEFAULT_SPREADS, UncertaintySet, check_seed
 
 #: Gains tuned by default for each controller (the issue's B, K, η, ε).
 DEFAULT_TUNED: dict[str, tuple[str, ...]] = {
@@ -75,13 +77,11 @@ DEFAULT_TUNED: dict[str, tuple[str, ...]] = {
     "pid": ("kp", "ki", "kd"),
 }
 
-#: Relative half-widths of the uniform draws of the actual parameters around the nominal ones.
-#: Spherical: the box whose corner is the paper's actual draw (m 5→6 = +20 %, g 9→9.81 = +9 %,
-#: C_D 0.6→0.47 = −22 %, Sect. 4.1); triple: ±10 % masses, ±5 % g (Sect. 4.2).
-DRAW_SPREAD: dict[str, dict[str, float]] = {
-    "spherical-pendulum": {"m": 0.20, "g": 0.09, "cd": 0.22},
-    "triple-pendulum": {"m1": 0.10, "m2": 0.10, "m3": 0.10, "g": 0.05},
-}
+#: Relative half-widths of the uniform draws around the nominal parameters: the project's
+#: uncertainty sets (:data:`smcjax.uncertainty.DEFAULT_SPREADS`, shared with ``smcjax sweep``):
+#: spherical m ±20 %, g ±10 %, C_D ±25 % (a box containing the paper's actual draw m_a = 6,
+#: g_a = 9.81, C_D,a = 0.47, Sect. 4.1); triple ±10 % masses, ±5 % g (Sect. 4.2).
+DRAW_SPREAD = DEFAULT_SPREADS
 
 #: Loss terms (the ``--loss`` keys) -> how they are read off the batched metrics (summed over i).
 LOSS_TERMS: dict[str, str] = {
@@ -97,28 +97,37 @@ _POSITIVE = ("b", "k", "gamma", "mu_min", "lambda_max", "c1", "c2")
 _NONPOSITIVE = ("kp", "ki", "kd")
 
 
+def _simulate_draws(build, params, controller, **simulate_kwargs):
+    """:func:`smcjax.batch.simulate_batch` on the diffrax path (``jax.vmap`` of ``simulate``).
+
+    The diffrax path is the one whose gradients go through ``RecursiveCheckpointAdjoint``; the
+    fixed-step kernel of :mod:`smcjax.fast` is not used here (not shown differentiable).
+    """
+    if "method" in inspect.signature(simulate_batch).parameters:
+        simulate_kwargs["method"] = "diffrax"
+    return simulate_batch(build, params, controller, **simulate_kwargs)
+
+
 def sample_draws(system: str, n: int, seed: int, spread: Mapping[str, float] | None = None,
                  nominal: Mapping[str, float] | None = None) -> dict[str, jax.Array]:
-    """``n`` actual-parameter draws, uniform in nominal·(1 ± spread) (see :data:`DRAW_SPREAD`)."""
+    """``n`` actual-parameter draws p_j = c_j (1 + f_j ξ_j), ξ_j ~ U(−1, 1), c = nominal.
+
+    The same draws as ``smcjax sweep SYSTEM --draws n --seed seed`` (uniform, default spreads):
+    :class:`smcjax.uncertainty.UncertaintySet` draw i depends on (seed, i, j) only.
+    """
     from smcjax.systems import get_example
 
     ex = get_example(system)
-    spread = dict(DRAW_SPREAD[ex.name] if spread is None else spread)
-    nominal = dict(ex.nominal_params if nominal is None else nominal)
     if n < 1:
         raise ValueError(f"sample_draws: n (the number of draws) must be >= 1, got {n}")
-    bad = sorted(set(spread) - set(ex.actual_keys))
-    if bad:
-        raise ValueError(f"sample_draws: unknown parameter(s) {bad}; allowed: {list(ex.actual_keys)}")
-    for key, s in spread.items():
-        if not 0 <= s < 1:
-            raise ValueError(f"sample_draws: spread[{key!r}] = {s} must be in [0, 1)")
-    keys = jax.random.split(jax.random.PRNGKey(seed), len(spread))
-    return {
-        name: nominal[name] * (1.0 + s * jax.random.uniform(kk, (n,), minval=-1.0, maxval=1.0,
-                                                             dtype=jnp.result_type(float)))
-        for kk, (name, s) in zip(keys, spread.items())
-    }
+    uset = UncertaintySet(
+        names=ex.actual_keys,
+        center=dict(ex.nominal_params if nominal is None else nominal),
+        spread=dict(DRAW_SPREAD.get(ex.name, {}) if spread is None else spread),
+        dist="uniform",
+    )
+    draws = uset.sample(check_seed(seed), np.arange(n))
+    return {k: jnp.asarray(v, dtype=jnp.result_type(float)) for k, v in draws.items()}
 
 
 def _softplus_inv(y):
@@ -335,7 +344,7 @@ def make_batch_loss(system: str, param: GainParametrisation, spec: LossSpec, sca
     sim_kwargs = dict(sim_kwargs)
 
     def loss(theta, draws):
-        res = simulate_batch(build, draws, param.controller(theta), **sim_kwargs)
+        res = _simulate_draws(build, draws, param.controller(theta), **sim_kwargs)
         terms = per_draw_terms(res.metrics)
         value, aux = combine_loss(terms, scales, spec)
         aux = {**aux, "terms": terms, "diverged": res.diverged}
@@ -348,8 +357,8 @@ def reference_scales(system: str, controller_name: str, gains, draws, sim_kwargs
     """Batch means of the loss terms for ``gains`` (the normalisation; also 'before' numbers)."""
     from smcjax.systems import get_example
 
-    res = simulate_batch(example_builder(get_example(system)), draws,
-                         make_controller(controller_name, gains), **sim_kwargs)
+    res = _simulate_draws(example_builder(get_example(system)), draws,
+                          make_controller(controller_name, gains), **sim_kwargs)
     if bool(jnp.any(res.diverged)):
         raise ValueError("tune: the initial gains diverge on some training draws; "
                          "choose a smaller dt or other initial gains")
@@ -374,6 +383,7 @@ def tune(
     dt: float = 2e-4,
     checkpoints: int | None = None,
     per_coordinate: Sequence[str] = (),
+    solver: diffrax.AbstractSolver | None = None,
     callback: Callable[[int, dict], None] | None = None,
 ) -> TuningResult:
     """Tune ``tuned`` gains of ``controller_name`` on ``draws`` draws (seed ``seed``) with optax.
@@ -409,8 +419,9 @@ def tune(
     start_gains = {k: _to_py(v) for k, v in param.gains(theta).items()}
     draw_params = sample_draws(ex.name, draws, seed)
     adjoint = diffrax.RecursiveCheckpointAdjoint(checkpoints=checkpoints)
-    sim_kwargs = dict(t1=t1, dt=dt, adjoint=adjoint)
-    scales = reference_scales(ex.name, name, start_gains, draw_params, dict(t1=t1, dt=dt))
+    sim_kwargs = dict(t1=t1, dt=dt, adjoint=adjoint, solver=solver)
+    scales = reference_scales(ex.name, name, start_gains, draw_params,
+                              dict(t1=t1, dt=dt, solver=solver))
     loss_fn = make_batch_loss(ex.name, param, spec, scales, sim_kwargs=sim_kwargs)
     vg = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))
     t0 = time.perf_counter()
@@ -460,6 +471,8 @@ def tune(
         xla_temp_mb=xla_temp_mb,
         settings=dict(system=ex.name, draws=draws, steps=steps, optimizer=optimizer, lr=lr,
                       seed=seed, t1=t1, dt=dt, checkpoints=checkpoints, max_s_gain=max_s_gain,
+                      solver=type(solver).__name__ if solver is not None else "Dopri5",
+                      per_coordinate=list(per_coordinate),
                       loss=dataclasses.asdict(spec) | {"weights": dict(spec.weights)}),
     )
 
@@ -469,9 +482,9 @@ def evaluate(system: str, controller_name: str, gains: Mapping, draws, *, save_t
     """Forward-only batch simulation for held-out evaluation: (per-draw terms, result)."""
     from smcjax.systems import get_example
 
-    res = simulate_batch(example_builder(get_example(system)), draws,
-                         make_controller(controller_name, dict(gains)), save_ts=save_ts,
-                         **sim_kwargs)
+    res = _simulate_draws(example_builder(get_example(system)), draws,
+                          make_controller(controller_name, dict(gains)), save_ts=save_ts,
+                          **sim_kwargs)
     return {k: np.asarray(v) for k, v in per_draw_terms(res.metrics).items()}, res
 
 
@@ -481,7 +494,7 @@ def gains_command(system: str, controller_name: str, gains: Mapping) -> str | No
     for k, v in gains.items():
         if np.ndim(v) != 0:
             return None
-        parts += ["--gain", f"{k}={float(v):.17g}"]
+        parts += ["--gain", f"{k}={float(v)!r}"]
     return " ".join(parts)
 
 
@@ -490,3 +503,111 @@ __all__ = [
     "combine_loss", "evaluate", "gains_command", "make_batch_loss", "per_draw_terms",
     "reduce_draws", "reference_scales", "s_gain", "sample_draws", "tune",
 ]
+
+
+#: Training set-up per paper system when ``smcjax tune`` gets no --t1/--dt/--max-s-gain:
+#: spherical: c ≤ 5e4 keeps h·c/m_a ≤ 2.5 at h = 2e-4 (m_a ≥ 4 kg; DP5 is stable to ≈ 3.3);
+#: triple: the paper's c = λ_M Γ/ε + η ≈ 1.2e5 needs explicit steps ≈ 1e-5 (stiff).
+TRAINING_DEFAULTS: dict[str, dict] = {
+    "spherical-pendulum": dict(t1=1.0, dt=2e-4, max_s_gain=5e4),
+    "triple-pendulum": dict(t1=0.2, dt=1e-5, max_s_gain=1.5e5),
+}
+
+
+def parse_loss_option(items: Sequence[str] | None) -> dict[str, float]:
+    """``["ise", "effort=0.1"]`` -> ``{"ise": 1.0, "effort": 0.1}`` (a bare name has weight 1)."""
+    out: dict[str, float] = {}
+    for item in items or []:
+        for part in item.split(","):
+            key, sep, val = part.strip().partition("=")
+            if key not in LOSS_TERMS:
+                raise ValueError(f"--loss: unknown term {key!r}; choose from {', '.join(LOSS_TERMS)}")
+            try:
+                out[key] = float(val) if sep else 1.0
+            except ValueError:
+                raise ValueError(f"--loss {key}: {val!r} is not a number") from None
+    return out or {"ise": 1.0}
+
+
+def add_cli(subparsers) -> None:
+    """``smcjax tune SYSTEM [--controller NAME] [--draws N] [--steps K] [--optimizer adam --lr X]
+    [--loss TERM[=W] ...] [--seed S] [--out DIR]``."""
+    from smcjax.cli import add_problem_options
+
+    p = subparsers.add_parser(
+        "tune", help="tune controller gains by gradients over uncertain draws (optax)",
+        description="Tune B, K, eta, eps (Eqs. (23), (32), (37)) by jax.grad through the closed "
+                    "loop over a batch of uncertain draws; compare with the paper's gains on "
+                    "held-out draws.  --t1/--dt set the TRAINING horizon/step; held-out runs use "
+                    "the paper's set-up unless --heldout-t1 is given.  --gain sets initial gains.")
+    add_problem_options(p)
+    p.add_argument("--draws", type=int, default=8, metavar="N", help="training draws (default 8)")
+    p.add_argument("--steps", type=int, default=30, metavar="K", help="optimiser steps (default 30)")
+    p.add_argument("--optimizer", default="adam", choices=["adam", "adamw", "sgd", "rmsprop"])
+    p.add_argument("--lr", type=float, default=0.1, help="learning rate in θ = log-gain units")
+    p.add_argument("--loss", action="append", metavar="TERM[=W]", default=[],
+                   help=f"loss term and weight, repeatable or comma-separated; terms: "
+                        f"{', '.join(LOSS_TERMS)} (default ise)")
+    p.add_argument("--reduce", choices=["mean", "cvar"], default="mean",
+                   help="reduction over draws (default mean)")
+    p.add_argument("--cvar-alpha", type=float, default=0.75, help="CVaR level α (default 0.75)")
+    p.add_argument("--effort-limit", default="1.0",
+                   help="constraint ΔE <= LIMIT * ΔE(initial gains) (Eq. (58)); 'none' disables")
+    p.add_argument("--tune", default=None, metavar="NAMES",
+                   help="comma-separated gains to tune (default: b,k,eps,eta for the SMCs)")
+    p.add_argument("--per-coordinate", default="", metavar="NAMES",
+                   help="tune these of b,k entry by entry (diag of B, K); no --gain command then")
+    p.add_argument("--max-s-gain", default=None,
+                   help="cap c = Γ/(ε μ_m)+η (Eq. (38)) or λ_M Γ/ε+η (Eq. (47)); 'none' = no cap")
+    p.add_argument("--checkpoints", type=int, default=None,
+                   help="RecursiveCheckpointAdjoint checkpoints (default: diffrax's)")
+    p.add_argument("--seed", type=int, default=0, help="training-draw seed")
+    p.add_argument("--heldout-draws", type=int, default=16)
+    p.add_argument("--heldout-seed", type=int, default=None, help="default SEED + 1000")
+    p.add_argument("--heldout-t1", type=float, default=None, help="default: the paper's t1")
+    p.add_argument("--out", default=None, metavar="DIR", help="default tune-SYSTEM-CONTROLLER")
+    p.set_defaults(func=_cli)
+
+
+def _cli(args) -> int:
+    from smcjax.cli import make_solver, parse_key_values
+    from smcjax.systems import get_example
+    from smcjax.tuning_run import tune_and_evaluate
+
+    ex = get_example(args.system)
+    name = args.controller or ex.default_controller
+    if args.actual:
+        raise ValueError("tune: --actual is not used (actual parameters are drawn); "
+                         "see --draws/--seed")
+    if args.rtol is not None or args.atol is not None:
+        raise ValueError("tune: training uses a fixed step; give --dt, not --rtol/--atol")
+    d = TRAINING_DEFAULTS.get(ex.name, {})
+    t1 = d.get("t1", 1.0) if args.t1 is None else args.t1
+    dt = d.get("dt", 1e-4) if args.dt is None else args.dt
+    cap_arg = args.max_s_gain
+    if cap_arg is None:
+        cap = d.get("max_s_gain") if name in ("diag-smc", "matrix-smc") else None
+    else:
+        cap = None if str(cap_arg).lower() == "none" else float(cap_arg)
+    limit = None if str(args.effort_limit).lower() == "none" else float(args.effort_limit)
+    spec = LossSpec(weights=parse_loss_option(args.loss), reduce=args.reduce,
+                    alpha=args.cvar_alpha, effort_limit=limit)
+    tuned = None if args.tune is None else tuple(s.strip() for s in args.tune.split(",") if s.strip())
+    per = tuple(s.strip() for s in args.per_coordinate.split(",") if s.strip())
+    out = args.out or f"tune-{ex.name}-{name}"
+    rep = tune_and_evaluate(
+        ex.name, name, out=out, draws=args.draws, heldout_draws=args.heldout_draws,
+        seed=args.seed, heldout_seed=args.heldout_seed,
+        heldout_sim=None if args.heldout_t1 is None else dict(t1=args.heldout_t1),
+        steps=args.steps, optimizer=args.optimizer, lr=args.lr, loss=spec, tuned=tuned,
+        initial_gains=parse_key_values(args.gain, "--gain"), max_s_gain=cap, t1=t1, dt=dt,
+        checkpoints=args.checkpoints, per_coordinate=per, solver=make_solver(args.solver))
+    tr = rep["training"]
+    print(f"{tr['seconds_per_step']:.2f} s per optimisation step (compile {tr['compile_seconds']:.1f} s), "
+          f"peak RSS {tr['peak_rss_mb']:.0f} MB")
+    print("tuned gains:", rep["gains"])
+    if rep["run_command"]:
+        print(rep["run_command"])
+    for f in rep["files"]:
+        print(f"wrote {f}")
+    return 0

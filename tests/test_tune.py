@@ -137,8 +137,8 @@ def test_draws_stay_in_the_box_and_depend_on_the_seed():
     a = sample_draws(SYSTEM, 200, 0)
     b = sample_draws(SYSTEM, 200, 1)
     assert np.all(np.abs(np.asarray(a["m"]) / 5.0 - 1) <= 0.2)
-    assert np.all(np.abs(np.asarray(a["g"]) / 9.0 - 1) <= 0.09)
-    assert np.all(np.abs(np.asarray(a["cd"]) / 0.6 - 1) <= 0.22)
+    assert np.all(np.abs(np.asarray(a["g"]) / 9.0 - 1) <= 0.1)
+    assert np.all(np.abs(np.asarray(a["cd"]) / 0.6 - 1) <= 0.25)
     assert not np.allclose(a["m"], b["m"])
     assert np.ptp(np.asarray(a["m"])) > 1.5  # spans most of [4, 6]
     t = sample_draws("triple-pendulum", 50, 0)
