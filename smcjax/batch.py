@@ -29,9 +29,9 @@ METHODS = ("auto", "diffrax", "fixed-step")
 
 # simulate() keywords the fixed-step kernel understands; anything else sends "auto" to diffrax.
 _FAST_KWARGS = frozenset(
-    {"t1", "dt", "solver", "max_steps", "unroll", "chunk_size", "checkpoint_every"}
+    {"t1", "dt", "solver", "max_steps", "unroll", "chunk_size", "checkpoint_every", "lower_linalg"}
 )
-_KERNEL_ONLY = frozenset({"unroll", "chunk_size", "checkpoint_every"})
+_KERNEL_ONLY = frozenset({"unroll", "chunk_size", "checkpoint_every", "lower_linalg"})
 
 
 def fixed_step_eligible(simulate_kwargs: dict) -> tuple[bool, str]:

@@ -31,6 +31,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from smcjax._simd import lower_small_linalg
 from smcjax.controllers import Controller
 from smcjax.metrics import Metrics
 from smcjax.simulate import (
@@ -146,12 +147,18 @@ def build_batch(build, params):
 
 
 @eqx.filter_jit
-def _kernel(problems, axes, controller, ctrl_axis, t1, dt, tab: Tableau, unroll, checkpoint_every):
+def _kernel(problems, axes, controller, ctrl_axis, t1, dt, tab: Tableau, unroll, checkpoint_every,
+            lower_linalg, draws_last=True):
     t0 = problems.t0
     n = fixed_grid_steps(t0, t1, dt)
     y0 = eqx.filter_vmap(initial_state, in_axes=(axes, ctrl_axis))(problems, controller)
-    rhs = eqx.filter_vmap(_lane_rhs, in_axes=(axes, ctrl_axis, None, 0))
-    dyn0 = tuple(getattr(y0, f) for f in _DYN)
+    lane = lower_small_linalg(_lane_rhs) if lower_linalg else _lane_rhs
+    # Draws on the last (contiguous) axis: every per-draw scalar is one unit-stride vector.
+    ax = -1 if draws_last else 0
+    rhs = eqx.filter_vmap(lane, in_axes=(axes, ctrl_axis, None, ax), out_axes=ax)
+    update = jax.vmap(_update_monitors, in_axes=ax, out_axes=ax)
+    dyn0 = tuple(jnp.moveaxis(getattr(y0, f), 0, ax) for f in _DYN)
+    mon0 = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, ax), y0.monitors)
     dtype = y0.q.dtype
     k1_0, _ = rhs(problems, controller, jnp.asarray(t0, dtype), dyn0)
 
@@ -173,10 +180,10 @@ def _kernel(problems, axes, controller, ctrl_axis, t1, dt, tab: Tableau, unroll,
         else:
             dyn1 = _axpy(dyn, h, tab.b, ks)
             k_next, sig = rhs(problems, controller, tn, dyn1)
-        mon = jax.vmap(_update_monitors)(mon, sig)
+        mon = update(mon, sig)
         return dyn1, mon, k_next
 
-    carry = (dyn0, y0.monitors, k1_0)
+    carry = (dyn0, mon0, k1_0)
     if checkpoint_every is None or checkpoint_every >= n:
         carry = jax.lax.fori_loop(0, n, step, carry, unroll=unroll)
     else:
@@ -192,7 +199,7 @@ def _kernel(problems, axes, controller, ctrl_axis, t1, dt, tab: Tableau, unroll,
         carry = jax.lax.fori_loop(0, nblocks, block, carry)
         if rest:
             carry = jax.lax.fori_loop(nblocks * B, n, step, carry, unroll=unroll)
-    dyn, mon, _ = carry
+    dyn, mon, _ = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, ax, 0), carry)
     final = ClosedLoopState(*dyn, monitors=mon)
     metrics = eqx.filter_vmap(Metrics.from_state, in_axes=(axes, 0, None))(problems, final, t1)
     finite = jax.vmap(Metrics.all_finite)(metrics)
@@ -221,6 +228,7 @@ def simulate_fixed_step_batch(
     solver=None,
     unroll: int = 1,
     checkpoint_every: int | None = None,
+    lower_linalg: bool = True,
 ) -> SimulationResult:
     """Integrate a batch of closed loops on a fixed grid (one compiled call, no chunking).
 
@@ -228,6 +236,8 @@ def simulate_fixed_step_batch(
     axis 0 (see :func:`build_batch`).  ``solver``: an explicit diffrax solver whose Butcher
     tableau is used (default Dormand–Prince 5).  ``unroll``: steps per loop iteration.
     ``checkpoint_every``: steps per gradient checkpoint (bounds reverse-mode memory).
+    ``lower_linalg``: evaluate each draw's small matrix algebra elementwise
+    (:func:`smcjax._simd.lower_small_linalg`; ``False`` keeps XLA's batched LAPACK/dot calls).
     Returns a batched :class:`SimulationResult` (no trajectory) with the metrics of
     :func:`smcjax.simulate.simulate` on the same grid.
     """
@@ -246,7 +256,8 @@ def simulate_fixed_step_batch(
     ctrl_axis = 0 if batch_controller else None
     ce = None if checkpoint_every is None else int(checkpoint_every)
     return _kernel(
-        problems, axes, controller, ctrl_axis, float(t1), float(dt), tab, int(unroll), ce
+        problems, axes, controller, ctrl_axis, float(t1), float(dt), tab, int(unroll), ce,
+        bool(lower_linalg),
     )
 
 
@@ -283,6 +294,7 @@ def simulate_fixed_step_batch_from_params(
     unroll: int = 1,
     chunk_size: int | None = None,
     checkpoint_every: int | None = None,
+    lower_linalg: bool = True,
 ) -> SimulationResult:
     """``simulate_batch(build, params, controller, method="fixed-step")``.
 
@@ -295,6 +307,7 @@ def simulate_fixed_step_batch_from_params(
         return simulate_fixed_step_batch(
             problems, axes, controller, batch_controller=batch_controller, t1=t1, dt=dt,
             solver=solver, unroll=unroll, checkpoint_every=checkpoint_every,
+            lower_linalg=lower_linalg,
         )
     if int(chunk_size) != chunk_size or chunk_size < 1:
         raise ValueError(f"chunk_size must be a positive integer, got {chunk_size!r}")
@@ -306,7 +319,7 @@ def simulate_fixed_step_batch_from_params(
         problems, axes = build_batch(build, p)
         r = simulate_fixed_step_batch(
             problems, axes, c, batch_controller=batch_controller, t1=t1, dt=dt, solver=solver,
-            unroll=unroll, checkpoint_every=checkpoint_every,
+            unroll=unroll, checkpoint_every=checkpoint_every, lower_linalg=lower_linalg,
         )
         parts.append(jax.tree_util.tree_map(lambda x, k=stop - start: x[:k], r))
     return jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *parts)

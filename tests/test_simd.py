@@ -1,0 +1,324 @@
+"""smcjax._simd.lower_small_linalg: the rewritten function equals the original one.
+
+Every test checks two things: the values agree with the unrewritten primitives (up to the
+round-off of a different summation order: ~1e-15 relative on well-conditioned inputs), and the
+targeted primitive is really gone from the rewritten jaxpr (so a test cannot pass because the
+rule silently fell back to the original primitive).  Larger operands must keep the primitive.
+"""
+
+import jax
+import jax.extend
+import jax.numpy as jnp
+import jax.scipy.linalg as jsl
+import numpy as np
+import pytest
+
+from smcjax._simd import MAX_DOT_CONTRACTION, MAX_FACTOR_SIZE, lower_small_linalg
+from smcjax.fecm import symmetric_pinv
+
+RTOL = 1e-12
+
+
+def primitives(fun, *args) -> set[str]:
+    """Names of every primitive in ``fun``'s jaxpr, nested jaxprs included."""
+    names = set()
+
+    def walk(jaxpr):
+        for eqn in jaxpr.eqns:
+            names.add(eqn.primitive.name)
+            for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+                walk(sub)
+
+    walk(jax.make_jaxpr(fun)(*args).jaxpr)
+    return names
+
+
+def close(a, b, rtol=RTOL, atol=0.0):
+    for x, y in zip(jax.tree_util.tree_leaves(a), jax.tree_util.tree_leaves(b), strict=True):
+        x, y = np.asarray(x), np.asarray(y)
+        assert x.shape == y.shape and x.dtype == y.dtype, (x.shape, y.shape, x.dtype, y.dtype)
+        np.testing.assert_allclose(x, y, rtol=rtol, atol=atol)
+
+
+@pytest.fixture
+def rng():
+    return np.random.default_rng(0)
+
+
+# --- dot_general -------------------------------------------------------------------------------
+
+DOTS = {
+    "matvec 3x3 @ 3": (lambda a, b: a @ b, (3, 3), (3,)),
+    "vecmat 3 @ 3x2": (lambda a, b: a @ b, (3,), (3, 2)),
+    "matmul 2x3 @ 3x2": (lambda a, b: a @ b, (2, 3), (3, 2)),
+    "A M A^T 2x3": (lambda a, m: a @ m @ a.T, (2, 3), (3, 3)),
+    "inner 4": (lambda a, b: a @ b, (4,), (4,)),
+    "no contraction 3x2": (lambda a, b: jax.lax.dot_general(a, b, (((), ()), ((), ()))), (3,), (2,)),
+    "batched bij,bjk->bik": (lambda a, b: jnp.einsum("bij,bjk->bik", a, b), (2, 2, 3), (2, 3, 2)),
+    "two contracted dims ijk,jk->i": (lambda a, b: jnp.einsum("ijk,jk->i", a, b), (2, 2, 3), (2, 3)),
+    "transposed contraction ji,jk->ik": (lambda a, b: jnp.einsum("ji,jk->ik", a, b), (3, 2), (3, 4)),
+}
+
+
+@pytest.mark.parametrize("name", list(DOTS))
+def test_small_dot_general(name, rng):
+    f, sa, sb = DOTS[name]
+    a, b = rng.normal(size=sa), rng.normal(size=sb)
+    g = lower_small_linalg(f)
+    assert "dot_general" in primitives(f, a, b)
+    assert "dot_general" not in primitives(g, a, b)
+    close(g(a, b), f(a, b))
+    # under vmap over a leading draw axis (the fast kernel's use) and under jit
+    A, B = rng.normal(size=(5, *sa)), rng.normal(size=(5, *sb))
+    close(jax.vmap(g)(A, B), jax.vmap(f)(A, B))
+    close(jax.jit(jax.vmap(g))(A, B), jax.vmap(f)(A, B))
+    assert "dot_general" not in primitives(jax.vmap(g), A, B)
+
+
+def test_integer_and_mixed_dtype_dots(rng):
+    a = jnp.asarray(rng.integers(-5, 5, size=(3, 3)), jnp.int32)
+    b = jnp.asarray(rng.integers(-5, 5, size=(3,)), jnp.int32)
+    f = lambda a, b: a @ b  # noqa: E731
+    out = lower_small_linalg(f)(a, b)
+    assert out.dtype == f(a, b).dtype
+    np.testing.assert_array_equal(out, f(a, b))
+    x = rng.normal(size=(3,))
+    close(lower_small_linalg(f)(a, x), f(a, x))  # int @ float promotes the same way
+
+
+def test_large_dots_keep_the_primitive(rng):
+    n = MAX_DOT_CONTRACTION + 1
+    a, b = rng.normal(size=(2, n)), rng.normal(size=(n,))
+    g = lower_small_linalg(lambda a, b: a @ b)
+    assert "dot_general" in primitives(g, a, b)
+    close(g(a, b), a @ b)
+    big_out = rng.normal(size=(9, 2)), rng.normal(size=(2, 8))  # 72 > MAX_DOT_OUTPUT outputs
+    assert "dot_general" in primitives(g, *big_out)
+    close(g(*big_out), big_out[0] @ big_out[1])
+
+
+# --- eigh and the pseudo-inverse of Eq. (8) ----------------------------------------------------
+
+def _sym2(rng):
+    return [
+        (lambda x: x + x.T)(rng.normal(size=(2, 2))),
+        np.array([[3.0, 0.0], [0.0, 1.0]]),  # diagonal, a > c
+        np.array([[1.0, 0.0], [0.0, 3.0]]),  # diagonal, a < c
+        np.array([[2.0, 0.0], [0.0, 2.0]]),  # repeated eigenvalue (r = 0)
+        np.array([[1.0, 1.0], [1.0, 1.0]]),  # rank 1
+        np.array([[0.0, 2.0], [2.0, 0.0]]),  # a = c, b ≠ 0
+        np.zeros((2, 2)),
+        np.array([[1e8, 1.0], [1.0, 1e-8]]),  # badly scaled
+    ]
+
+
+def _check_eigh(w, v, w_ref, G):
+    scale = np.max(np.abs(G)) + 1e-300
+    np.testing.assert_allclose(w, w_ref, rtol=0, atol=1e-14 * scale)
+    assert np.all(np.diff(w) >= 0)  # ascending, as LAPACK
+    np.testing.assert_allclose(v.T @ v, np.eye(2), rtol=0, atol=1e-14)
+    np.testing.assert_allclose(v @ np.diag(w) @ v.T, G, rtol=0, atol=1e-14 * scale)
+
+
+def test_eigh_2x2(rng):
+    f = jnp.linalg.eigh
+    g = lower_small_linalg(f)
+    Gs = _sym2(rng)
+    assert "eigh" in primitives(f, Gs[0]) and "eigh" not in primitives(g, Gs[0])
+    for G in Gs:
+        w, v = g(G)
+        w_ref, v_ref = f(G)
+        _check_eigh(np.asarray(w), np.asarray(v), np.asarray(w_ref), G)
+        if np.ptp(np.asarray(w_ref)) > 1e-6 * (np.max(np.abs(G)) + 1e-300):
+            # distinct eigenvalues: the same eigenvectors up to sign
+            np.testing.assert_allclose(np.abs(np.asarray(v).T @ np.asarray(v_ref)), np.eye(2),
+                                       rtol=0, atol=1e-12)
+    batch = jnp.stack([jnp.asarray(G) for G in Gs])
+    wb, vb = jax.vmap(g)(batch)
+    for i, G in enumerate(Gs):
+        _check_eigh(np.asarray(wb[i]), np.asarray(vb[i]), np.asarray(f(G)[0]), G)
+
+
+@pytest.mark.parametrize("lower", [True, False])
+def test_eigh_reads_one_triangle_like_lapack(lower, rng):
+    x = rng.normal(size=(2, 2))  # not symmetric: only one triangle may be read
+    f = lambda x: jax.lax.linalg.eigh(x, lower=lower, symmetrize_input=False)  # noqa: E731
+    v, w = lower_small_linalg(f)(x)
+    v_ref, w_ref = f(x)
+    sym = np.tril(x) + np.tril(x, -1).T if lower else np.triu(x) + np.triu(x, 1).T
+    _check_eigh(np.asarray(w), np.asarray(v), np.asarray(w_ref), sym)
+
+
+def test_eigh_1x1_and_3x3(rng):
+    g = lower_small_linalg(jnp.linalg.eigh)
+    x1 = np.array([[2.5]])
+    close(g(x1), jnp.linalg.eigh(x1))
+    x3 = (lambda x: x + x.T)(rng.normal(size=(3, 3)))
+    assert "eigh" in primitives(g, x3)  # no closed form for 3×3: bound unchanged
+    close(g(x3), jnp.linalg.eigh(x3))
+
+
+def test_symmetric_pinv_of_eq8(rng):
+    """(A M⁻¹ Aᵀ)⁺ of Eq. (8) for p = 2 (the spherical pendulum), full rank and rank deficient."""
+    g = lower_small_linalg(symmetric_pinv)
+    assert "eigh" not in primitives(g, np.eye(2)) and "sort" not in primitives(g, np.eye(2))
+    Gs = []
+    for _ in range(20):
+        A = rng.normal(size=(2, 3))
+        Gs.append(A @ np.diag(1 / rng.uniform(1, 6, 3)) @ A.T)
+    a = rng.normal(size=3)
+    Gs += [np.outer(a[:2], a[:2]), np.zeros((2, 2)), np.diag([4.0 * 2.25, 1.0]) / 5.0,
+           np.array([[1.0, 1.0], [1.0, 1.0 + 1e-15]])]
+    for G in Gs:
+        ref = np.linalg.pinv(G, hermitian=True)
+        out = np.asarray(g(G))
+        close(out, np.asarray(symmetric_pinv(jnp.asarray(G))), rtol=0,
+              atol=1e-12 * (np.max(np.abs(ref)) + 1))
+    close(jax.vmap(g)(jnp.stack(Gs)), jax.vmap(symmetric_pinv)(jnp.stack(Gs)), rtol=0, atol=1e-12)
+
+
+# --- cholesky, triangular solves ---------------------------------------------------------------
+
+def _spd(rng, n):
+    x = rng.normal(size=(n, n))
+    return x @ x.T + n * np.eye(n)
+
+
+@pytest.mark.parametrize("n", range(1, MAX_FACTOR_SIZE + 1))
+def test_cholesky(n, rng):
+    f = jnp.linalg.cholesky
+    g = lower_small_linalg(f)
+    M = _spd(rng, n)
+    assert "cholesky" in primitives(f, M) and "cholesky" not in primitives(g, M)
+    close(g(M), f(M))
+    Ms = np.stack([_spd(rng, n) for _ in range(4)])
+    close(jax.vmap(g)(Ms), jax.vmap(f)(Ms))
+
+
+def test_cholesky_failure_is_nan_like_lapack():
+    M = np.array([[1.0, 2.0], [2.0, 1.0]])  # indefinite
+    ref = np.asarray(jnp.linalg.cholesky(M))
+    out = np.asarray(lower_small_linalg(jnp.linalg.cholesky)(M))
+    np.testing.assert_array_equal(np.isnan(out), np.isnan(ref))
+
+
+def test_cholesky_5x5_keeps_the_primitive(rng):
+    M = _spd(rng, MAX_FACTOR_SIZE + 1)
+    g = lower_small_linalg(jnp.linalg.cholesky)
+    assert "cholesky" in primitives(g, M)
+    close(g(M), jnp.linalg.cholesky(M))
+
+
+@pytest.mark.parametrize("n", range(1, MAX_FACTOR_SIZE + 1))
+@pytest.mark.parametrize("lower", [True, False])
+@pytest.mark.parametrize("trans", [0, 1])
+@pytest.mark.parametrize("unit", [False, True])
+def test_solve_triangular(n, lower, trans, unit, rng):
+    a = rng.normal(size=(n, n)) + 3 * np.eye(n)  # the other triangle is garbage: must be ignored
+    b = rng.normal(size=(n, 2))
+
+    def f(a, b):
+        return jsl.solve_triangular(a, b, lower=lower, trans=trans, unit_diagonal=unit)
+
+    g = lower_small_linalg(f)
+    assert "triangular_solve" not in primitives(g, a, b)
+    close(g(a, b), f(a, b))
+    tri = np.tril(a) if lower else np.triu(a)
+    if unit:
+        tri = tri - np.diag(np.diag(tri)) + np.eye(n)
+    op = tri.T if trans else tri
+    np.testing.assert_allclose(op @ np.asarray(g(a, b)), b, rtol=0, atol=1e-12)
+
+
+@pytest.mark.parametrize("lower", [True, False])
+@pytest.mark.parametrize("transpose_a", [False, True])
+def test_triangular_solve_right_side(lower, transpose_a, rng):
+    a = rng.normal(size=(3, 3)) + 3 * np.eye(3)
+    b = rng.normal(size=(2, 3))  # X op(A) = B
+
+    def f(a, b):
+        return jax.lax.linalg.triangular_solve(a, b, left_side=False, lower=lower,
+                                               transpose_a=transpose_a)
+
+    g = lower_small_linalg(f)
+    assert "triangular_solve" not in primitives(g, a, b)
+    close(g(a, b), f(a, b))
+
+
+def test_cho_solve_inverse_mass_matrix(rng):
+    """The triple pendulum's M⁻¹ = cho_solve(cho_factor(M), I) (smcjax.mechanics), batched."""
+    def inv(M):
+        return jsl.cho_solve(jsl.cho_factor(M), jnp.eye(3))
+
+    g = lower_small_linalg(inv)
+    Ms = np.stack([_spd(rng, 3) for _ in range(6)])
+    p = primitives(jax.vmap(g), Ms)
+    assert not {"cholesky", "triangular_solve"} & p, p
+    close(jax.vmap(g)(Ms), jax.vmap(inv)(Ms))
+    np.testing.assert_allclose(np.asarray(jax.vmap(g)(Ms)) @ Ms, np.broadcast_to(np.eye(3), Ms.shape),
+                               rtol=0, atol=1e-12)
+
+
+# --- sort ----------------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("x", [[2.0, 1.0], [1.0, 2.0], [1.0, 1.0], [np.nan, 1.0], [1.0, np.nan],
+                               [np.nan, np.nan], [-0.0, 0.0], [0.0, -0.0], [np.inf, -np.inf]])
+def test_two_element_sorts(x):
+    x = jnp.asarray(x)
+    for f in (jnp.sort, jnp.argsort, lambda v: jax.lax.sort((v, -v), num_keys=1)):
+        g = lower_small_linalg(f)
+        assert "sort" not in primitives(g, x)
+        for a, b in zip(jax.tree_util.tree_leaves(g(x)), jax.tree_util.tree_leaves(f(x)), strict=True):
+            np.testing.assert_array_equal(a, b)  # NaN last, stable on ties, like lax.sort
+            assert np.array_equal(np.signbit(a), np.signbit(b))
+
+
+def test_longer_sorts_keep_the_primitive(rng):
+    x = jnp.asarray(rng.normal(size=5))
+    g = lower_small_linalg(jnp.sort)
+    assert "sort" in primitives(g, x)
+    np.testing.assert_array_equal(g(x), jnp.sort(x))
+
+
+# --- pytrees, static arguments, vmap of a whole function ---------------------------------------
+
+def test_pytrees_and_static_arguments(rng):
+    def f(d, power):
+        M = d["M"]
+        return {"y": M @ d["v"] ** power, "L": jnp.linalg.cholesky(M @ M.T + jnp.eye(3))}
+
+    d = {"M": rng.normal(size=(3, 3)), "v": rng.normal(size=(3,))}
+    g = lower_small_linalg(f)
+    close(g(d, 2), f(d, 2))
+    D = jax.tree_util.tree_map(lambda x: np.stack([x, 2 * x]), d)
+    close(jax.vmap(g, in_axes=(0, None))(D, 3), jax.vmap(f, in_axes=(0, None))(D, 3))
+
+
+# --- the fast kernel: lower_linalg=True and False give the same metrics ------------------------
+
+@pytest.mark.parametrize("system, controller, t1, dt", [
+    # 2×2 eigh pseudo-inverse, 3×3 dots; 5 draws, t1 = 0.05 as tests/test_fast.py (shared compile)
+    ("spherical-pendulum", "diag-smc", 0.05, 1e-4),
+    # 3×3 Cholesky + triangular solves (M⁻¹ by cho_solve); compiling it takes ~20-40 s here
+    pytest.param("triple-pendulum", "matrix-smc", 5e-4, 1e-5, marks=pytest.mark.slow),
+])
+def test_fast_kernel_lower_linalg_gives_the_same_metrics(system, controller, t1, dt):
+    from smcjax.batch import example_builder, simulate_batch
+    from smcjax.controllers import make_controller
+    from smcjax.metrics import METRIC_INFO
+    from smcjax.systems import get_example
+    from smcjax.tune import sample_draws
+
+    ex = get_example(system)
+    params = sample_draws(system, 5, seed=1)
+    ctrl = make_controller(controller, ex.gains[controller])
+    build = example_builder(ex)
+    kw = dict(method="fixed-step", t1=t1, dt=dt)
+    on = simulate_batch(build, params, ctrl, lower_linalg=True, **kw)
+    off = simulate_batch(build, params, ctrl, lower_linalg=False, **kw)
+    assert not np.any(on.diverged) and not np.any(off.diverged)
+    for key in METRIC_INFO:
+        a, b = np.asarray(getattr(on.metrics, key)), np.asarray(getattr(off.metrics, key))
+        scale = np.max(np.abs(b)) + 1e-300
+        assert np.max(np.abs(a - b)) / scale <= 1e-10, key  # round-off of a different sum order
+    np.testing.assert_allclose(on.final_state.qc, off.final_state.qc, rtol=0, atol=1e-13)
