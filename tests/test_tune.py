@@ -168,3 +168,37 @@ def test_sign_smc_gradient_is_only_pathwise():
     assert all(math.isfinite(v) for v in [ad, *fds])
     spread = (max(fds) - min(fds)) / abs(np.median(fds))
     assert spread > 0.05, (ad, fds)
+
+
+@pytest.mark.slow  # ~1-3 min: compiles the training step and the held-out (saved-trajectory) batch
+def test_cli_tune_writes_reusable_gains(tmp_path, capsys):
+    """``smcjax tune`` end to end at toy size: tuning.json with the loss curve, held-out before/after
+    on another seed, and a ``smcjax run`` command that the run parser accepts as is."""
+    import json
+    import shlex
+
+    from smcjax import cli
+    from smcjax.controllers import make_controller
+
+    out = tmp_path / "tune"
+    argv = ["tune", SYSTEM, "--draws", "2", "--steps", "2", "--lr", "0.2", "--seed", "3",
+            "--t1", str(SIM["t1"]), "--dt", str(SIM["dt"]), "--loss", "ise", "--loss", "effort=0.1",
+            "--gain", "eta=2000", "--heldout-draws", "2", "--heldout-t1", "0.05", "--out", str(out)]
+    assert cli.main(argv) == 0
+    rep = json.loads((out / "tuning.json").read_text())
+    assert {"gains", "initial_gains", "loss_curve", "heldout", "training", "run_command"} <= set(rep)
+    assert rep["heldout"]["seed"] != rep["training"]["seed"]
+    assert len(rep["loss_curve"]) == 3  # the start and two Adam steps
+    for label in ("initial", "tuned"):
+        assert rep["heldout"][label]["diverged_draws"] == 0
+        assert math.isfinite(rep["heldout"][label]["metrics"]["loss"])
+    assert (out / "loss_curve.png").stat().st_size > 1000
+    words = shlex.split(rep["run_command"])
+    assert words[:2] == ["smcjax", "run"]
+    args = cli.build_parser().parse_args(words[1:])
+    gains = cli.parse_key_values(args.gain, "--gain")
+    assert gains == pytest.approx(rep["gains"])
+    make_controller(args.controller, gains)  # valid gains
+    with pytest.raises(SystemExit):
+        cli.main(["tune", SYSTEM, "--loss", "iae", "--out", str(out)])
+    assert "unknown term" in capsys.readouterr().err
