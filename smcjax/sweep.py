@@ -523,7 +523,10 @@ def run_sweep(
             arrays_by_chunk[c] = _load_chunk(_chunk_path(chunk_dir, c), idx,
                                              (*CHUNK_KEYS, *param_keys))
     done = sum(len(a["draw_index"]) for a in arrays_by_chunk if a is not None)
-    from tqdm.auto import tqdm
+    if progress:
+        from tqdm.auto import tqdm
+    else:  # plain tqdm: tqdm.auto warns in kernels without ipywidgets even when disabled
+        from tqdm import tqdm
 
     bar = tqdm(total=n_draws, initial=done, unit="draw", disable=not progress,
                desc=f"sweep {ex.name}/{name}", file=sys.stderr, dynamic_ncols=True)
@@ -726,12 +729,43 @@ def add_cli(subparsers) -> None:
     p.add_argument("--max-steps", type=int, default=None, help="solver step cap per draw")
     p.add_argument("--method", default=None, help="simulate_batch method (when available)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--cpu-devices", default="auto", metavar="N",
+                   help="on a CPU-only machine, split the host into N JAX devices so the draws are "
+                        "sharded over N cores ('auto' = all cores, the default; 1 = one device). "
+                        "Results do not depend on N.  GPUs/TPUs are always all used.")
     p.set_defaults(func=_cli)
+
+
+def use_cpu_devices(n: int | str = "auto") -> int:
+    """Ask JAX for ``n`` host (CPU) devices (``jax_num_cpu_devices``); ``"auto"`` = ``os.cpu_count()``.
+
+    Must run before JAX's backends start (the first ``jax.devices()`` or computation); afterwards
+    the request cannot take effect and a :class:`RuntimeWarning` says so.  Returns the number asked.
+    """
+    import warnings
+
+    import jax
+
+    if n == "auto":
+        n = os.cpu_count() or 1
+    try:
+        n = int(n)
+    except (TypeError, ValueError):
+        raise ValueError(f"--cpu-devices must be a positive integer or 'auto', got {n!r}") from None
+    if n < 1:
+        raise ValueError(f"--cpu-devices must be >= 1, got {n}")
+    try:
+        jax.config.update("jax_num_cpu_devices", n)
+    except RuntimeError as err:  # backends already initialised
+        warnings.warn(f"use_cpu_devices({n}) has no effect: {err}", RuntimeWarning, stacklevel=2)
+    return n
 
 
 def _cli(args) -> int:
     from smcjax.cli import make_solver, parse_key_values, resolve_run_settings
 
+    if "XLA_FLAGS" not in os.environ or "device_count" not in os.environ["XLA_FLAGS"]:
+        use_cpu_devices(args.cpu_devices)
     s = resolve_run_settings(args)  # the same controller / gains / step rules as smcjax run
     ex, name = s["example"], s["controller_name"]
     spread = parse_key_values(args.spread, "--spread") or None
@@ -780,4 +814,4 @@ def print_summary(summary: dict, wall: float | None = None) -> None:
 
 
 __all__ = ["ChunkEvaluator", "SweepResult", "assumption_flags", "load_results", "run_sweep",
-           "sim_settings", "summarize_sweep"]
+           "sim_settings", "summarize_sweep", "use_cpu_devices"]

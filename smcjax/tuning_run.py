@@ -131,17 +131,21 @@ def tune_and_evaluate(system: str, controller_name: str | None = None, *, out: s
     write_json(os.path.join(out, "tuning.json"), report)
     files = [os.path.join(out, "tuning.json")]
     try:
+        import matplotlib.pyplot as plt
+
         from smcjax.plots.tuning import plot_error_bands, plot_loss_curve
 
         fig = plot_loss_curve(report)
         p = os.path.join(out, "loss_curve.png")
         fig.savefig(p, dpi=120)
+        plt.close(fig)
         files.append(p)
         fig = plot_error_bands(ts, evals["initial"]["e"], evals["tuned"]["e"], ex.coordinates,
                                ex.unit, title=f"{ex.name} / {name}: held-out draws "
                                                f"(N={heldout_draws}, seed {heldout_seed})")
         p = os.path.join(out, "error_bands.png")
         fig.savefig(p, dpi=120)
+        plt.close(fig)
         files.append(p)
     except ImportError as err:  # matplotlib missing: numbers are still written
         log(f"no figures: {err}")
