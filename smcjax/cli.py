@@ -57,6 +57,9 @@ def add_problem_options(p: argparse.ArgumentParser, *, with_controller: bool = T
     p.add_argument("--atol", type=float, default=None, help="adaptive absolute tolerance")
     p.add_argument("--solver", default="dopri5",
                    help="diffrax solver: dopri5, tsit5, dopri8, kvaerno5, ... (default dopri5)")
+    p.add_argument("--force", action="store_true",
+                   help="run even when the step-stability guard finds a fixed explicit step "
+                        "outside the solver's stability region (smcjax.stability)")
 
 
 SOLVERS = {
@@ -100,8 +103,12 @@ def resolve_run_settings(args) -> dict:
         sim = dict(dt=None, rtol=ex.rtol, atol=ex.atol)
     sim["t1"] = t1
     sim["solver"] = make_solver(args.solver)
-    return dict(example=ex, problem=problem, controller_name=name, controller=controller,
-                gains=gains, actual={**ex.actual_params, **actual}, sim=sim)
+    out = dict(example=ex, problem=problem, controller_name=name, controller=controller,
+               gains=gains, actual={**ex.actual_params, **actual}, sim=sim)
+    from smcjax.stability import cli_guard
+
+    cli_guard(args, out)  # refuses (ValueError, exit 2) an unstable fixed step unless --force
+    return out
 
 
 def _fmt(v) -> str:

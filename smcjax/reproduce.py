@@ -34,6 +34,8 @@ from collections.abc import Callable
 
 import numpy as np
 
+from smcjax.stability import dp5_real_stability_limit, spherical_relaxation_rate
+
 # ---------------------------------------------------------------------------------------------
 # The paper's numbers (Sect. 4) -- kept apart from everything measured.
 # ---------------------------------------------------------------------------------------------
@@ -51,8 +53,6 @@ TABLE1_COLUMNS = {
 }
 TABLE1_RUNS = {"gamma2": "sph-diag", "gamma20": "sph-diag-gamma20", "mu_wide": "sph-diag-mu"}
 
-#: DP5's stability polynomial R(z) = Σ_{k≤5} z^k/k! + z^6/600 (the real-axis limit it defines).
-DP5_STABILITY_COEFFS = (1 / 600, 1 / 120, 1 / 24, 1 / 6, 1 / 2, 1.0, 1.0)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -218,18 +218,6 @@ def triple_runs(settings: Settings, make: Callable | None = None,
 # ---------------------------------------------------------------------------------------------
 # Derived quantities
 # ---------------------------------------------------------------------------------------------
-
-def dp5_real_stability_limit() -> float:
-    """The negative real z where |R(z)| = 1 for Dormand-Prince 5 (≈ −3.307)."""
-    from scipy.optimize import brentq
-
-    return float(brentq(lambda z: abs(np.polyval(DP5_STABILITY_COEFFS, z)) - 1.0, -4.0, -2.5))
-
-
-def spherical_relaxation_rate(gains: dict, m_actual: float) -> float:
-    """λ ≈ Γ/(ε μ_m m_a): the fast rate of ṡ under Eq. (38) (from ë = δq̈ + (m/m_a) u, Eq. (19))."""
-    return gains["gamma"] / (gains["eps"] * gains["mu_min"] * m_actual)
-
 
 def _cumint(y, ts):
     """Cumulative trapezoid ∫₀ᵗ y dt along axis 0."""

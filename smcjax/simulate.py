@@ -163,6 +163,31 @@ def _update_monitors(mon: Monitors, sig: Signals) -> Monitors:
     )
 
 
+def _feedback_field(t, y: ClosedLoopState, args):
+    """The high-gain part of the actual acceleration: M_a⁻¹(q_c) Q^u, Q^u = M u (Eqs. (16), (19))."""
+    problem, controller = args
+    sig = closed_loop_signals(problem, controller, t, y)
+    fb = problem.actual.inverse_mass_matrix(y.qc, t) @ sig.Qu
+    zero = jax.tree_util.tree_map(jnp.zeros_like, y)
+    return eqx.tree_at(lambda s: s.qcd, zero, fb)
+
+
+def _nonstiff_field(t, y: ClosedLoopState, args):
+    """Everything but :func:`_feedback_field` (the explicit part of the IMEX split)."""
+    full = _vector_field(t, y, args)
+    fb = _feedback_field(t, y, args)
+    return eqx.tree_at(lambda s: s.qcd, full, full.qcd - fb.qcd)
+
+
+def imex_terms() -> diffrax.MultiTerm:
+    """IMEX split for ``KenCarp*``: (explicit: mechanics, Q^c, quadratures; implicit: M_a⁻¹ M u)."""
+    return diffrax.MultiTerm(diffrax.ODETerm(_nonstiff_field), diffrax.ODETerm(_feedback_field))
+
+
+def _is_imex(solver) -> bool:
+    return isinstance(getattr(solver, "tableau", None), diffrax.MultiButcherTableau)
+
+
 def ode_norm(y: ClosedLoopState) -> Array:
     """RMS norm over the dynamic states only (quadratures and monitors do not steer the step)."""
     return optx.rms_norm((y.q, y.qd, y.qc, y.qcd, y.e_int, y.ctrl))
@@ -295,7 +320,6 @@ def _default_max_steps(t0, t1, dt, adaptive) -> int:
     return int(math.ceil((t1 - t0) / dt * (1 + 1e-12))) + 2
 
 
-@eqx.filter_jit
 def simulate(
     problem: TrackingProblem,
     controller: Controller,
@@ -322,7 +346,27 @@ def simulate(
     tolerances and the solver are compile-time configuration.  Works under ``jax.vmap`` and
     ``jax.grad`` (through :class:`diffrax.RecursiveCheckpointAdjoint` by default).  Failures are
     reported in ``status``/``diverged`` rather than raised.
+
+    * IMEX solvers (``KenCarp3/4/5()``) get the split of :func:`imex_terms`: the high-gain
+      feedback M_a⁻¹ M u of Eq. (19) implicit, everything else explicit.
+    * A fixed explicit step outside the solver's stability region for the closed loop (at q₀,
+      :func:`smcjax.stability.check_step`) raises a :class:`~smcjax.stability.StepStabilityWarning`
+      (concrete inputs only; nothing is checked inside jit/vmap/grad).
     """
+    fixed = rtol is None and (stepsize_controller is None
+                              or isinstance(stepsize_controller, diffrax.ConstantStepSize))
+    if fixed and dt is not None:
+        from smcjax.stability import warn_if_unstable
+
+        warn_if_unstable(problem, controller, dt, diffrax.Dopri5() if solver is None else solver)
+    return _simulate(problem, controller, t1=t1, dt=dt, solver=solver, rtol=rtol, atol=atol,
+                     stepsize_controller=stepsize_controller, save_ts=save_ts,
+                     max_steps=max_steps, adjoint=adjoint)
+
+
+@eqx.filter_jit
+def _simulate(problem, controller, *, t1, dt, solver, rtol, atol, stepsize_controller, save_ts,
+              max_steps, adjoint) -> SimulationResult:
     solver = diffrax.Dopri5() if solver is None else solver
     t0 = problem.t0
     if (rtol is None) != (atol is None):
@@ -348,7 +392,7 @@ def simulate(
             subs=[diffrax.SubSaveAt(t1=True), diffrax.SubSaveAt(ts=save_ts, fn=_save_trajectory)]
         )
     sol = diffrax.diffeqsolve(
-        diffrax.ODETerm(_vector_field),
+        imex_terms() if _is_imex(solver) else diffrax.ODETerm(_vector_field),
         MonitoredSolver(solver),
         t0,
         t1,
