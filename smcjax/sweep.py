@@ -64,7 +64,10 @@ EXTRA_INFO: dict[str, tuple[str, str]] = {
 }
 #: every device's share of a chunk is padded to a multiple of this many draws: XLA's vectorised
 #: CPU loops then run every draw through the same instructions, so results are bit-identical for
-#: any chunk size and device count (a batch with a scalar remainder can differ in the last ulp)
+#: any chunk size (a batch with a scalar remainder can differ in the last ulp).  Across device
+#: counts the per-device program is a separate compile: flags, statuses and step counts are
+#: identical, float metrics agree to round-off (measured <= 3e-15 relative; bitwise with the
+#: fast kernel's ``lower_linalg=False``)
 LANES = 8
 CHUNK_KEYS = ("draw_index", "diverged", "nonfinite", "status", "num_steps", "mass_inv_diag_min",
               "mass_inv_diag_max", "mass_norm2", "mass_offdiag_rel", *METRIC_INFO)

@@ -185,7 +185,15 @@ def test_two_devices_equal_one(base, tmp_path):
                           capture_output=True, text=True, timeout=600)
     assert proc.returncode == 0, proc.stderr[-3000:]
     with np.load(path) as z:
-        assert_same(base.arrays, dict(z))
+        two = dict(z)
+    # Flags, statuses and step counts are identical; floating-point metrics agree to round-off.
+    # They are bitwise identical with lower_linalg=False (XLA's library calls); the elementwise
+    # rewrite of smcjax._simd leaves instruction selection (FMA contraction) to each compile, and
+    # the 2-device program is a separate compile (measured: <= 3e-15 relative).
+    exact = [k for k in COMPARED if not np.issubdtype(np.asarray(two[k]).dtype, np.floating)]
+    assert_same(base.arrays, two, keys=exact)
+    for k in set(COMPARED) - set(exact):
+        np.testing.assert_allclose(two[k], base.arrays[k], rtol=1e-12, atol=0, err_msg=k)
 
 
 # ----------------------------------------------------------------------------- statistics
