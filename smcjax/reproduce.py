@@ -65,7 +65,7 @@ class Settings:
     sph_stiff_dt: float = 5e-5  # stable fixed step for Γ = 20 / μ_m = 0.01
     sph_save_dt: float = 1e-3
     zoom: tuple[float, float] = (8.40, 8.41)  # Figs. 10 and 13
-    zoom_dt: float = 1e-4
+    zoom_dt: float = 1e-5  # a tenth of the step: sign SMC switches between RK stages (Fig. 10)
     sph_long_t1: float | None = 40.0  # Table 1 "unstated t_f" hypothesis (full run only)
     tri_t1: float = 10.0
     tri_rtol: float = 1e-8  # the paper's tolerances (Sect. 4.2)
@@ -345,18 +345,26 @@ def spherical_claims(runs: dict, settings: Settings) -> list[dict]:
         lo, hi = settings.zoom
         w = (tr["ts"] >= lo - 1e-9) & (tr["ts"] <= hi + 1e-9)
         uy = tr["u"][w, 1]
+        tw = tr["ts"][w]
+        h = sgn["setup"].get("dt") or settings.sph_dt
+        on_step = np.abs(tw / h - np.round(tw / h)) < 1e-6
         peak = float(np.max(np.abs(uy)))
         flips = int(np.sum(np.diff(np.sign(uy)) != 0))
+        flips_steps = int(np.sum(np.diff(np.sign(uy[on_step])) != 0))
         ok = abs(peak - 4.0) <= 0.05 and flips >= 2
         claims.append(_claim(
             "fig10_sign_smc_peak", "Fig. 10",
             f"sign SMC gives bang-bang u_y with maximum 4.0 m/s² in the window {lo}-{hi} s",
             {"value": 4.0},
             {"value": peak, "sign_changes_in_window": flips,
+             "sign_changes_at_step_boundaries": flips_steps, "samples_per_step": int(round(h / (tw[1] - tw[0]))),
              "global_max_abs_u": sgn["metrics"]["max_abs_control"]},
             ok, "|peak − 4.0| ≤ 0.05 (K_i/m_i = Γ/(μ_m m) = 4 plus the small |b ė + k e| term of "
-            "Eq. (31)) and ≥ 2 sign changes",
-            f"peak {peak:.4f} m/s² with {flips} sign changes in 0.01 s: bang-bang with "
+            "Eq. (31)) and ≥ 2 sign changes of u_y on the saved sub-step grid",
+            f"peak {peak:.4f} m/s² with {flips} sign changes in {hi - lo:g} s on a grid of "
+            f"{tw[1] - tw[0]:.0e} s (dense output), {flips_steps} of them between samples taken at "
+            "the step boundaries: u = −K sgn(s) switches between the Runge-Kutta stages inside a "
+            "step, so a plot sampled once per step (1e-4 s) can alias the switching away; "
             "K_i/m_i = (Γ + (1 − √(μ_m/μ_M))|b ė + k e|)/(μ_m m) ≈ 4.0 (Eq. (31)).",
             _setup_str(runs, "sph-sign")))
 
