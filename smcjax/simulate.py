@@ -180,7 +180,12 @@ def _nonstiff_field(t, y: ClosedLoopState, args):
 
 
 def imex_terms() -> diffrax.MultiTerm:
-    """IMEX split for ``KenCarp*``: (explicit: mechanics, Q^c, quadratures; implicit: M_a⁻¹ M u)."""
+    """IMEX split for ``KenCarp*``: (explicit: mechanics, Q^c, quadratures; implicit: M_a⁻¹ M u).
+
+    Measured on the triple pendulum (paper gains, 1 s, rtol 1e-6): KenCarp4 with this split took
+    3.8e5 steps (2.3e5 rejected) and missed max|e| by ~30 %, while the fully implicit Kvaerno5
+    took 304 steps within 0.04 %: prefer Kvaerno5 for the stiff gains.
+    """
     return diffrax.MultiTerm(diffrax.ODETerm(_nonstiff_field), diffrax.ODETerm(_feedback_field))
 
 

@@ -76,7 +76,7 @@ def _jacobian_fastest(problem, controller):
         d = _vector_field(problem.t0, y, (problem, controller))
         return ravel_pytree(tuple(getattr(d, k) for k in fields))[0]
 
-    lam = np.linalg.eigvals(np.asarray(jax.jacfwd(f)(x0)))
+    lam = np.linalg.eigvals(np.asarray(jax.jit(jax.jacfwd(f))(x0)))
     return lam[np.argmax(np.abs(lam))]
 
 
