@@ -13,7 +13,8 @@ for Γ = 400, λ_M = 50 (ρ ≈ 2e6) it integrates the same ``--draws`` uncertai
 * ``kvaerno5``: adaptive L-stable implicit Kvaerno5 (vmapped diffrax) at two tolerances, and
   ``kvaerno5-pi`` at rtol 1e-5 with a damped PI step controller (pcoeff 0.4, icoeff 0.3: fewer
   rejected steps),
-* ``kencarp4``: adaptive IMEX KenCarp4 with the feedback M_a⁻¹ M u implicit (optional, slow),
+(an IMEX KenCarp4 split with the feedback M_a⁻¹ M u implicit was tried and dropped: on the triple
+pendulum it took 3.8e5 steps and missed max|e| by ~30 % while reporting success),
 
 and prints, per method, compile time, wall time per trajectory (median of ``--repeats``), the
 projected time for 1,000 draws (per-trajectory time × 1,000, one process on this machine), and
@@ -52,7 +53,7 @@ CASES = {
 METRICS = ("max_abs_error", "max_abs_error_rate", "control_cost", "max_abs_control")
 
 
-def methods(case: str, dt_fixed: float, include_kencarp: bool):
+def methods(case: str, dt_fixed: float):
     out = [
         ("fixed-dp5", dict(method="fixed-step", dt=dt_fixed)),
         ("dopri5 1e-8/1e-12", dict(method="diffrax", dt=None, rtol=1e-8, atol=1e-12,
@@ -66,9 +67,6 @@ def methods(case: str, dt_fixed: float, include_kencarp: bool):
         method="diffrax", dt=None, solver=diffrax.Kvaerno5(),
         stepsize_controller=diffrax.PIDController(rtol=1e-5, atol=1e-8, pcoeff=0.4, icoeff=0.3,
                                                   norm=ode_norm))))
-    if include_kencarp:
-        out.append(("kencarp4 1e-6/1e-9", dict(method="diffrax", dt=None, rtol=1e-6, atol=1e-9,
-                                               solver=diffrax.KenCarp4())))
     return out
 
 
@@ -100,7 +98,6 @@ def main(argv=None) -> int:
     ap.add_argument("--t1", type=float, default=10.0)
     ap.add_argument("--cases", default="paper,high")
     ap.add_argument("--repeats", type=int, default=1)
-    ap.add_argument("--kencarp", action="store_true", help="also time KenCarp4 (IMEX; slow)")
     ap.add_argument("--only", default=None, help="comma-separated method names to run")
     ap.add_argument("--json", default="stiff.json")
     args = ap.parse_args(argv)
@@ -123,7 +120,7 @@ def main(argv=None) -> int:
               f"(fixed-dp5 at h={dt_fixed:g}); {args.draws} draws x {args.t1:g} s", flush=True)
         rows = []
         ref = None
-        for name, kw in methods(case, dt_fixed, args.kencarp):
+        for name, kw in methods(case, dt_fixed):
             if args.only and name.split()[0] not in args.only.split(","):
                 continue
             r, comp, run, walls = time_method(build, params, ctrl, args.t1, kw, args.repeats)

@@ -64,7 +64,7 @@ def add_problem_options(p: argparse.ArgumentParser, *, with_controller: bool = T
 
 SOLVERS = {
     "dopri5": "Dopri5", "tsit5": "Tsit5", "dopri8": "Dopri8", "bosh3": "Bosh3", "heun": "Heun",
-    "euler": "Euler", "kvaerno3": "Kvaerno3", "kvaerno5": "Kvaerno5", "kencarp4": "KenCarp4",
+    "euler": "Euler", "kvaerno3": "Kvaerno3", "kvaerno5": "Kvaerno5",
 }
 
 

@@ -163,32 +163,6 @@ def _update_monitors(mon: Monitors, sig: Signals) -> Monitors:
     )
 
 
-def _feedback_field(t, y: ClosedLoopState, args):
-    """The high-gain part of the actual acceleration: M_a⁻¹(q_c) Q^u, Q^u = M u (Eqs. (16), (19))."""
-    problem, controller = args
-    sig = closed_loop_signals(problem, controller, t, y)
-    fb = problem.actual.inverse_mass_matrix(y.qc, t) @ sig.Qu
-    zero = jax.tree_util.tree_map(jnp.zeros_like, y)
-    return eqx.tree_at(lambda s: s.qcd, zero, fb)
-
-
-def _nonstiff_field(t, y: ClosedLoopState, args):
-    """Everything but :func:`_feedback_field` (the explicit part of the IMEX split)."""
-    full = _vector_field(t, y, args)
-    fb = _feedback_field(t, y, args)
-    return eqx.tree_at(lambda s: s.qcd, full, full.qcd - fb.qcd)
-
-
-def imex_terms() -> diffrax.MultiTerm:
-    """IMEX split for ``KenCarp*``: (explicit: mechanics, Q^c, quadratures; implicit: M_a⁻¹ M u).
-
-    Measured on the triple pendulum (paper gains, 1 s, rtol 1e-6): KenCarp4 with this split took
-    3.8e5 steps (2.3e5 rejected) and missed max|e| by ~30 %, while the fully implicit Kvaerno5
-    took 304 steps within 0.04 %: prefer Kvaerno5 for the stiff gains.
-    """
-    return diffrax.MultiTerm(diffrax.ODETerm(_nonstiff_field), diffrax.ODETerm(_feedback_field))
-
-
 def _is_imex(solver) -> bool:
     return isinstance(getattr(solver, "tableau", None), diffrax.MultiButcherTableau)
 
@@ -352,8 +326,10 @@ def simulate(
     ``jax.grad`` (through :class:`diffrax.RecursiveCheckpointAdjoint` by default).  Failures are
     reported in ``status``/``diverged`` rather than raised.
 
-    * IMEX solvers (``KenCarp3/4/5()``) get the split of :func:`imex_terms`: the high-gain
-      feedback M_a⁻¹ M u of Eq. (19) implicit, everything else explicit.
+    * IMEX solvers (``KenCarp3/4/5()``) are refused: an IMEX split with the feedback M_a⁻¹ M u of
+      Eq. (19) implicit was tried and, on the triple pendulum (paper gains, 1 s, rtol 1e-6), took
+      3.8e5 steps (2.3e5 rejected) and missed max|e| by ~30 % while reporting success.  Use the
+      fully implicit ``Kvaerno5()`` for stiff gains (within 0.04 % of the explicit reference).
     * A fixed explicit step outside the solver's stability region for the closed loop (at q₀,
       :func:`smcjax.stability.check_step`) raises a :class:`~smcjax.stability.StepStabilityWarning`
       (concrete inputs only; nothing is checked inside jit/vmap/grad).
@@ -396,8 +372,12 @@ def _simulate(problem, controller, *, t1, dt, solver, rtol, atol, stepsize_contr
         saveat = diffrax.SaveAt(
             subs=[diffrax.SubSaveAt(t1=True), diffrax.SubSaveAt(ts=save_ts, fn=_save_trajectory)]
         )
+    if _is_imex(solver):
+        raise ValueError(f"simulate: IMEX solver {type(solver).__name__} is not supported (an "
+                         "IMEX split gave wrong results); use an implicit solver such as "
+                         "diffrax.Kvaerno5() or an explicit one")
     sol = diffrax.diffeqsolve(
-        imex_terms() if _is_imex(solver) else diffrax.ODETerm(_vector_field),
+        diffrax.ODETerm(_vector_field),
         MonitoredSolver(solver),
         t0,
         t1,

@@ -163,3 +163,9 @@ def test_implicit_solver_runs_through_the_monitor_wrapper(problem):
     ref = s.simulate(problem, ctrl, t1=0.02, dt=1e-5)
     assert r.status_name() == "successful"
     np.testing.assert_allclose(r.metrics.max_abs_error, ref.metrics.max_abs_error, rtol=1e-3)
+
+
+def test_imex_solver_is_refused_with_a_clear_error(problem):
+    with pytest.raises(ValueError, match="IMEX solver KenCarp4"):
+        s.simulate(problem, s.make_controller("diag-smc", DIAG), t1=0.01, rtol=1e-6, atol=1e-9,
+                   solver=diffrax.KenCarp4())
