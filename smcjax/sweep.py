@@ -107,7 +107,7 @@ def sim_settings(example, *, t1=None, dt=None, rtol=None, atol=None, solver=None
 
 
 def _mass_bounds(example, params, qc1, t1):
-    """1/diag(M_a), ‖M_a‖₂ and the off-diagonal size of M_a at (q_c(t0), t0) and (q_c(t1), t1)."""
+    """1/diag(M_a), the off-diagonal size of M_a and M_a itself at (q_c(t0), t0) and (q_c(t1), t1)."""
     import jax
     import jax.numpy as jnp
 
@@ -118,9 +118,10 @@ def _mass_bounds(example, params, qc1, t1):
     d = jnp.diagonal(Ms, axis1=1, axis2=2)
     inv = 1.0 / d
     off = jnp.max(jnp.abs(Ms - jax.vmap(jnp.diag)(d))) / jnp.max(jnp.abs(d))
-    norm2 = jnp.max(jnp.linalg.norm(Ms, ord=2, axis=(1, 2)))
+    # ‖M_a‖₂ is taken on the host (ChunkEvaluator.__call__): a batched LAPACK SVD inside the
+    # sharded program deadlocked with 2 host devices on a 2-core machine (benchmarks/README.md).
     return {"mass_inv_diag_min": jnp.min(inv, axis=0), "mass_inv_diag_max": jnp.max(inv, axis=0),
-            "mass_norm2": norm2, "mass_offdiag_rel": off}
+            "mass_offdiag_rel": off, "_mass_matrices": Ms}
 
 
 class ChunkEvaluator:
@@ -203,6 +204,8 @@ class ChunkEvaluator:
 
             out = multihost_utils.process_allgather(out, tiled=True)
         out = {name: np.asarray(v)[:k] for name, v in out.items()}
+        ms = out.pop("_mass_matrices")  # (k, 2, n, n): M_a at t0 and t1
+        out["mass_norm2"] = np.max(np.linalg.norm(ms, ord=2, axis=(2, 3)), axis=1)
         self.last_run_s = time.perf_counter() - t
         return out
 
