@@ -745,14 +745,16 @@ def add_cli(subparsers) -> None:
 def use_cpu_devices(n: int | str = "auto") -> int:
     """Ask JAX for ``n`` host (CPU) devices (``jax_num_cpu_devices``); ``"auto"`` = ``os.cpu_count()``.
 
-    Must run before JAX's backends start (the first ``jax.devices()`` or computation); afterwards
-    the request cannot take effect and a :class:`RuntimeWarning` says so.  Returns the number asked.
+    Must run before JAX's backends start (the first ``jax.devices()`` or computation).  Afterwards
+    the request cannot take effect: ``"auto"`` then keeps the devices there are, an explicit ``n``
+    that differs from them gets a :class:`RuntimeWarning`.  Returns the number of devices asked for.
     """
     import warnings
 
     import jax
 
-    if n == "auto":
+    auto = n == "auto"
+    if auto:
         n = os.cpu_count() or 1
     try:
         n = int(n)
@@ -763,7 +765,8 @@ def use_cpu_devices(n: int | str = "auto") -> int:
     try:
         jax.config.update("jax_num_cpu_devices", n)
     except RuntimeError as err:  # backends already initialised
-        warnings.warn(f"use_cpu_devices({n}) has no effect: {err}", RuntimeWarning, stacklevel=2)
+        if not auto and len(jax.devices("cpu")) != n:
+            warnings.warn(f"use_cpu_devices({n}) has no effect: {err}", RuntimeWarning, stacklevel=2)
     return n
 
 

@@ -299,3 +299,16 @@ def test_cli_sweep_with_plot(base, tmp_path, capsys):
     assert "fraction max_abs_error <= 2e-06" in text
     with pytest.raises(SystemExit):
         cli.main(["sweep", SYSTEM, "--draws", "4", "--spread", "m0.1", "--out", str(tmp_path / "x")])
+
+
+def test_use_cpu_devices_splits_the_host_before_jax_starts():
+    script = ("import jax\nfrom smcjax.sweep import use_cpu_devices\nuse_cpu_devices(3)\n"
+              "assert jax.device_count() == 3, jax.devices()\n")
+    env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"} | {"JAX_PLATFORMS": "cpu"}
+    proc = subprocess.run([sys.executable, "-c", script], cwd=REPO, env=env, capture_output=True,
+                          text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    with pytest.raises(ValueError, match="--cpu-devices"):
+        from smcjax.sweep import use_cpu_devices
+
+        use_cpu_devices(0)
