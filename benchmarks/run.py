@@ -9,9 +9,12 @@ parameters drawn as ``smcjax sweep spherical-pendulum --draws N --seed 0``):
                       ``shard_map`` over ``jax.devices()`` of ``simulate_batch(method="fixed-step")``,
                       the kernel of :mod:`smcjax.fast`), one host device;
 * ``smcjax-nolower``  the same with ``lower_linalg=False`` (XLA's batched LAPACK/dot calls);
-* ``smcjax-2dev``     the same sweep path on 2 host devices (a subprocess started with
-                      ``XLA_FLAGS=--xla_force_host_platform_device_count=2``; the draws are
-                      sharded over both cores);
+* ``smcjax-2dev``     the sweep's sharded computation on 2 host devices (a subprocess started
+                      with ``XLA_FLAGS=--xla_force_host_platform_device_count=2``; the draws are
+                      sharded over both cores): ``jax.jit(shard_map(simulate_batch))`` without
+                      ChunkEvaluator's mass-bound post-processing, whose batched LAPACK SVD
+                      deadlocks with 2 host devices on 2 cores (``--path-2dev sweep`` times the
+                      full ChunkEvaluator; see ``_run_2dev``);
 * ``diffrax-vmap``    the straightforward peer: ``jax.jit(jax.vmap(diffrax.diffeqsolve))`` of the
                       closed-loop vector field (smcjax's ``closed_loop_signals``), ``Dopri5`` with
                       ``ConstantStepSize``, ∫e, ΔE, ∫e² in the state and |e| saved at every step
@@ -34,7 +37,7 @@ t1 (compile time is excluded).  Serial peers (numba, scipy) are timed on a subse
 Every peer's metrics are checked against smcjax's on the same draws and horizon: the table
 prints the largest relative difference max|a − b| / max|b| of max_t|e_i| and ΔE_i (Eq. (58)).
 
-    python benchmarks/run.py                       # N = 1 64 1024 4096 16384 (long: ~30 min)
+    python benchmarks/run.py                       # N = 1 64 1024 4096 16384 (~15 min)
     python benchmarks/run.py --quick               # N = 1 64 1024, short horizons (~5 min)
     python benchmarks/run.py --sizes 1 64 1024 4096 --repeats 3 --json benchmarks/results.json
 """
@@ -138,6 +141,53 @@ def measure_smcjax(n: int, t1: float, dt: float, repeats: int, *, lower_linalg: 
     metrics = {k: np.concatenate([o[k] for o in out]).tolist() for k in COMPARED}
     return dict(compile_s=ev.compile_s, runs_s=runs, draws_timed=n, devices=len(jax.devices()),
                 lanes=ev.size * math.ceil(n / chunk), metrics=metrics)
+
+
+def measure_shard_map(n: int, t1: float, dt: float, repeats: int, *, lower_linalg: bool = True,
+                      progress=None) -> dict:
+    """The sweep's sharded computation without its post-processing: ``jax.jit(shard_map(
+    simulate_batch(method="fixed-step")))`` over ``jax.devices()``, each device's share padded to
+    a multiple of :data:`smcjax.sweep.LANES` draws, as in :class:`smcjax.sweep.ChunkEvaluator`.
+
+    ChunkEvaluator also computes ‖M_a‖₂ per draw with a batched LAPACK SVD; with 2 host devices
+    on 2 cores that call deadlocks (see ``_run_2dev``), so the 2-device rows use this function.
+    """
+    import diffrax
+    import jax
+    import numpy as np
+    from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+    from smcjax.batch import example_builder, simulate_batch
+    from smcjax.sweep import LANES
+
+    ex, gains, ctrl = _setup()
+    build = example_builder(ex)
+    devices = jax.devices()
+    size = math.ceil(n / len(devices) / LANES) * LANES * len(devices)
+    mesh = Mesh(np.array(devices), ("draws",))
+    spec = PartitionSpec("draws")
+
+    def local(p):
+        res = simulate_batch(build, p, ctrl, method="fixed-step", t1=t1, dt=dt,
+                             solver=diffrax.Dopri5(), lower_linalg=lower_linalg)
+        return {k: getattr(res.metrics, k) for k in COMPARED}
+
+    fn = jax.jit(jax.shard_map(local, mesh=mesh, in_specs=spec, out_specs=spec, check_vma=False))
+    p = draws(n)
+    arrays = {k: jax.device_put(np.concatenate([v, np.repeat(v[-1:], size - n)]),
+                                NamedSharding(mesh, spec)) for k, v in p.items()}
+    t = time.perf_counter()
+    compiled = fn.lower(arrays).compile()
+    compile_s = time.perf_counter() - t
+    runs, out = [], None
+    for r in range(repeats):
+        t = time.perf_counter()
+        out = {k: np.asarray(v)[:n] for k, v in compiled(arrays).items()}
+        runs.append(time.perf_counter() - t)
+        if progress is not None:
+            progress(f"repeat {r + 1}/{repeats}: {runs[-1]:.3f} s (compile {compile_s:.1f} s)")
+    return dict(compile_s=compile_s, runs_s=runs, draws_timed=n, devices=len(devices),
+                lanes=size, metrics={k: out[k].tolist() for k in COMPARED})
 
 
 def _diffrax_peer(t1: float, dt: float, lower: bool = False):
@@ -345,13 +395,18 @@ def _row(peer, N, t1, res, ref_metrics=None):
     return row
 
 
-def _run_2dev(n, t1, dt, repeats, chunk, stall_s: float, tries: int = 2) -> dict:
+def _run_2dev(n, t1, dt, repeats, chunk, stall_s: float, path: str, tries: int = 2) -> dict:
     """Measure smcjax on 2 host devices in a subprocess (XLA_FLAGS must precede jax's import).
 
-    The worker prints a line after compiling and after every timed call; if it prints nothing
-    for ``stall_s`` seconds it is killed and started again (once).  This guards against an
-    intermittent hang seen on this machine: a 2-host-device process once blocked forever in its
-    first tiny computation (main thread in BlockUntilReady, no thread running).
+    ``path="shard_map"`` (default) times :func:`measure_shard_map`; ``path="sweep"`` the full
+    :class:`smcjax.sweep.ChunkEvaluator`, which deadlocks on this 2-core machine from N ≈ 1024:
+    both devices' programs sit in jax's batched LAPACK SVD kernel (``lapack_dgesdd_ffi`` →
+    ``jax::ParallelBatchMap`` → ``BlockingCounter::Wait``, from ``jnp.linalg.norm(M, 2)`` in
+    ``sweep._mass_bounds``), waiting for intra-op pool threads that the two device executions
+    themselves occupy (gdb stacks; 4 of 4 runs at N = 1024 hung on the 1st or 2nd call,
+    ``--xla_cpu_multi_thread_eigen=false`` did not help).  The worker prints a line after
+    compiling and after every timed call; if it prints nothing for ``stall_s`` seconds it is
+    killed and started again (once); a row that still fails is reported as NOT MEASURED.
     """
     import tempfile
     import threading
@@ -361,7 +416,7 @@ def _run_2dev(n, t1, dt, repeats, chunk, stall_s: float, tries: int = 2) -> dict
         with tempfile.TemporaryDirectory() as d:
             spec, out = os.path.join(d, "spec.json"), os.path.join(d, "out.json")
             with open(spec, "w") as f:
-                json.dump(dict(n=n, t1=t1, dt=dt, repeats=repeats, chunk=chunk), f)
+                json.dump(dict(n=n, t1=t1, dt=dt, repeats=repeats, chunk=chunk, path=path), f)
             proc = subprocess.Popen([sys.executable, os.path.abspath(__file__), "--worker-2dev",
                                      spec, out], cwd=ROOT, stdout=subprocess.PIPE,
                                     stderr=subprocess.STDOUT, text=True)
@@ -406,8 +461,10 @@ def worker_2dev(spec_path: str, out_path: str) -> int:
     if len(jax.devices()) != 2:
         raise RuntimeError(f"expected 2 host devices, got {jax.devices()}")
     print(f"{len(jax.devices())} devices; N={spec['n']} t1={spec['t1']:g}", flush=True)
-    res = measure_smcjax(spec["n"], spec["t1"], spec["dt"], spec["repeats"], chunk=spec["chunk"],
-                         progress=lambda msg: print(msg, flush=True))
+    measure = measure_smcjax if spec["path"] == "sweep" else measure_shard_map
+    kw = dict(chunk=spec["chunk"]) if spec["path"] == "sweep" else {}
+    res = measure(spec["n"], spec["t1"], spec["dt"], spec["repeats"],
+                  progress=lambda msg: print(msg, flush=True), **kw)
     with open(out_path, "w") as f:
         json.dump(res, f)
     return 0
@@ -442,20 +499,26 @@ def parse_args(argv=None):
     p.add_argument("--repeats", type=int, default=None, help="timed calls per cell (default 3; quick 2)")
     p.add_argument("--traj-seconds", type=float, default=None,
                    help="simulated trajectory-seconds per timed call: t1_N = min(t1, this/N) "
-                        "(default 640; quick 128)")
+                        "(default 320; quick 128)")
     p.add_argument("--peers", nargs="+", default=list(PEERS), choices=PEERS + OPTIONAL_PEERS,
                    help=f"default: {' '.join(PEERS)}")
     p.add_argument("--diffrax-max-n", type=int, default=4096,
                    help="largest N timed for diffrax-vmap peers (default 4096)")
+    p.add_argument("--nolower-max-n", type=int, default=4096,
+                   help="largest N timed for smcjax-nolower (default 4096: at N = 16384 its batched "
+                        "LAPACK eigh deadlocked here, lapack_dsyevd_ffi -> ParallelBatchMap)")
     p.add_argument("--numba-traj-seconds", type=float, default=None,
-                   help="trajectory-seconds timed for numba per N (default 320; quick 64)")
+                   help="trajectory-seconds timed for numba per N (default 160; quick 64)")
     p.add_argument("--scipy-draws", type=int, default=2, help="draws timed for scipy (default 2)")
     p.add_argument("--scipy-t1", type=float, default=None, help="scipy horizon (default 0.2; quick 0.05)")
     p.add_argument("--scipy-max-n", type=int, default=64,
                    help="show the scipy row for N up to this (default 64)")
     p.add_argument("--chunk", type=int, default=None,
                    help="draws per compiled call for the smcjax rows (default: all N at once)")
-    p.add_argument("--stall-timeout", type=float, default=240.0,
+    p.add_argument("--path-2dev", choices=("shard_map", "sweep"), default="shard_map",
+                   help="2-device rows: the sweep's shard_map of simulate_batch (default) or the "
+                        "full ChunkEvaluator (deadlocks here from N ~ 1024, see _run_2dev)")
+    p.add_argument("--stall-timeout", type=float, default=150.0,
                    help="kill and restart the 2-device worker after this many silent seconds")
     p.add_argument("--quick", action="store_true", help="small sizes and short horizons (~5 min)")
     p.add_argument("--json", default=None, help="write the results here (default: print only)")
@@ -464,8 +527,8 @@ def parse_args(argv=None):
     q = a.quick
     a.sizes = a.sizes or ([1, 64, 1024] if q else [1, 64, 1024, 4096, 16384])
     a.repeats = a.repeats or (2 if q else 3)
-    a.traj_seconds = a.traj_seconds or (128.0 if q else 640.0)
-    a.numba_traj_seconds = a.numba_traj_seconds or (64.0 if q else 320.0)
+    a.traj_seconds = a.traj_seconds or (128.0 if q else 320.0)
+    a.numba_traj_seconds = a.numba_traj_seconds or (64.0 if q else 160.0)
     a.scipy_t1 = a.scipy_t1 or (0.05 if q else 0.2)
     for name in ("repeats", "scipy_draws"):
         if getattr(a, name) < 1:
@@ -502,13 +565,13 @@ def main(argv=None) -> int:
             rows.append(_row("smcjax", n, t1, res))
             rows[-1]["ratio"] = 1.0
             print(f"  N={n} t1={t1:g} smcjax: {rows[-1]['ms_per_traj']:.3g} ms/traj", flush=True)
-        if "smcjax-nolower" in a.peers:
+        if "smcjax-nolower" in a.peers and n <= a.nolower_max_n:
             rows.append(_row("smcjax-nolower", n, t1,
                              measure_smcjax(n, t1, a.dt, a.repeats, lower_linalg=False,
                                             chunk=a.chunk), ref))
         if "smcjax-2dev" in a.peers:
             print(f"  N={n} smcjax-2dev (subprocess, 2 host devices) ...", flush=True)
-            res = _run_2dev(n, t1, a.dt, a.repeats, a.chunk, a.stall_timeout)
+            res = _run_2dev(n, t1, a.dt, a.repeats, a.chunk, a.stall_timeout, a.path_2dev)
             if "error" in res:
                 errors.append(f"smcjax-2dev N={n}: {res['error']}")
             else:
@@ -523,6 +586,9 @@ def main(argv=None) -> int:
             if k < n:
                 res["note"] = f"timed on {k} of {n} draws (serial loop: cost per draw is independent of N)"
             rows.append(_row("numba", n, t1, res, ref))
+        if a.json:  # partial results after every N (a later hang loses nothing measured)
+            with open(a.json + ".partial", "w") as f:
+                json.dump(rows, f, indent=1)
         if "scipy" in a.peers and n <= a.scipy_max_n:
             if scipy_res is None:
                 k = a.scipy_draws
@@ -551,6 +617,11 @@ def main(argv=None) -> int:
     ]
     notes += [f"{r['peer']} N={r['N']}: {r['note']}" for r in rows if "note" in r and
               (r["peer"] != "scipy" or r["N"] == min(x["N"] for x in rows if x["peer"] == "scipy"))]
+    if "smcjax-2dev" in a.peers:
+        notes.append("smcjax-2dev: " + ("jax.jit(shard_map(simulate_batch(method='fixed-step'))) "
+                     "over 2 host devices (the sweep's sharded computation without its mass-bound "
+                     "post-processing, whose batched LAPACK SVD deadlocks with 2 devices here)"
+                     if a.path_2dev == "shard_map" else "smcjax.sweep.ChunkEvaluator on 2 host devices"))
     notes += [f"NOT MEASURED: {e}" for e in errors]
     notes.append(f"load average before/after: {load0[0]:.2f} / {load1[0]:.2f} "
                  f"(shared machine: timings are noisy); total wall {wall:.0f} s")
