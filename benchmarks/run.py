@@ -399,7 +399,8 @@ def _run_2dev(n, t1, dt, repeats, chunk, stall_s: float, path: str, tries: int =
     """Measure smcjax on 2 host devices in a subprocess (XLA_FLAGS must precede jax's import).
 
     ``path="shard_map"`` (default) times :func:`measure_shard_map`; ``path="sweep"`` the full
-    :class:`smcjax.sweep.ChunkEvaluator`, which deadlocks on this 2-core machine from N ≈ 1024:
+    :class:`smcjax.sweep.ChunkEvaluator`, which (before commit c48bf5e moved ‖M_a‖₂ to the host)
+    deadlocked on this 2-core machine from N ≈ 1024:
     both devices' programs sit in jax's batched LAPACK SVD kernel (``lapack_dgesdd_ffi`` →
     ``jax::ParallelBatchMap`` → ``BlockingCounter::Wait``, from ``jnp.linalg.norm(M, 2)`` in
     ``sweep._mass_bounds``), waiting for intra-op pool threads that the two device executions
