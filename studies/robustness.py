@@ -108,13 +108,16 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="robustness-study", metavar="DIR")
     p.add_argument("--resume", action="store_true")
     p.add_argument("--no-figures", action="store_true")
+    p.add_argument("--cpu-devices", default="auto", help="host devices on a CPU-only machine")
     args = p.parse_args(argv)
 
     import jax
     import numpy as np
 
+    from smcjax.sweep import run_sweep, use_cpu_devices
+
+    use_cpu_devices(args.cpu_devices)  # before any JAX computation
     jax.config.update("jax_enable_x64", True)
-    from smcjax.sweep import run_sweep
 
     rows, by_system = [], {}
     t_start = time.perf_counter()
