@@ -49,8 +49,8 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="tiny settings (smoke test)")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
-    from smcjax.tuning_run import tune_and_evaluate
     from smcjax.tune import LossSpec
+    from smcjax.tuning_run import tune_and_evaluate
 
     lines = ["# Gain tuning study", ""]
     for system in args.systems:

@@ -42,7 +42,7 @@ def test_short_optimisation_lowers_the_loss(tuned):
     assert all(h["accepted"] for h in res.history)
     assert losses[0] == pytest.approx(1.1, rel=1e-6)  # normalised: ise 1 + 0.1 effort 1
     assert losses[-1] < 0.8 * losses[0]
-    assert all(b < a for a, b in zip(losses, losses[1:]))
+    assert all(b < a for a, b in zip(losses, losses[1:], strict=False))
     # the effort constraint is respected (within the penalty's slack)
     assert res.history[-1]["effort_ratio"] < 1.0 + 1e-2
     assert res.seconds_per_step > 0 and res.peak_rss_mb > 0
@@ -90,7 +90,7 @@ def test_extreme_parameters_still_give_valid_controllers(name):
     cap = CAP if name in ("diag-smc", "matrix-smc") else None
     param = GainParametrisation(name, tuned_names, fixed, cap)
     rng = np.random.default_rng(0)
-    thetas = [{k: jnp.asarray(v) for k, v in zip(tuned_names, row)}
+    thetas = [{k: jnp.asarray(v) for k, v in zip(tuned_names, row, strict=True)}
               for row in [*rng.normal(0, 15, (20, len(tuned_names))),
                           np.full(len(tuned_names), 30.0), np.full(len(tuned_names), -30.0)]]
     for th in thetas:
