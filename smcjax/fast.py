@@ -11,6 +11,12 @@ vectorised step.  It gives the same :class:`~smcjax.metrics.Metrics` as
 * an FSAL tableau (Dormand–Prince 5) evaluates the right-hand side 6 times per step, the
   7th stage f(t_{k+1}, y_{k+1}) doubling as the monitors' signals (max|e|, max|ė|, max|u|,
   Σ|u_{k+1} − u_k|, max‖δq̈‖∞ of Eq. (20)); diffrax's ``MonitoredSolver`` spends a 7th;
+* with ``lower_linalg`` (default) the per-draw step is *scalarised*
+  (:func:`smcjax._simd._scalar_eval`): the carry is a struct of arrays, one (N,) vector per
+  scalar of the state, and the loop body holds only elementwise operations on such vectors
+  (data movement resolved at trace time, small matrix algebra unrolled, structural zeros such
+  as the off-diagonal of M = m I dropped), with a fusion barrier between Runge–Kutta stages;
+  measured 1.5–1.8x faster than the vmapped (3, N)-array body on the spherical pendulum;
 * the draw axis is laid out for SIMD and processed in cache-sized chunks, and a batch whose
   draws are sharded over several devices (e.g. two host CPU devices) runs on all of them.
 
@@ -31,7 +37,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from smcjax._simd import lower_small_linalg
+from smcjax._simd import _obj, _scalar_eval, lower_small_linalg
 from smcjax.controllers import Controller
 from smcjax.metrics import Metrics
 from smcjax.simulate import (
@@ -146,44 +152,187 @@ def build_batch(build, params):
     return problems, axes
 
 
+def _fusion_barrier(pred, tree):
+    """``tree`` unchanged, through a conditional XLA cannot see through (``pred`` is always true
+    where it is used; the other branch is −(−x), also the identity).
+
+    XLA:CPU drops ``optimization_barrier`` before fusion; without a barrier it re-computes each
+    Runge-Kutta stage inside the fusions of every later stage (measured: ~7x the fused ops).
+    """
+    return jax.lax.cond(pred, lambda x: x,
+                        lambda x: jax.tree_util.tree_map(lambda y: jax.lax.neg(jax.lax.neg(y)), x),
+                        tree)
+
+
+def _lane_step(problem, controller, k, carry, *, tab: Tableau, n, t0, t1, dt, barrier=True):
+    """One step of one draw: (dyn, monitors, k₁) at t_k -> the same at t_{k+1}."""
+    dyn, mon, k1 = carry
+    dtype = dyn[0].dtype
+    kf = k.astype(dtype)
+    tk = t0 + kf * dt
+    tn = jnp.where(k == n - 1, jnp.asarray(t1, dtype), t0 + (kf + 1) * dt)
+    h = tn - tk
+    ks = [k1]
+    sig = None
+    for i in range(1, tab.stages):
+        yi = _axpy(dyn, h, tab.a[i - 1], ks)
+        ki, sig = _lane_rhs(problem, controller, tk + tab.c[i - 1] * h, yi)
+        if barrier and i < tab.stages - 1:
+            # keep XLA from re-computing each stage inside every later stage's fusions
+            yi, ki = _fusion_barrier(h > 0, (yi, ki))
+        ks.append(ki)
+    if tab.fsal:
+        dyn1 = yi  # A's last row is b: the last stage point is y_{k+1}
+        k_next = ks[-1]
+    else:
+        dyn1 = _axpy(dyn, h, tab.b, ks)
+        k_next, sig = _lane_rhs(problem, controller, tn, dyn1)
+    return dyn1, _update_monitors(mon, sig), k_next
+
+
+def _pack(scalars, shape):
+    """An object array of the given shape holding ``scalars`` (row-major)."""
+    o = np.empty(len(scalars), object)
+    for i, e in enumerate(scalars):
+        o[i] = e
+    return o.reshape(shape)
+
+
+def _soa_step(problems, axes, controller, ctrl_axis, carry0, step_kw):
+    """The step as a function of a struct-of-arrays carry (one (N,) vector per scalar).
+
+    The per-draw step is traced once and evaluated scalar by scalar
+    (:func:`smcjax._simd._scalar_eval`), then vmapped: the loop body holds only elementwise
+    operations on (N,) vectors (no (3, N) slices, concatenations, transposes or small batched
+    matrices), which XLA fuses into a few loops.  Returns ``(step, scalars0, unpack)``.
+    """
+    is_leaf = lambda x: x is None  # noqa: E731
+    # per-draw parameters, split into batched and shared leaves
+    pb = jax.tree_util.tree_map(
+        lambda a, x: jax.tree_util.tree_map(lambda y: a == 0 and eqx.is_array(y), x),
+        axes, problems, is_leaf=is_leaf)
+    pc = jax.tree_util.tree_map(lambda y: ctrl_axis == 0 and eqx.is_array(y), controller)
+    params = (problems, controller)
+    flags = (pb, pc)
+    arrs, static = eqx.partition(params, eqx.is_array)
+    leaves, treedef = jax.tree_util.tree_flatten(arrs)
+    bflags = [f for f, x in zip(jax.tree_util.tree_leaves(flags),
+                                jax.tree_util.tree_leaves(jax.tree_util.tree_map(
+                                    lambda y: eqx.is_array(y), params)), strict=True) if x]
+    assert len(bflags) == len(leaves)
+    c_leaves, c_def = jax.tree_util.tree_flatten(carry0)
+    nb = c_leaves[0].shape[0]
+
+    def spec(x, batched):
+        return jax.ShapeDtypeStruct(x.shape[1:] if batched else x.shape, x.dtype)
+
+    p_specs = [spec(x, b) for x, b in zip(leaves, bflags, strict=True)]
+    c_specs = [spec(x, True) for x in c_leaves]
+
+    def flat_step(k, *flat):
+        p = eqx.combine(jax.tree_util.tree_unflatten(treedef, flat[: len(leaves)]), static)
+        c = jax.tree_util.tree_unflatten(c_def, flat[len(leaves):])
+        return jax.tree_util.tree_leaves(_lane_step(*p, k, c, **step_kw))
+
+    closed = jax.make_jaxpr(flat_step)(jax.ShapeDtypeStruct((), jnp.asarray(0).dtype),
+                                        *p_specs, *c_specs)
+
+    def split(x, batched):  # an array -> its scalars ((N,) vectors where batched)
+        shape = x.shape[1:] if batched else x.shape
+        return [x[(slice(None),) + i] if batched else x[i] for i in np.ndindex(shape)]
+
+    pb_scalars, pu_scalars, where = [], [], []
+    for x, b in zip(leaves, bflags, strict=True):
+        s = split(x, b)
+        where.append((b, len(pb_scalars) if b else len(pu_scalars), len(s)))
+        (pb_scalars if b else pu_scalars).extend(s)
+    c_sizes = [math.prod(s.shape) for s in c_specs]
+
+    def lane(pbs, pus, k, cs):  # one draw, everything scalar
+        ins = []
+        for (b, off, m), sp in zip(where, p_specs, strict=True):
+            src = pbs if b else pus
+            ins.append(_pack(src[off:off + m], sp.shape))
+        off = 0
+        for m, sp in zip(c_sizes, c_specs, strict=True):
+            ins.append(_pack(cs[off:off + m], sp.shape))
+            off += m
+        outs = _scalar_eval(closed.jaxpr, closed.consts, _obj(k), *ins)
+        res = []
+        for o, sp in zip(outs, c_specs, strict=True):
+            res.extend(jnp.asarray(e, sp.dtype) for e in o.reshape(-1))
+        return tuple(res)
+
+    vlane = jax.vmap(lane, in_axes=(0, None, None, 0))
+
+    def step(k, cs):
+        return vlane(tuple(pb_scalars), tuple(pu_scalars), k, cs)
+
+    scalars0 = tuple(e for x in c_leaves for e in split(x, True))
+
+    def unpack(cs):
+        out, off = [], 0
+        for m, sp in zip(c_sizes, c_specs, strict=True):
+            part = cs[off:off + m]
+            off += m
+            x = jnp.stack(part, axis=-1) if m else jnp.zeros((nb, 0), sp.dtype)
+            out.append(x.reshape((nb,) + sp.shape))
+        return jax.tree_util.tree_unflatten(c_def, out)
+
+    return step, scalars0, unpack
+
+
 @eqx.filter_jit
 def _kernel(problems, axes, controller, ctrl_axis, t1, dt, tab: Tableau, unroll, checkpoint_every,
-            lower_linalg, draws_last=True):
+            lower_linalg, draws_last=True, scalarize=True):
     t0 = problems.t0
     n = fixed_grid_steps(t0, t1, dt)
     y0 = eqx.filter_vmap(initial_state, in_axes=(axes, ctrl_axis))(problems, controller)
-    lane = lower_small_linalg(_lane_rhs) if lower_linalg else _lane_rhs
-    # Draws on the last (contiguous) axis: every per-draw scalar is one unit-stride vector.
-    ax = -1 if draws_last else 0
-    rhs = eqx.filter_vmap(lane, in_axes=(axes, ctrl_axis, None, ax), out_axes=ax)
-    update = jax.vmap(_update_monitors, in_axes=ax, out_axes=ax)
-    dyn0 = tuple(jnp.moveaxis(getattr(y0, f), 0, ax) for f in _DYN)
-    mon0 = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, ax), y0.monitors)
     dtype = y0.q.dtype
-    k1_0, _ = rhs(problems, controller, jnp.asarray(t0, dtype), dyn0)
+    step_kw = dict(tab=tab, n=n, t0=t0, t1=t1, dt=dt)
+    if scalarize and lower_linalg:
+        dyn0 = tuple(getattr(y0, f) for f in _DYN)
+        k1_0, _ = eqx.filter_vmap(_lane_rhs, in_axes=(axes, ctrl_axis, None, 0))(
+            problems, controller, jnp.asarray(t0, dtype), dyn0)
+        step, carry, unpack = _soa_step(problems, axes, controller, ctrl_axis,
+                                        (dyn0, y0.monitors, k1_0), step_kw)
+        to_axis0 = unpack
+    else:
+        lane = lower_small_linalg(_lane_rhs) if lower_linalg else _lane_rhs
+        # Draws on the last (contiguous) axis: every per-draw scalar is one unit-stride vector.
+        ax = -1 if draws_last else 0
+        rhs = eqx.filter_vmap(lane, in_axes=(axes, ctrl_axis, None, ax), out_axes=ax)
+        update = jax.vmap(_update_monitors, in_axes=ax, out_axes=ax)
+        dyn0 = tuple(jnp.moveaxis(getattr(y0, f), 0, ax) for f in _DYN)
+        mon0 = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, ax), y0.monitors)
+        k1_0, _ = rhs(problems, controller, jnp.asarray(t0, dtype), dyn0)
 
-    def step(k, carry):
-        dyn, mon, k1 = carry
-        kf = k.astype(dtype)
-        tk = t0 + kf * dt
-        tn = jnp.where(k == n - 1, jnp.asarray(t1, dtype), t0 + (kf + 1) * dt)
-        h = tn - tk
-        ks = [k1]
-        sig = None
-        for i in range(1, tab.stages):
-            yi = _axpy(dyn, h, tab.a[i - 1], ks)
-            ki, sig = rhs(problems, controller, tk + tab.c[i - 1] * h, yi)
-            ks.append(ki)
-        if tab.fsal:
-            dyn1 = yi  # A's last row is b: the last stage point is y_{k+1}
-            k_next = ks[-1]
-        else:
-            dyn1 = _axpy(dyn, h, tab.b, ks)
-            k_next, sig = rhs(problems, controller, tn, dyn1)
-        mon = update(mon, sig)
-        return dyn1, mon, k_next
+        def step(k, carry):
+            dyn, mon, k1 = carry
+            kf = k.astype(dtype)
+            tk = t0 + kf * dt
+            tn = jnp.where(k == n - 1, jnp.asarray(t1, dtype), t0 + (kf + 1) * dt)
+            h = tn - tk
+            ks = [k1]
+            sig = None
+            for i in range(1, tab.stages):
+                yi = _axpy(dyn, h, tab.a[i - 1], ks)
+                ki, sig = rhs(problems, controller, tk + tab.c[i - 1] * h, yi)
+                ks.append(ki)
+            if tab.fsal:
+                dyn1 = yi  # A's last row is b: the last stage point is y_{k+1}
+                k_next = ks[-1]
+            else:
+                dyn1 = _axpy(dyn, h, tab.b, ks)
+                k_next, sig = rhs(problems, controller, tn, dyn1)
+            mon = update(mon, sig)
+            return dyn1, mon, k_next
 
-    carry = (dyn0, mon0, k1_0)
+        carry = (dyn0, mon0, k1_0)
+
+        def to_axis0(c):
+            return jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, ax, 0), c)
+
     if checkpoint_every is None or checkpoint_every >= n:
         carry = jax.lax.fori_loop(0, n, step, carry, unroll=unroll)
     else:
@@ -199,7 +348,7 @@ def _kernel(problems, axes, controller, ctrl_axis, t1, dt, tab: Tableau, unroll,
         carry = jax.lax.fori_loop(0, nblocks, block, carry)
         if rest:
             carry = jax.lax.fori_loop(nblocks * B, n, step, carry, unroll=unroll)
-    dyn, mon, _ = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, ax, 0), carry)
+    dyn, mon, _ = to_axis0(carry)
     final = ClosedLoopState(*dyn, monitors=mon)
     metrics = eqx.filter_vmap(Metrics.from_state, in_axes=(axes, 0, None))(problems, final, t1)
     finite = jax.vmap(Metrics.all_finite)(metrics)
