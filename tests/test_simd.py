@@ -322,3 +322,44 @@ def test_fast_kernel_lower_linalg_gives_the_same_metrics(system, controller, t1,
         scale = np.max(np.abs(b)) + 1e-300
         assert np.max(np.abs(a - b)) / scale <= 1e-10, key  # round-off of a different sum order
     np.testing.assert_allclose(on.final_state.qc, off.final_state.qc, rtol=0, atol=1e-13)
+
+
+def _mixed_fun(x, M, k):
+    """Slices, concatenation, transposes, reductions, a traced cond, a gather, pinv (eigh)."""
+    y = jnp.concatenate([x[1:], x[:1]]) * 2.0 + M.T @ x
+    z = jnp.reshape(jnp.outer(x, y), (9,))[::2]
+    w = jax.lax.cond(k > 0, lambda a: a + 1.0, lambda a: a * 3.0, jnp.sum(z) + jnp.max(y))
+    P = symmetric_pinv(M[:2, :2] @ M[:2, :2].T)
+    i = jnp.argmax(jnp.abs(x[:2]))
+    return y, w * jnp.eye(3)[0], P, jnp.take(x, i), jnp.sort(x[:2])
+
+
+def test_scalarize_matches_the_original_under_vmap(rng):
+    from smcjax._simd import scalarize
+
+    n = 5
+    x = jnp.asarray(rng.normal(size=(n, 3)))
+    M = jnp.asarray(rng.normal(size=(n, 3, 3)))
+    k = jnp.asarray([1, -1, 2, 0, 3])
+    ref = jax.vmap(_mixed_fun)(x, M, k)
+    got = jax.jit(jax.vmap(scalarize(_mixed_fun)))(x, M, k)
+    for a, b in zip(jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(got), strict=True):
+        assert a.shape == b.shape and a.dtype == b.dtype
+        np.testing.assert_allclose(np.asarray(b), np.asarray(a), rtol=1e-10, atol=1e-12)
+
+
+def test_scalarize_body_is_elementwise(rng):
+    """Inside, every operation acts on one scalar per draw (no slice/concatenate/transpose)."""
+    from smcjax._simd import scalarize
+
+    def f(x, M):
+        return M @ jnp.concatenate([x[1:], x[:1]]), jnp.sum(x * x)
+
+    x = jnp.asarray(rng.normal(size=(4, 3)))
+    M = jnp.asarray(rng.normal(size=(4, 3, 3)))
+    jaxpr = jax.make_jaxpr(jax.vmap(scalarize(f)))(x, M).jaxpr
+    names = [e.primitive.name for e in jaxpr.eqns]
+    body = [e for e in jaxpr.eqns if e.primitive.name in ("mul", "add", "sub")]
+    assert body and all(v.aval.shape == (4,) for e in body for v in e.outvars)
+    assert "dot_general" not in names and "concatenate" not in names
+    assert names.count("slice") == 3 + 9  # only splitting the inputs into their scalars
