@@ -69,6 +69,8 @@ EXTRA_INFO: dict[str, tuple[str, str]] = {
 #: identical, float metrics agree to round-off (measured <= 3e-15 relative; bitwise with the
 #: fast kernel's ``lower_linalg=False``)
 LANES = 8
+#: draws per CPU device above which a multi-device sweep warns (a stall was seen at 8192)
+CPU_SHARD_WARN = 4096
 CHUNK_KEYS = ("draw_index", "diverged", "nonfinite", "status", "num_steps", "mass_inv_diag_min",
               "mass_inv_diag_max", "mass_norm2", "mass_offdiag_rel", *METRIC_INFO)
 
@@ -142,6 +144,14 @@ class ChunkEvaluator:
         self.devices = jax.devices()
         self.n_devices = len(self.devices)
         per_device = int(math.ceil(chunk / self.n_devices / LANES)) * LANES
+        if self.n_devices > 1 and self.devices[0].platform == "cpu" and per_device > CPU_SHARD_WARN:
+            import warnings
+
+            warnings.warn(
+                f"sweep: {per_device} draws per host device; with several CPU devices a run at "
+                f"8192 draws per device stalled in benchmarks/run.py (2 devices, 2 cores). Keep "
+                f"--chunk <= {CPU_SHARD_WARN * self.n_devices} or use --cpu-devices 1.",
+                RuntimeWarning, stacklevel=3)
         self.size = per_device * self.n_devices
         self.names = tuple(names)
         self.mesh = Mesh(np.array(self.devices), ("draws",))
