@@ -29,6 +29,7 @@ other lanes (nothing reduces across the draw axis).
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 
 import diffrax
@@ -164,8 +165,10 @@ def _fusion_barrier(pred, tree):
                         tree)
 
 
-def _lane_step(problem, controller, k, carry, *, tab: Tableau, n, t0, t1, dt, barrier=True):
-    """One step of one draw: (dyn, monitors, k₁) at t_k -> the same at t_{k+1}."""
+def _lane_step(problem, controller, k, carry, *, tab: Tableau, n, t0, t1, dt, barrier=True,
+               rhs=_lane_rhs):
+    """One step of one draw: (dyn, monitors, k₁) at t_k -> the same at t_{k+1} (``rhs``: the
+    per-draw right-hand side, e.g. wrapped in :func:`smcjax._simd.lower_small_linalg`)."""
     dyn, mon, k1 = carry
     dtype = dyn[0].dtype
     kf = k.astype(dtype)
@@ -176,7 +179,7 @@ def _lane_step(problem, controller, k, carry, *, tab: Tableau, n, t0, t1, dt, ba
     sig = None
     for i in range(1, tab.stages):
         yi = _axpy(dyn, h, tab.a[i - 1], ks)
-        ki, sig = _lane_rhs(problem, controller, tk + tab.c[i - 1] * h, yi)
+        ki, sig = rhs(problem, controller, tk + tab.c[i - 1] * h, yi)
         if barrier and i < tab.stages - 1:
             # keep XLA from re-computing each stage inside every later stage's fusions
             yi, ki = _fusion_barrier(h > 0, (yi, ki))
@@ -186,7 +189,7 @@ def _lane_step(problem, controller, k, carry, *, tab: Tableau, n, t0, t1, dt, ba
         k_next = ks[-1]
     else:
         dyn1 = _axpy(dyn, h, tab.b, ks)
-        k_next, sig = _lane_rhs(problem, controller, tn, dyn1)
+        k_next, sig = rhs(problem, controller, tn, dyn1)
     return dyn1, _update_monitors(mon, sig), k_next
 
 
@@ -302,31 +305,14 @@ def _kernel(problems, axes, controller, ctrl_axis, t1, dt, tab: Tableau, unroll,
         # Draws on the last (contiguous) axis: every per-draw scalar is one unit-stride vector.
         ax = -1 if draws_last else 0
         rhs = eqx.filter_vmap(lane, in_axes=(axes, ctrl_axis, None, ax), out_axes=ax)
-        update = jax.vmap(_update_monitors, in_axes=ax, out_axes=ax)
         dyn0 = tuple(jnp.moveaxis(getattr(y0, f), 0, ax) for f in _DYN)
         mon0 = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, ax), y0.monitors)
         k1_0, _ = rhs(problems, controller, jnp.asarray(t0, dtype), dyn0)
+        vstep = eqx.filter_vmap(functools.partial(_lane_step, rhs=lane, barrier=False, **step_kw),
+                                in_axes=(axes, ctrl_axis, None, ax), out_axes=ax)
 
         def step(k, carry):
-            dyn, mon, k1 = carry
-            kf = k.astype(dtype)
-            tk = t0 + kf * dt
-            tn = jnp.where(k == n - 1, jnp.asarray(t1, dtype), t0 + (kf + 1) * dt)
-            h = tn - tk
-            ks = [k1]
-            sig = None
-            for i in range(1, tab.stages):
-                yi = _axpy(dyn, h, tab.a[i - 1], ks)
-                ki, sig = rhs(problems, controller, tk + tab.c[i - 1] * h, yi)
-                ks.append(ki)
-            if tab.fsal:
-                dyn1 = yi  # A's last row is b: the last stage point is y_{k+1}
-                k_next = ks[-1]
-            else:
-                dyn1 = _axpy(dyn, h, tab.b, ks)
-                k_next, sig = rhs(problems, controller, tn, dyn1)
-            mon = update(mon, sig)
-            return dyn1, mon, k_next
+            return vstep(problems, controller, k, carry)
 
         carry = (dyn0, mon0, k1_0)
 
