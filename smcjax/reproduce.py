@@ -30,11 +30,12 @@ import math
 import os
 import platform
 import time
+import warnings
 from collections.abc import Callable
 
 import numpy as np
 
-from smcjax.stability import dp5_real_stability_limit, spherical_relaxation_rate
+from smcjax.stability import StepStabilityWarning, dp5_real_stability_limit, spherical_relaxation_rate
 
 # ---------------------------------------------------------------------------------------------
 # The paper's numbers (Sect. 4) -- kept apart from everything measured.
@@ -125,9 +126,18 @@ def _run(name, system, ctrl_name, gains, problem, *, make, setup, save_ts=None, 
     if save_ts is not None:
         kw["save_ts"] = jnp.asarray(save_ts)
     t0 = time.perf_counter()
-    res = jax.block_until_ready(simulate(problem, controller, **kw))
+    with warnings.catch_warnings(record=True) as caught:
+        # the stated-set-up runs (Γ = 20 / μ_m = 0.01 at h = 1e-4) are *meant* to be unstable:
+        # their guard warning is recorded with the run instead of printed
+        warnings.simplefilter("always", StepStabilityWarning)
+        res = jax.block_until_ready(simulate(problem, controller, **kw))
+    for w in caught:
+        if not issubclass(w.category, StepStabilityWarning):
+            warnings.warn_explicit(w.message, w.category, w.filename, w.lineno)
     wall = time.perf_counter() - t0
     return {
+        "stability_warnings": [str(w.message) for w in caught
+                               if issubclass(w.category, StepStabilityWarning)],
         "name": name, "system": system, "controller": ctrl_name, "gains": dict(gains),
         "setup": dict(setup), "metrics": res.metrics.to_dict(), "status": res.status_name(),
         "diverged": bool(res.diverged), "steps": int(res.num_steps),
