@@ -200,6 +200,19 @@ def _eval(jaxpr, consts, *args):
     return [read(v) for v in jaxpr.outvars]
 
 
+def _trace_flat(fun, args):
+    """Trace ``fun(*args)`` (non-array leaves static) to a closed jaxpr over the flat array leaves:
+    ``(closed_jaxpr, flat_leaves, out_shape)``."""
+    arrays, static = eqx.partition(args, eqx.is_array)
+    flat, treedef = jax.tree_util.tree_flatten(arrays)
+
+    def flat_fun(*leaves):
+        return fun(*eqx.combine(jax.tree_util.tree_unflatten(treedef, leaves), static))
+
+    closed, out_shape = jax.make_jaxpr(flat_fun, return_shape=True)(*flat)
+    return closed, flat, out_shape
+
+
 def lower_small_linalg(fun):
     """``fun`` with its small ``dot_general``/``eigh``/``cholesky``/``triangular_solve``/``sort``
     evaluated as unrolled elementwise arithmetic (see the module docstring).
@@ -208,13 +221,7 @@ def lower_small_linalg(fun):
     """
 
     def wrapped(*args):
-        arrays, static = eqx.partition(args, eqx.is_array)
-        flat, treedef = jax.tree_util.tree_flatten(arrays)
-
-        def flat_fun(*leaves):
-            return fun(*eqx.combine(jax.tree_util.tree_unflatten(treedef, leaves), static))
-
-        closed, out_shape = jax.make_jaxpr(flat_fun, return_shape=True)(*flat)
+        closed, flat, out_shape = _trace_flat(fun, args)
         out = _eval(closed.jaxpr, closed.consts, *flat)
         return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(out_shape), out)
 
@@ -509,13 +516,7 @@ def scalarize(fun):
     """
 
     def wrapped(*args):
-        arrays, static = eqx.partition(args, eqx.is_array)
-        flat, treedef = jax.tree_util.tree_flatten(arrays)
-
-        def flat_fun(*leaves):
-            return fun(*eqx.combine(jax.tree_util.tree_unflatten(treedef, leaves), static))
-
-        closed, out_shape = jax.make_jaxpr(flat_fun, return_shape=True)(*flat)
+        closed, flat, out_shape = _trace_flat(fun, args)
         out = _scalar_eval(closed.jaxpr, closed.consts, *flat)
         out_flat, out_tree = jax.tree_util.tree_flatten(out_shape)
         res = [_materialise(o, s.dtype) for o, s in zip(out, out_flat, strict=True)]

@@ -183,6 +183,21 @@ def _no_linear_rate(controller) -> str | None:
     return None
 
 
+def _feedback_jacobians(controller, M, M_inv):
+    """(N_P, N_I, N_D) = ∂u/∂(e, ∫e, ė) at e = ė = ∫e = 0 for one (n, n) mass matrix (JAX arrays)."""
+    import jax
+    import jax.numpy as jnp
+
+    n = M.shape[-1]
+    z = controller.init_state(n).astype(M.dtype)
+    zero = jnp.zeros(n, M.dtype)
+
+    def u_of(e, ie, ed):
+        return controller(e, ed, ie, M, M_inv, z)[0]
+
+    return jax.jacfwd(u_of, argnums=(0, 1, 2))(zero, zero, zero)
+
+
 def acceleration_gains(controller, M, M_inv) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """(N_P, N_I, N_D) = ∂u/∂(e, ∫e, ė) at e = ė = ∫e = 0 (so u ≈ N_P e + N_I ∫e + N_D ė).
 
@@ -195,17 +210,10 @@ def acceleration_gains(controller, M, M_inv) -> tuple[np.ndarray, np.ndarray, np
 
     M = jnp.asarray(M)
     M_inv = jnp.asarray(M_inv)
-    n = M.shape[-1]
-    z = controller.init_state(n).astype(M.dtype)
-    zero = jnp.zeros(n, M.dtype)
 
-    def gains(Mi, Mi_inv):
-        def u_of(e, ie, ed):
-            return controller(e, ed, ie, Mi, Mi_inv, z)[0]
+    def f(Mi, Mi_inv):
+        return _feedback_jacobians(controller, Mi, Mi_inv)
 
-        return jax.jacfwd(u_of, argnums=(0, 1, 2))(zero, zero, zero)
-
-    f = gains
     for _ in range(M.ndim - 2):
         f = jax.vmap(f)
     jp, ji, jd = f(M, M_inv)
@@ -262,19 +270,9 @@ def _linear_data_impl(nominal, actuals, controller, qs, qcs, t):
     import jax
     import jax.numpy as jnp
 
-    n = qs.shape[-1]
     M = jax.vmap(lambda q: nominal.mass_matrix(q, t))(qs)
     M_inv = jax.vmap(lambda q: nominal.inverse_mass_matrix(q, t))(qs)
-    z = controller.init_state(n).astype(qs.dtype)
-    zero = jnp.zeros(n, qs.dtype)
-
-    def gains(Mi, Mi_inv):
-        def u_of(e, ie, ed):
-            return controller(e, ed, ie, Mi, Mi_inv, z)[0]
-
-        return jax.jacfwd(u_of, argnums=(0, 1, 2))(zero, zero, zero)
-
-    NP, NI, ND = jax.vmap(gains)(M, M_inv)
+    NP, NI, ND = jax.vmap(lambda Mi, Mi_inv: _feedback_jacobians(controller, Mi, Mi_inv))(M, M_inv)
     G = jnp.stack([jax.vmap(lambda qc, a=a: a.inverse_mass_matrix(qc, t))(qcs) @ M for a in actuals])
     return G, NP, NI, ND
 
