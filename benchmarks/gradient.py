@@ -1,7 +1,7 @@
 """Benchmark: time and memory of one tuning step (forward + backward) against the forward alone.
 
-The step is the one ``smcjax tune`` takes (:func:`smcjax.tune.tune`): ``jax.value_and_grad`` of
-the batch loss of :func:`smcjax.tune.make_batch_loss` — N uncertain draws of the paper's
+The step is the one ``smcjax tune`` takes (:func:`smcjax.studies.tune.tune`): ``jax.value_and_grad`` of
+the batch loss of :func:`smcjax.studies.tune.make_batch_loss` — N uncertain draws of the paper's
 spherical pendulum (Sect. 4.1) under the diagonal continuous SMC (Eqs. (34)-(35)), simulated
 with Dormand–Prince 5 at a fixed step through ``jax.vmap(simulate)`` (diffrax, gradients by
 ``RecursiveCheckpointAdjoint``), default loss (normalised ISE with the ΔE ≤ ΔE(paper) penalty,
@@ -78,8 +78,7 @@ def worker(mode: str, checkpoints, draws: int, t1: float, dt: float, repeats: in
     import numpy as np
 
     jax.config.update("jax_enable_x64", True)
-    from smcjax.systems import get_example
-    from smcjax.tune import (
+    from smcjax.studies.tune import (
         DEFAULT_TUNED,
         GainParametrisation,
         LossSpec,
@@ -87,6 +86,7 @@ def worker(mode: str, checkpoints, draws: int, t1: float, dt: float, repeats: in
         reference_scales,
         sample_draws,
     )
+    from smcjax.systems import get_example
 
     ex = get_example(SYSTEM)
     gains = dict(ex.gains[CONTROLLER])

@@ -40,7 +40,7 @@ DP_A = np.array([
 ])
 
 NSTATE = 21  # q, q̇, q_c, q̇_c, ∫e, ΔE, ∫e² (3 each)
-#: metric name -> slice of the output row (the keys of smcjax.metrics.METRIC_INFO)
+#: metric name -> slice of the output row (the keys of smcjax.closedloop.metrics.METRIC_INFO)
 METRIC_SLICES = {
     "max_abs_error": slice(0, 3),
     "max_abs_error_rate": slice(3, 6),
@@ -179,7 +179,7 @@ GAIN_ORDER = ("b", "k", "gamma", "eps", "mu_min", "mu_max", "eta")
 def simulate_many(nominal: dict, actual: dict, gains: dict, t1: float, dt: float, n: int):
     """Metrics ``(N, 22)`` of N draws; ``actual`` maps m, g, cd to arrays of length N.
 
-    ``n`` is the number of steps (:func:`smcjax.fast.fixed_grid_steps`).
+    ``n`` is the number of steps (:func:`smcjax.batch.fixed_step.fixed_grid_steps`).
     """
     N = len(np.atleast_1d(actual["m"]))
     params = np.empty((N, 6))

@@ -5,9 +5,9 @@ One command times, side by side in one run, N closed loops of the paper's Sect. 
 Eqs. (34)-(35) with the paper's gains, Dormand–Prince 5 fixed step h = 1e-4, float64; actual
 parameters drawn as ``smcjax sweep spherical-pendulum --draws N --seed 0``):
 
-* ``smcjax``          the sweep path: :class:`smcjax.sweep.ChunkEvaluator` (``jax.jit`` of
+* ``smcjax``          the sweep path: :class:`smcjax.studies.sweep.ChunkEvaluator` (``jax.jit`` of
                       ``shard_map`` over ``jax.devices()`` of ``simulate_batch(method="fixed-step")``,
-                      the kernel of :mod:`smcjax.fast`), one host device;
+                      the kernel of :mod:`smcjax.batch.fixed_step`), one host device;
 * ``smcjax-nolower``  the same with ``lower_linalg=False`` (XLA's batched LAPACK/dot calls);
 * ``smcjax-2dev``     the sweep's sharded computation on 2 host devices (a subprocess started
                       with ``XLA_FLAGS=--xla_force_host_platform_device_count=2``; the draws are
@@ -90,7 +90,7 @@ def _setup():
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    from smcjax.controllers import make_controller
+    from smcjax.control.controllers import make_controller
     from smcjax.systems import get_example
 
     ex = get_example(SYSTEM)
@@ -102,7 +102,7 @@ def draws(n: int, seed: int = 0) -> dict:
     """The actual parameters of ``smcjax sweep spherical-pendulum --draws n --seed seed``."""
     import numpy as np
 
-    from smcjax.tune import sample_draws
+    from smcjax.studies.tune import sample_draws
 
     return {k: np.asarray(v) for k, v in sample_draws(SYSTEM, n, seed).items()}
 
@@ -120,7 +120,7 @@ def measure_smcjax(n: int, t1: float, dt: float, repeats: int, *, lower_linalg: 
     import jax
     import numpy as np
 
-    from smcjax.sweep import ChunkEvaluator
+    from smcjax.studies.sweep import ChunkEvaluator
 
     ex, gains, ctrl = _setup()
     p = draws(n)
@@ -147,7 +147,7 @@ def measure_shard_map(n: int, t1: float, dt: float, repeats: int, *, lower_linal
                       progress=None) -> dict:
     """The sweep's sharded computation without its post-processing: ``jax.jit(shard_map(
     simulate_batch(method="fixed-step")))`` over ``jax.devices()``, each device's share padded to
-    a multiple of :data:`smcjax.sweep.LANES` draws, as in :class:`smcjax.sweep.ChunkEvaluator`.
+    a multiple of :data:`smcjax.studies.sweep.LANES` draws, as in :class:`smcjax.studies.sweep.ChunkEvaluator`.
 
     ChunkEvaluator also computes ‖M_a‖₂ per draw with a batched LAPACK SVD; with 2 host devices
     on 2 cores that call deadlocks (see ``_run_2dev``), so the 2-device rows use this function.
@@ -158,7 +158,7 @@ def measure_shard_map(n: int, t1: float, dt: float, repeats: int, *, lower_linal
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
     from smcjax.batch import example_builder, simulate_batch
-    from smcjax.sweep import LANES
+    from smcjax.studies.sweep import LANES
 
     ex, gains, ctrl = _setup()
     build = example_builder(ex)
@@ -196,10 +196,10 @@ def _diffrax_peer(t1: float, dt: float, lower: bool = False):
     import jax
     import jax.numpy as jnp
 
-    from smcjax._simd import lower_small_linalg
     from smcjax.batch import example_builder
-    from smcjax.fast import fixed_grid_steps
-    from smcjax.simulate import ClosedLoopState, closed_loop_signals, initial_state
+    from smcjax.batch._lowering.scalarize import lower_small_linalg
+    from smcjax.batch.fixed_step import fixed_grid_steps
+    from smcjax.closedloop.signals import ClosedLoopState, closed_loop_signals, initial_state
 
     ex, gains, ctrl = _setup()
     build = example_builder(ex)
@@ -266,7 +266,7 @@ def measure_numba(k: int, t1: float, dt: float, repeats: int) -> dict:
     sys.path.insert(0, HERE)
     import numba_peer
 
-    from smcjax.fast import fixed_grid_steps
+    from smcjax.batch.fixed_step import fixed_grid_steps
     from smcjax.systems import get_example
 
     ex = get_example(SYSTEM)
@@ -399,7 +399,7 @@ def _run_2dev(n, t1, dt, repeats, chunk, stall_s: float, path: str, tries: int =
     """Measure smcjax on 2 host devices in a subprocess (XLA_FLAGS must precede jax's import).
 
     ``path="shard_map"`` (default) times :func:`measure_shard_map`; ``path="sweep"`` the full
-    :class:`smcjax.sweep.ChunkEvaluator`, which (before commit c48bf5e moved ‖M_a‖₂ to the host)
+    :class:`smcjax.studies.sweep.ChunkEvaluator`, which (before commit c48bf5e moved ‖M_a‖₂ to the host)
     deadlocked on this 2-core machine from N ≈ 1024:
     both devices' programs sit in jax's batched LAPACK SVD kernel (``lapack_dgesdd_ffi`` →
     ``jax::ParallelBatchMap`` → ``BlockingCounter::Wait``, from ``jnp.linalg.norm(M, 2)`` in
@@ -622,7 +622,7 @@ def main(argv=None) -> int:
         notes.append("smcjax-2dev: " + ("jax.jit(shard_map(simulate_batch(method='fixed-step'))) "
                      "over 2 host devices (the sweep's sharded computation without its mass-bound "
                      "post-processing, whose batched LAPACK SVD deadlocks with 2 devices here)"
-                     if a.path_2dev == "shard_map" else "smcjax.sweep.ChunkEvaluator on 2 host devices"))
+                     if a.path_2dev == "shard_map" else "smcjax.studies.sweep.ChunkEvaluator on 2 host devices"))
     notes += [f"NOT MEASURED: {e}" for e in errors]
     notes.append(f"load average before/after: {load0[0]:.2f} / {load1[0]:.2f} "
                  f"(shared machine: timings are noisy); total wall {wall:.0f} s")

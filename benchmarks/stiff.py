@@ -40,11 +40,11 @@ import diffrax  # noqa: E402
 import numpy as np  # noqa: E402
 
 from smcjax.batch import example_builder, simulate_batch  # noqa: E402
-from smcjax.controllers import make_controller  # noqa: E402
-from smcjax.simulate import ode_norm  # noqa: E402
-from smcjax.stability import check_step  # noqa: E402
+from smcjax.closedloop.simulate import ode_norm  # noqa: E402
+from smcjax.closedloop.stability import check_step  # noqa: E402
+from smcjax.control.controllers import make_controller  # noqa: E402
+from smcjax.studies.uncertainty import DEFAULT_SPREADS, UncertaintySet  # noqa: E402
 from smcjax.systems import get_example  # noqa: E402
-from smcjax.uncertainty import DEFAULT_SPREADS, UncertaintySet  # noqa: E402
 
 CASES = {
     "paper": {"gamma": 40.0, "lambda_max": 30.0},

@@ -599,7 +599,7 @@ MONTE_CARLO = [
         loop (nominal Eq. (13) + actual Eq. (16), the same Q^c, the compensator u) and look at the
         *distribution* of tracking error and control cost:
 
-        1. a sweep of the paper's continuous SMC (`diag-smc`, Eq. (38)) with `smcjax.sweep.run_sweep`,
+        1. a sweep of the paper's continuous SMC (`diag-smc`, Eq. (38)) with `smcjax.studies.sweep.run_sweep`,
            its summary statistics and the figures of `smcjax.plots.sweep`;
         2. PID (Eq. (57)) and the sign SMC (Eq. (30)) over **the same draws**;
         3. how often the paper's assumptions hold — ‖δq̈‖∞ < Γ (Eq. (21)) and
@@ -630,7 +630,7 @@ MONTE_CARLO = [
         ## The uncertainty set
 
         Each actual parameter is drawn uniformly in nominal × (1 ± spread).  The default set for
-        the spherical pendulum (`smcjax.uncertainty.DEFAULT_SPREADS`) is a box that contains the
+        the spherical pendulum (`smcjax.studies.uncertainty.DEFAULT_SPREADS`) is a box that contains the
         paper's actual draw.  Draw i depends only on (seed, i), so every controller below sees
         exactly the same pendulums, and a sweep does not depend on the chunk size or device count.
         """
@@ -640,10 +640,10 @@ MONTE_CARLO = [
         import warnings
 
         from smcjax.plots import sweep as sweep_plots
-        from smcjax.stats import describe
-        from smcjax.sweep import print_summary, run_sweep
+        from smcjax.studies.stats import describe
+        from smcjax.studies.sweep import print_summary, run_sweep
         from smcjax.systems import get_example
-        from smcjax.uncertainty import DEFAULT_SPREADS
+        from smcjax.studies.uncertainty import DEFAULT_SPREADS
 
         warnings.filterwarnings("ignore", message="IProgress not found")  # tqdm.auto without ipywidgets
         example = get_example("spherical-pendulum")
@@ -879,8 +879,8 @@ GAIN_TUNING = [
            integrator;
         4. reuse the tuned gains from the command line (`smcjax run --gain ...`).
 
-        `smcjax.tuning_run.tune_and_evaluate` does 1–3 (it is what `smcjax tune` runs);
-        `smcjax.tune.tune` is the optimisation alone.  `SCALE = "full"` trains on 8 draws over 1 s for
+        `smcjax.studies.tuning_run.tune_and_evaluate` does 1–3 (it is what `smcjax tune` runs);
+        `smcjax.studies.tune.tune` is the optimisation alone.  `SCALE = "full"` trains on 8 draws over 1 s for
         40 steps and evaluates 16 held-out draws over the paper's 10 s; the test suite trains on
         2 draws over 0.2 s for 10 steps and evaluates 4 draws over 0.5 s.
         """
@@ -910,8 +910,8 @@ GAIN_TUNING = [
 
         from smcjax.plots.tuning import plot_loss_curve
         from smcjax.systems import get_example
-        from smcjax.tune import LossSpec, gains_command, s_gain, sample_draws
-        from smcjax.tuning_run import tune_and_evaluate
+        from smcjax.studies.tune import LossSpec, gains_command, s_gain, sample_draws
+        from smcjax.studies.tuning_run import tune_and_evaluate
 
         # (re)select the inline backend: importing smcjax.plots.tuning may have selected Agg
         %matplotlib inline

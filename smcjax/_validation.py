@@ -7,6 +7,8 @@ from collections.abc import Callable
 import jax
 import numpy as np
 
+from smcjax.errors import ConfigError
+
 
 def is_concrete(x) -> bool:
     """True when ``x`` holds a value now (not a tracer inside jit/vmap/grad)."""
@@ -29,9 +31,9 @@ def require(
         return
     arr = np.asarray(value, dtype=float)
     if not np.all(np.isfinite(arr)):
-        raise ValueError(f"{owner}: '{name}' must be finite, got {arr.tolist()}")
+        raise ConfigError(f"{owner}: '{name}' must be finite, got {arr.tolist()}")
     if not np.all(predicate(arr)):
-        raise ValueError(f"{owner}: '{name}' = {arr.tolist()} is out of range; allowed: {allowed}")
+        raise ConfigError(f"{owner}: '{name}' = {arr.tolist()} is out of range; allowed: {allowed}")
 
 
 def require_less(owner: str, low_name: str, low, high_name: str, high) -> None:
@@ -40,7 +42,7 @@ def require_less(owner: str, low_name: str, low, high_name: str, high) -> None:
         return
     lo, hi = np.asarray(low, dtype=float), np.asarray(high, dtype=float)
     if not np.all(lo < hi):
-        raise ValueError(
+        raise ConfigError(
             f"{owner}: need 0 < {low_name} < {high_name}, got {low_name} = {lo.tolist()}, "
             f"{high_name} = {hi.tolist()}"
         )
@@ -50,4 +52,4 @@ def require_shape(owner: str, name: str, value, n: int) -> None:
     """Raise unless ``value`` is a scalar or a vector of length ``n``."""
     shape = np.shape(value)
     if shape not in ((), (n,)):
-        raise ValueError(f"{owner}: '{name}' must be a scalar or have shape ({n},), got shape {shape}")
+        raise ConfigError(f"{owner}: '{name}' must be a scalar or have shape ({n},), got shape {shape}")

@@ -2,7 +2,7 @@
 
     python studies/paper_reproduction.py [--out DIR] [--quick]
 
-A thin wrapper around :func:`smcjax.reproduce.reproduce` (the same as ``smcjax reproduce``).
+A thin wrapper around :func:`smcjax.studies.reproduce.reproduce` (the same as ``smcjax reproduce``).
 """
 
 from __future__ import annotations
@@ -21,10 +21,11 @@ def main(argv=None) -> int:
     import jax
 
     jax.config.update("jax_enable_x64", True)
-    from smcjax.reproduce import Settings, reproduce
+    from smcjax.plots.paper import paper_figures
+    from smcjax.studies.reproduce import Settings, reproduce
 
     reproduce(args.out, Settings.quick() if args.quick else Settings.full(),
-              figures=not args.no_figures)
+              figures=None if args.no_figures else paper_figures)
     return 0
 
 

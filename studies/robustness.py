@@ -6,7 +6,7 @@
 The paper compares PID (Eq. (57)), sign SMC (Eq. (30)), the continuous diagonal SMC
 (Eqs. (34)/(38)) and, for the triple pendulum, the matrix SMC (Eqs. (42)/(47)) on *one* actual
 draw (Sects. 4.1, 4.2).  This study makes the same comparison over the uncertainty set
-(:data:`smcjax.uncertainty.DEFAULT_SPREADS`: ±20 % m, ±10 % g, ±25 % C_D for the spherical
+(:data:`smcjax.studies.uncertainty.DEFAULT_SPREADS`: ±20 % m, ±10 % g, ±25 % C_D for the spherical
 pendulum; the paper's ±10 % masses and ±5 % g for the triple pendulum), adding the
 boundary-layer and super-twisting baselines.  Every controller of a system sees the *same*
 draws (same seed, same uncertainty set; checked).  Each sweep is resumable (``--resume``).
@@ -40,7 +40,7 @@ def row_of(result, tol: float) -> dict:
     """One table row: max_t‖e‖∞, ΔE = Σ_i ∫|u_i| dt (Eq. (58)), TV, tolerance and assumptions."""
     import numpy as np
 
-    from smcjax.stats import describe, fraction_within
+    from smcjax.studies.stats import describe, fraction_within
 
     a, s = result.arrays, result.summary
     ok = ~a["diverged"]
@@ -114,7 +114,7 @@ def main(argv=None) -> int:
     import jax
     import numpy as np
 
-    from smcjax.sweep import run_sweep, use_cpu_devices
+    from smcjax.studies.sweep import run_sweep, use_cpu_devices
 
     use_cpu_devices(args.cpu_devices)  # before any JAX computation
     jax.config.update("jax_enable_x64", True)

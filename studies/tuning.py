@@ -6,7 +6,7 @@
 For each system: tune the paper's controller (spherical: diag-smc Eq. (38); triple: matrix-smc
 Eq. (47)) on a small batch of uncertain draws with Adam, on a SHORT horizon (the backward pass
 through the checkpointed adjoint costs several forward passes), with an effort constraint
-ΔE ≤ ΔE(paper) (Eq. (58)) and a cap on the s-gain c (integrator stability; see smcjax.tune);
+ΔE ≤ ΔE(paper) (Eq. (58)) and a cap on the s-gain c (integrator stability; see smcjax.studies.tune);
 then compare the paper's gains with the tuned ones on held-out draws (another seed):
 
 * spherical pendulum: train 8 draws, t1 = 1 s, fixed dt = 2e-4 (Dormand–Prince 5; h·c/m_a ≤ 2.5
@@ -49,8 +49,9 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="tiny settings (smoke test)")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
-    from smcjax.tune import LossSpec
-    from smcjax.tuning_run import tune_and_evaluate
+    from smcjax.plots.tuning import save_tuning_figures
+    from smcjax.studies.tune import LossSpec
+    from smcjax.studies.tuning_run import tune_and_evaluate
 
     lines = ["# Gain tuning study", ""]
     for system in args.systems:
@@ -64,7 +65,7 @@ def main(argv=None) -> int:
         rep = tune_and_evaluate(
             system, controller, out=out, seed=args.seed,
             loss=LossSpec(weights={"ise": 1.0}, effort_limit=1.0),
-            log=lambda s: print(s, flush=True), **cfg)
+            log=lambda s: print(s, flush=True), figures=save_tuning_figures, **cfg)
         wall = time.perf_counter() - t0
         h = rep["heldout"]
         b, a = h["initial"]["metrics"], h["tuned"]["metrics"]

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 import smcjax as s
-from smcjax.controllers import controller_gain_keys
+from smcjax.control.controllers import controller_gain_keys
 
 RNG = np.random.default_rng(1)
 N = 3

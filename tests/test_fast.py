@@ -1,4 +1,4 @@
-"""The fixed-step batched kernel (smcjax.fast) against the diffrax path (jax.vmap of simulate).
+"""The fixed-step batched kernel (smcjax.batch.fixed_step) against the diffrax path (jax.vmap of simulate).
 
 Tolerance: both paths apply the same Butcher tableau on the same grid; they differ only in
 floating-point association (stage sums, t_k = t₀ + k h vs diffrax's accumulated t), i.e. a few
@@ -16,9 +16,9 @@ import numpy as np
 import pytest
 
 from smcjax.batch import example_builder, fixed_step_eligible, simulate_batch
-from smcjax.controllers import make_controller
-from smcjax.fast import fixed_grid_steps, simulate_fixed_step_batch_from_params, tableau_of
-from smcjax.metrics import METRIC_INFO
+from smcjax.batch.fixed_step import fixed_grid_steps, simulate_fixed_step_batch_from_params, tableau_of
+from smcjax.closedloop.metrics import METRIC_INFO
+from smcjax.control.controllers import make_controller
 from smcjax.systems import get_example
 
 RTOL = 1e-8  # of each metric's largest magnitude over the batch (see module docstring)

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 import smcjax as s
-from smcjax.constraints import ConstraintSet, HolonomicConstraint, NonholonomicConstraint
-from smcjax.fecm import constrained_acceleration, constraint_force, fecm_cost, symmetric_pinv
+from smcjax.model.constraints import ConstraintSet, HolonomicConstraint, NonholonomicConstraint
+from smcjax.model.fecm import constrained_acceleration, constraint_force, fecm_cost, symmetric_pinv
 from smcjax.systems import spherical_pendulum as sp
 from smcjax.systems import triple_pendulum as tp
 

@@ -1,7 +1,7 @@
 """Execute every tutorial notebook (``notebooks/*.ipynb``) at small size, so they cannot rot.
 
 Each notebook reads ``SMCJAX_NB_SCALE`` in its first code cell; here it is ``small`` (short
-horizons, few draws).  A notebook whose imports fail (e.g. a missing ``smcjax.sweep``) fails the
+horizons, few draws).  A notebook whose imports fail (e.g. a missing ``smcjax.studies.sweep``) fails the
 test: nothing is skipped.  The notebooks end with ``assert`` cells, so a run that executes but
 gives wrong numbers fails too.  The committed ``.ipynb`` files must equal what
 ``notebooks/_build.py`` generates and carry no outputs.

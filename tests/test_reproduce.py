@@ -22,8 +22,9 @@ import equinox as eqx
 import numpy as np
 import pytest
 
-from smcjax.controllers import make_controller
-from smcjax.reproduce import Settings, reproduce, spherical_claims, spherical_runs
+from smcjax.control.controllers import make_controller
+from smcjax.plots.paper import paper_figures
+from smcjax.studies.reproduce import Settings, reproduce, spherical_claims, spherical_runs
 
 FIGS = [f"fig{n:02d}.png" for n in (*range(2, 21), *range(22, 30))]
 
@@ -31,7 +32,7 @@ FIGS = [f"fig{n:02d}.png" for n in (*range(2, 21), *range(22, 30))]
 @pytest.fixture(scope="module")
 def out(tmp_path_factory):
     d = str(tmp_path_factory.mktemp("repro"))
-    reproduce(d, Settings.quick(), log=lambda *a: None)
+    reproduce(d, Settings.quick(), figures=paper_figures, log=lambda *a: None)
     return d
 
 
@@ -107,7 +108,7 @@ def test_fig07_signal_matches_numpy_oracle():
     """The δq̈ plotted in Fig. 7 at t = 0 equals a hand-coded Eq. (55)."""
     import jax.numpy as jnp
 
-    from smcjax.simulate import simulate
+    from smcjax.closedloop.simulate import simulate
     from smcjax.systems import get_example
 
     ex = get_example("spherical-pendulum")

@@ -1,4 +1,4 @@
-"""smcjax._simd.lower_small_linalg: the rewritten function equals the original one.
+"""smcjax.batch._lowering.scalarize.lower_small_linalg: the rewritten function equals the original one.
 
 Every test checks two things: the values agree with the unrewritten primitives (up to the
 round-off of a different summation order: ~1e-15 relative on well-conditioned inputs), and the
@@ -13,8 +13,8 @@ import jax.scipy.linalg as jsl
 import numpy as np
 import pytest
 
-from smcjax._simd import MAX_DOT_CONTRACTION, MAX_FACTOR_SIZE, lower_small_linalg
-from smcjax.fecm import symmetric_pinv
+from smcjax.batch._lowering.scalarize import MAX_DOT_CONTRACTION, MAX_FACTOR_SIZE, lower_small_linalg
+from smcjax.model.fecm import symmetric_pinv
 
 RTOL = 1e-12
 
@@ -246,7 +246,7 @@ def test_triangular_solve_right_side(lower, transpose_a, rng):
 
 
 def test_cho_solve_inverse_mass_matrix(rng):
-    """The triple pendulum's M⁻¹ = cho_solve(cho_factor(M), I) (smcjax.mechanics), batched."""
+    """The triple pendulum's M⁻¹ = cho_solve(cho_factor(M), I) (smcjax.model.mechanics), batched."""
     def inv(M):
         return jsl.cho_solve(jsl.cho_factor(M), jnp.eye(3))
 
@@ -304,10 +304,10 @@ def test_pytrees_and_static_arguments(rng):
 ])
 def test_fast_kernel_lower_linalg_gives_the_same_metrics(system, controller, t1, dt):
     from smcjax.batch import example_builder, simulate_batch
-    from smcjax.controllers import make_controller
-    from smcjax.metrics import METRIC_INFO
+    from smcjax.closedloop.metrics import METRIC_INFO
+    from smcjax.control.controllers import make_controller
+    from smcjax.studies.tune import sample_draws
     from smcjax.systems import get_example
-    from smcjax.tune import sample_draws
 
     ex = get_example(system)
     params = sample_draws(system, 5, seed=1)
@@ -335,7 +335,7 @@ def _mixed_fun(x, M, k):
 
 
 def test_scalarize_matches_the_original_under_vmap(rng):
-    from smcjax._simd import scalarize
+    from smcjax.batch._lowering.scalarize import scalarize
 
     n = 5
     x = jnp.asarray(rng.normal(size=(n, 3)))
@@ -350,7 +350,7 @@ def test_scalarize_matches_the_original_under_vmap(rng):
 
 def test_scalarize_body_is_elementwise(rng):
     """Inside, every operation acts on one scalar per draw (no slice/concatenate/transpose)."""
-    from smcjax._simd import scalarize
+    from smcjax.batch._lowering.scalarize import scalarize
 
     def f(x, M):
         return M @ jnp.concatenate([x[1:], x[:1]]), jnp.sum(x * x)

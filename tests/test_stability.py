@@ -1,4 +1,4 @@
-"""Step-stability guard (smcjax.stability): solver limits, closed-loop rates, divergence, CLI."""
+"""Step-stability guard (smcjax.closedloop.stability): solver limits, closed-loop rates, divergence, CLI."""
 
 import math
 import warnings
@@ -10,11 +10,11 @@ import numpy as np
 import pytest
 from jax.flatten_util import ravel_pytree
 
+from smcjax.batch.fixed_step import Tableau
 from smcjax.cli import main
-from smcjax.controllers import make_controller
-from smcjax.fast import Tableau
-from smcjax.simulate import _vector_field, initial_state, simulate
-from smcjax.stability import (
+from smcjax.closedloop.signals import initial_state, vector_field
+from smcjax.closedloop.simulate import simulate
+from smcjax.closedloop.stability import (
     StepStabilityWarning,
     acceleration_gains,
     check_step,
@@ -24,6 +24,7 @@ from smcjax.stability import (
     spherical_relaxation_rate,
     stability_polynomial,
 )
+from smcjax.control.controllers import make_controller
 from smcjax.systems import get_example
 
 RK4 = Tableau("RK4", (0.5, 0.5, 1.0), ((0.5,), (0.0, 0.5), (0.0, 0.0, 1.0)),
@@ -73,7 +74,7 @@ def _jacobian_fastest(problem, controller):
         y = y0
         for name, v in zip(fields, unravel(x), strict=True):
             y = y.__class__(**{**{k: getattr(y, k) for k in y.__dataclass_fields__}, name: v})
-        d = _vector_field(problem.t0, y, (problem, controller))
+        d = vector_field(problem.t0, y, (problem, controller))
         return ravel_pytree(tuple(getattr(d, k) for k in fields))[0]
 
     lam = np.linalg.eigvals(np.asarray(jax.jit(jax.jacfwd(f))(x0)))

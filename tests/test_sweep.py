@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 
 from smcjax import cli
-from smcjax.stats import cvar, describe, fraction_within
-from smcjax.sweep import assumption_flags, load_results, run_sweep, summarize_sweep
-from smcjax.uncertainty import DEFAULT_SPREADS, UncertaintySet, standard_draws
+from smcjax.studies.stats import cvar, describe, fraction_within
+from smcjax.studies.sweep import assumption_flags, load_results, run_sweep, summarize_sweep
+from smcjax.studies.uncertainty import DEFAULT_SPREADS, UncertaintySet, standard_draws
 
 REPO = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 SETUP = dict(draws=10, chunk=4, t1=0.02, dt=1e-4, seed=7, progress=False)
@@ -173,7 +173,7 @@ def test_two_devices_equal_one(base, tmp_path):
         import jax
         jax.config.update("jax_enable_x64", True)
         assert jax.device_count() == 2, jax.devices()
-        from smcjax.sweep import run_sweep
+        from smcjax.studies.sweep import run_sweep
         r = run_sweep({SYSTEM!r}, {CONTROLLER!r}, **{SETUP!r})
         assert len(r.metadata["timing"]["devices"]) == 2
         np.savez(sys.argv[1], **r.arrays)
@@ -188,7 +188,7 @@ def test_two_devices_equal_one(base, tmp_path):
         two = dict(z)
     # Flags, statuses and step counts are identical; floating-point metrics agree to round-off.
     # They are bitwise identical with lower_linalg=False (XLA's library calls); the elementwise
-    # rewrite of smcjax._simd leaves instruction selection (FMA contraction) to each compile, and
+    # rewrite of smcjax.batch._lowering.scalarize leaves instruction selection (FMA contraction) to each compile, and
     # the 2-device program is a separate compile (measured: <= 3e-15 relative).
     exact = [k for k in COMPARED if not np.issubdtype(np.asarray(two[k]).dtype, np.floating)]
     assert_same(base.arrays, two, keys=exact)
@@ -302,13 +302,13 @@ def test_cli_sweep_with_plot(base, tmp_path, capsys):
 
 
 def test_use_cpu_devices_splits_the_host_before_jax_starts():
-    script = ("import jax\nfrom smcjax.sweep import use_cpu_devices\nuse_cpu_devices(3)\n"
+    script = ("import jax\nfrom smcjax.studies.sweep import use_cpu_devices\nuse_cpu_devices(3)\n"
               "assert jax.device_count() == 3, jax.devices()\n")
     env = {k: v for k, v in os.environ.items() if k != "XLA_FLAGS"} | {"JAX_PLATFORMS": "cpu"}
     proc = subprocess.run([sys.executable, "-c", script], cwd=REPO, env=env, capture_output=True,
                           text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr[-2000:]
     with pytest.raises(ValueError, match="--cpu-devices"):
-        from smcjax.sweep import use_cpu_devices
+        from smcjax.studies.sweep import use_cpu_devices
 
         use_cpu_devices(0)

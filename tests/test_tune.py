@@ -1,4 +1,4 @@
-"""Gain tuning (smcjax.tune): AD gradients vs central finite differences, descent, valid gains.
+"""Gain tuning (smcjax.studies.tune): AD gradients vs central finite differences, descent, valid gains.
 
 Small problems only (2 draws, 0.2 s horizon, dt = 2e-4): one value_and_grad compile is shared by
 the tests through the module-scoped ``tuned`` fixture.
@@ -11,8 +11,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from smcjax.controllers import make_controller
-from smcjax.tune import (
+from smcjax.control.controllers import make_controller
+from smcjax.studies.tune import (
     GainParametrisation,
     LossSpec,
     combine_loss,
@@ -178,7 +178,7 @@ def test_cli_tune_writes_reusable_gains(tmp_path, capsys):
     import shlex
 
     from smcjax import cli
-    from smcjax.controllers import make_controller
+    from smcjax.control.controllers import make_controller
 
     out = tmp_path / "tune"
     argv = ["tune", SYSTEM, "--draws", "2", "--steps", "2", "--lr", "0.2", "--seed", "3",

@@ -1,4 +1,4 @@
-"""The figures of Sect. 4 of Cho, Wanichanon & Udwadia (2018), from :mod:`smcjax.reproduce` runs.
+"""The figures of Sect. 4 of Cho, Wanichanon & Udwadia (2018), from :mod:`smcjax.studies.reproduce` runs.
 
 Each ``figNN`` function takes the runs dictionary (run name -> dict with a ``traj`` of NumPy
 arrays: ts, q, qd, qc, qcd, e, e_dot, u, Qc, Qu, dqdd, residual, residual_actual) and returns the

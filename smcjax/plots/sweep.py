@@ -1,4 +1,4 @@
-"""Figures of a Monte-Carlo sweep (work on a :class:`~smcjax.sweep.SweepResult` or a loaded one).
+"""Figures of a Monte-Carlo sweep (work on a :class:`~smcjax.studies.sweep.SweepResult` or a loaded one).
 
 * :func:`error_bands` — quantile bands of e_i(t) = q_c,i − q_i (Eq. (17)) over the draws whose
   trajectories were saved;
@@ -16,6 +16,8 @@ import os
 import matplotlib.pyplot as plt
 import numpy as np
 
+from smcjax.errors import ConfigError
+
 BANDS = ((1, 99), (5, 95), (25, 75))
 
 
@@ -27,7 +29,7 @@ def error_bands(result, *, bands=BANDS, component: str = "e"):
     """Median and quantile bands of e_i(t) (or u_i(t) with ``component="u"``) over saved draws."""
     traj = result.trajectories
     if traj is None or component not in traj:
-        raise ValueError("error_bands needs saved trajectories (run the sweep with trajectories=N)")
+        raise ConfigError("error_bands needs saved trajectories (run the sweep with trajectories=N)")
     cfg = _meta(result)
     ts = np.asarray(traj["ts"])
     ok = ~np.asarray(traj["diverged"], dtype=bool)

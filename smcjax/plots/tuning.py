@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from collections.abc import Mapping, Sequence
 
 import matplotlib.pyplot as plt
@@ -56,3 +57,20 @@ def plot_error_bands(ts, e_before, e_after, coordinates: Sequence[str], unit: st
     if title:
         fig.suptitle(title, fontsize=10)
     return fig
+
+
+def save_tuning_figures(report: Mapping, ts, e_initial, e_tuned, out: str) -> list[str]:
+    """``loss_curve.png`` and ``error_bands.png`` of a tuning report into ``out``; returns the paths."""
+    held = report["heldout"]
+    title = (f"{report['system']} / {report['controller']}: held-out draws "
+             f"(N={held['draws']}, seed {held['seed']})")
+    figs = {"loss_curve.png": plot_loss_curve(report),
+            "error_bands.png": plot_error_bands(ts, e_initial, e_tuned, report["coordinates"],
+                                                report.get("unit", ""), title=title)}
+    paths = []
+    for name, fig in figs.items():
+        path = os.path.join(out, name)
+        fig.savefig(path, dpi=120)
+        plt.close(fig)
+        paths.append(path)
+    return paths

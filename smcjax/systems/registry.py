@@ -5,7 +5,8 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Callable, Mapping
 
-from smcjax.simulate import TrackingProblem
+from smcjax.errors import ConfigError
+from smcjax.model.problem import TrackingProblem
 from smcjax.systems import spherical_pendulum as sp
 from smcjax.systems import triple_pendulum as tp
 
@@ -39,7 +40,7 @@ class PaperExample:
         for label, given in (("actual", actual), ("nominal", nominal)):
             unknown = sorted(set(given or {}) - set(self.actual_keys))
             if unknown:
-                raise ValueError(
+                raise ConfigError(
                     f"{self.name}: unknown {label} parameter(s) {', '.join(unknown)}; "
                     f"allowed: {', '.join(self.actual_keys)}"
                 )
@@ -143,6 +144,6 @@ def get_example(name: str) -> PaperExample:
     try:
         return PAPER_EXAMPLES[name]
     except KeyError:
-        raise ValueError(
+        raise ConfigError(
             f"unknown system {name!r}; choose one of: {', '.join(PAPER_EXAMPLES)}"
         ) from None

@@ -11,8 +11,8 @@ import jax.numpy as jnp
 from jaxtyping import Array
 
 from smcjax._validation import require
-from smcjax.constraints import HolonomicConstraint
-from smcjax.mechanics import MechanicalSystem
+from smcjax.model.constraints import HolonomicConstraint
+from smcjax.model.mechanics import MechanicalSystem
 
 
 class SphericalPendulum(MechanicalSystem):

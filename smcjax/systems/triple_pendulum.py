@@ -10,8 +10,8 @@ import jax.numpy as jnp
 from jaxtyping import Array
 
 from smcjax._validation import require
-from smcjax.constraints import NonholonomicConstraint
-from smcjax.mechanics import MechanicalSystem
+from smcjax.model.constraints import NonholonomicConstraint
+from smcjax.model.mechanics import MechanicalSystem
 
 
 def _field(default):

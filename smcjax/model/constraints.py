@@ -27,6 +27,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from smcjax._validation import require
+from smcjax.errors import ConfigError
 
 Gain = Any  # float | Array | Callable[[q, qd, t, A], Array]
 
@@ -140,7 +141,7 @@ class ConstraintSet(Constraint):
     def __init__(self, constraints: Sequence[Constraint]):
         self.constraints = tuple(constraints)
         if not self.constraints:
-            raise ValueError("ConstraintSet: need at least one constraint")
+            raise ConfigError("ConstraintSet: need at least one constraint")
 
     def residual(self, q, qd, t):
         return jnp.concatenate([c.residual(q, qd, t) for c in self.constraints])
@@ -162,9 +163,9 @@ def check_constraint(constraint: Constraint, q: ArrayLike, qd: ArrayLike, t: Arr
     phi = constraint.residual(q, qd, t)
     n = q.shape[-1]
     if A.ndim != 2 or A.shape[1] != n or b.shape != (A.shape[0],) or phi.shape != b.shape:
-        raise ValueError(
+        raise ConfigError(
             f"constraint: inconsistent shapes A {A.shape}, b {b.shape}, φ {phi.shape} for n = {n}"
         )
     if not (bool(jnp.all(jnp.isfinite(A))) and bool(jnp.all(jnp.isfinite(b)))):
-        raise ValueError("constraint: A or b is not finite at the initial state")
+        raise ConfigError("constraint: A or b is not finite at the initial state")
     return int(A.shape[0])

@@ -23,6 +23,7 @@ import jax.numpy as jnp
 from jaxtyping import Array, ArrayLike, Float
 
 from smcjax._validation import require, require_less, require_shape
+from smcjax.errors import ConfigError
 
 Vector = Float[Array, " n"]
 
@@ -360,7 +361,7 @@ def _controller_class(name: str) -> type[Controller]:
     try:
         return CONTROLLERS[name]
     except KeyError:
-        raise ValueError(
+        raise ConfigError(
             f"unknown controller {name!r}; choose one of: {', '.join(CONTROLLERS)}"
         ) from None
 
@@ -372,7 +373,7 @@ def make_controller(name: str, gains: dict | None = None) -> Controller:
     allowed = controller_gain_keys(name)
     unknown = sorted(set(gains) - set(allowed))
     if unknown:
-        raise ValueError(
+        raise ConfigError(
             f"controller {name!r} has no gain(s) {', '.join(unknown)}; "
             f"its gains are: {', '.join(allowed) or '(none)'}"
         )
@@ -382,5 +383,5 @@ def make_controller(name: str, gains: dict | None = None) -> Controller:
     ]
     missing = [f for f in required if f not in gains]
     if missing:
-        raise ValueError(f"controller {name!r} needs gain(s): {', '.join(missing)}")
+        raise ConfigError(f"controller {name!r} needs gain(s): {', '.join(missing)}")
     return cls(**gains)

@@ -15,6 +15,8 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from smcjax.errors import ConfigError
+
 QUANTILES: tuple[int, ...] = (50, 90, 95, 99)
 CVAR_LEVEL = 0.95
 
@@ -25,7 +27,7 @@ def cvar(x, level: float = CVAR_LEVEL) -> float:
     if x.size == 0:
         return float("nan")
     if not 0.0 < level < 1.0:
-        raise ValueError(f"cvar: level must lie in (0, 1), got {level}")
+        raise ConfigError(f"cvar: level must lie in (0, 1), got {level}")
     var = np.quantile(x, level)
     return float(np.mean(x[x >= var]))
 
@@ -73,7 +75,7 @@ def describe_metric(values, valid, labels=None) -> dict:
 def fraction_within(values, valid, tol: float) -> float:
     """Fraction of all draws with max_i |value_i| ≤ tol; invalid draws count as outside."""
     if not tol > 0:
-        raise ValueError(f"tolerance must be > 0, got {tol}")
+        raise ConfigError(f"tolerance must be > 0, got {tol}")
     cols = np.abs(_columns(values))
     ok = np.asarray(valid, dtype=bool) & np.all(np.isfinite(cols), axis=1)
     ok &= np.max(cols, axis=1) <= tol
@@ -90,7 +92,7 @@ def summarize(arrays: Mapping[str, np.ndarray], metric_names, *, valid, labels=N
     tolerances = dict(tolerances or {})
     unknown = sorted(set(tolerances) - set(metric_names))
     if unknown:
-        raise ValueError(
+        raise ConfigError(
             f"--tol: unknown metric(s) {', '.join(unknown)}; choose from: {', '.join(metric_names)}"
         )
     metrics = {m: describe_metric(arrays[m], valid, labels.get(m)) for m in metric_names}

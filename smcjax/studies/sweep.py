@@ -1,7 +1,7 @@
 """Monte-Carlo robustness sweeps: many uncertain actual systems, one controller, chunked and sharded.
 
 ``run_sweep(example, controller, gains, draws=N, spread={...})`` draws N actual parameter sets
-around the nominal ones (:mod:`smcjax.uncertainty`), simulates each closed loop (nominal
+around the nominal ones (:mod:`smcjax.studies.uncertainty`), simulates each closed loop (nominal
 Eq. (13) + actual Eq. (16) with u of Eqs. (30)/(34)/(42)/(57) ...) with
 :func:`smcjax.batch.simulate_batch`, and records per draw the metrics of ``smcjax run``, the
 diverged / non-finite flags, the solver status and step count, and what is needed to check the
@@ -21,13 +21,14 @@ is one compiled computation, ``jax.shard_map``-ped over a 1-D :class:`jax.shardi
 diverging draw cannot touch the others and the result does not depend on the device count).
 Reliability: each finished chunk is written atomically to ``out/chunks/``; ``resume=True``
 skips finished chunks.  Results: ``out/results.npz`` (NumPy arrays + the metadata as JSON),
-``out/metadata.json`` and ``out/summary.json`` (:mod:`smcjax.stats`).
+``out/metadata.json`` and ``out/summary.json`` (:mod:`smcjax.studies.stats`).
 """
 
 from __future__ import annotations
 
 import dataclasses
 import hashlib
+import importlib.metadata as md
 import inspect
 import json
 import math
@@ -35,13 +36,26 @@ import os
 import platform
 import sys
 import time
+import warnings
 from collections.abc import Mapping
 
+import diffrax
+import jax
+import jax.numpy as jnp
 import numpy as np
+from jax.experimental import multihost_utils
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-from smcjax.metrics import METRIC_INFO
-from smcjax.stats import summarize
-from smcjax.uncertainty import DEFAULT_SPREADS, UncertaintySet, check_seed
+from smcjax._io import write_json
+from smcjax._version import __version__
+from smcjax.batch import example_builder, simulate_batch
+from smcjax.closedloop.metrics import METRIC_INFO
+from smcjax.closedloop.simulate import STATUS_NAMES
+from smcjax.control.controllers import controller_gain_keys, make_controller
+from smcjax.errors import ConfigError
+from smcjax.studies.stats import summarize
+from smcjax.studies.uncertainty import DEFAULT_SPREADS, UncertaintySet, check_seed
+from smcjax.systems import get_example
 
 FORMAT = "smcjax-sweep/1"
 #: relative size of the off-diagonal entries of M_a below which M_a counts as diagonal (Eq. (27))
@@ -84,7 +98,7 @@ def sim_settings(example, *, t1=None, dt=None, rtol=None, atol=None, solver=None
     """``simulate`` keyword arguments with the rules of ``smcjax run``: an explicit ``dt`` without
     tolerances is fixed-step; tolerances make it adaptive; otherwise the example's set-up."""
     if dt is not None and not dt > 0:
-        raise ValueError(f"--dt must be > 0, got {dt}")
+        raise ConfigError(f"--dt must be > 0, got {dt}")
     if dt is not None and rtol is None and atol is None:
         sim = dict(dt=dt)
     elif rtol is not None or atol is not None:
@@ -95,24 +109,20 @@ def sim_settings(example, *, t1=None, dt=None, rtol=None, atol=None, solver=None
         sim = dict(dt=None, rtol=example.rtol, atol=example.atol)
     sim["t1"] = float(example.t1 if t1 is None else t1)
     if not sim["t1"] > 0:
-        raise ValueError(f"--t1 must be > 0, got {sim['t1']}")
+        raise ConfigError(f"--t1 must be > 0, got {sim['t1']}")
     if solver is None:
-        import diffrax
 
         solver = diffrax.Dopri5()  # simulate's default, made explicit
     sim["solver"] = solver
     if max_steps is not None:
         if int(max_steps) < 1:
-            raise ValueError(f"max_steps must be >= 1, got {max_steps}")
+            raise ConfigError(f"max_steps must be >= 1, got {max_steps}")
         sim["max_steps"] = int(max_steps)
     return sim
 
 
 def _mass_bounds(example, params, qc1, t1):
     """1/diag(M_a), the off-diagonal size of M_a and M_a itself at (q_c(t0), t0) and (q_c(t1), t1)."""
-    import jax
-    import jax.numpy as jnp
-
     problem = example.problem(actual=params)
     qc0, _ = problem.actual_initial_state()
     act = problem.actual
@@ -136,16 +146,12 @@ class ChunkEvaluator:
 
     def __init__(self, example, controller, sim: dict, chunk: int, names, *, save_ts=None,
                  method: str | None = None):
-        import jax
-        from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
-        from smcjax.batch import example_builder, simulate_batch
 
         self.devices = jax.devices()
         self.n_devices = len(self.devices)
         per_device = int(math.ceil(chunk / self.n_devices / LANES)) * LANES
         if self.n_devices > 1 and self.devices[0].platform == "cpu" and per_device > CPU_SHARD_WARN:
-            import warnings
 
             warnings.warn(
                 f"sweep: {per_device} draws per host device; with several CPU devices a run at "
@@ -162,12 +168,11 @@ class ChunkEvaluator:
             kw["save_ts"] = save_ts
         if method is not None:
             if "method" not in inspect.signature(simulate_batch).parameters:
-                raise ValueError("this smcjax's simulate_batch has no 'method' option")
+                raise ConfigError("this smcjax's simulate_batch has no 'method' option")
             kw["method"] = method
         t1 = sim["t1"]
 
         def local(p):
-            import jax.numpy as jnp
 
             res = simulate_batch(build, p, controller, **kw)
             out = {k: getattr(res.metrics, k) for k in METRIC_INFO}
@@ -190,12 +195,10 @@ class ChunkEvaluator:
         self.last_run_s = 0.0
 
     def __call__(self, params: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-        import jax
-        import jax.numpy as jnp
 
         k = len(params[self.names[0]])
         if not 0 < k <= self.size:
-            raise ValueError(f"a chunk holds 1..{self.size} draws, got {k}")
+            raise ConfigError(f"a chunk holds 1..{self.size} draws, got {k}")
         dtype = jnp.zeros(()).astype(float).dtype  # float64 when x64 is enabled
         arrays = {}
         for name in self.names:
@@ -210,7 +213,6 @@ class ChunkEvaluator:
         t = time.perf_counter()
         out = self._compiled(arrays)
         if jax.process_count() > 1:
-            from jax.experimental import multihost_utils
 
             out = multihost_utils.process_allgather(out, tiled=True)
         out = {name: np.asarray(v)[:k] for name, v in out.items()}
@@ -234,12 +236,6 @@ def _save_npz_atomic(path: str, arrays: Mapping[str, np.ndarray]) -> None:
     os.replace(tmp, path)
 
 
-def _write_json(path: str, obj) -> None:
-    from smcjax.cli import write_json
-
-    write_json(path, obj)
-
-
 def _json_normal(obj):
     return json.loads(json.dumps(obj))
 
@@ -259,17 +255,14 @@ def _load_chunk(path: str, indices: np.ndarray, keys) -> dict | None:
 
 
 def package_versions() -> dict[str, str]:
-    import importlib.metadata as md
-
     out = {"python": platform.python_version()}
     for pkg in ("smcjax", "jax", "jaxlib", "diffrax", "equinox", "numpy"):
         try:
             out[pkg] = md.version(pkg)
         except md.PackageNotFoundError:
             if pkg == "smcjax":
-                import smcjax
 
-                out[pkg] = smcjax.__version__
+                out[pkg] = __version__
     return out
 
 
@@ -279,8 +272,6 @@ def package_versions() -> dict[str, str]:
 
 def assumption_flags(arrays: Mapping[str, np.ndarray], controller: str, gains: Mapping) -> dict:
     """Per-draw flags of the paper's assumptions for this controller (empty for none / PID)."""
-    from smcjax.controllers import controller_gain_keys
-
     keys = set(controller_gain_keys(controller))
     g = {k: np.asarray(v, dtype=float) for k, v in gains.items()}
     out = {}
@@ -305,7 +296,7 @@ def component_labels(metadata: Mapping) -> dict[str, list[str]]:
 
 def summarize_sweep(arrays: Mapping[str, np.ndarray], metadata: Mapping,
                     tolerances: Mapping[str, float] | None = None) -> dict:
-    """The content of ``summary.json`` (see :mod:`smcjax.stats` for the statistics)."""
+    """The content of ``summary.json`` (see :mod:`smcjax.studies.stats` for the statistics)."""
     diverged = np.asarray(arrays["diverged"], dtype=bool)
     n = int(diverged.size)
     valid = ~diverged
@@ -346,7 +337,6 @@ def summarize_sweep(arrays: Mapping[str, np.ndarray], metadata: Mapping,
 @dataclasses.dataclass
 class SweepResult:
     """Per-draw arrays (N leading), metadata, ``summary.json`` content and saved trajectories."""
-
     arrays: dict[str, np.ndarray]
     metadata: dict
     summary: dict | None
@@ -426,7 +416,7 @@ def run_sweep(
 
     * ``controller``/``gains``: a CLI controller name and gain overrides (default: the example's
       controller and the paper's gains, as ``smcjax run``).
-    * ``spread``: parameter -> fraction (default :data:`~smcjax.uncertainty.DEFAULT_SPREADS`),
+    * ``spread``: parameter -> fraction (default :data:`~smcjax.studies.uncertainty.DEFAULT_SPREADS`),
       ``dist`` ``"uniform"`` or ``"normal"``; draws are centred on the nominal parameters, moved
       by ``fixed`` (which also pins parameters without a spread).  Or give explicit ``params``.
     * ``t1``, ``dt``, ``rtol``, ``atol``, ``solver``, ``max_steps``: as ``smcjax run``/``simulate``.
@@ -434,9 +424,6 @@ def run_sweep(
     * ``out``: folder for chunks and results; ``resume`` reuses its finished chunks;
       ``max_chunks`` stops after computing that many new chunks (``complete=False``).
     """
-    from smcjax.controllers import make_controller
-    from smcjax.simulate import STATUS_NAMES
-    from smcjax.systems import get_example
 
     ex = get_example(example) if isinstance(example, str) else example
     name = controller or ex.default_controller
@@ -448,40 +435,40 @@ def run_sweep(
     seed = check_seed(seed)
     chunk = int(chunk)
     if chunk < 1:
-        raise ValueError(f"--chunk must be >= 1, got {chunk}")
+        raise ConfigError(f"--chunk must be >= 1, got {chunk}")
     names = ex.actual_keys
     fixed = dict(fixed or {})
     unknown = sorted(set(fixed) - set(names))
     if unknown:
-        raise ValueError(f"unknown fixed parameter(s) {', '.join(unknown)}; allowed: {', '.join(names)}")
+        raise ConfigError(f"unknown fixed parameter(s) {', '.join(unknown)}; allowed: {', '.join(names)}")
     center = {**ex.nominal_params, **fixed}
     if params is not None:
         if spread:
-            raise ValueError("give either explicit params or a spread, not both")
+            raise ConfigError("give either explicit params or a spread, not both")
         bad = sorted(set(params) - set(names))
         if bad:
-            raise ValueError(f"params: unknown parameter(s) {', '.join(bad)}; allowed: {', '.join(names)}")
+            raise ConfigError(f"params: unknown parameter(s) {', '.join(bad)}; allowed: {', '.join(names)}")
         lengths = {len(np.asarray(v)) for v in params.values()}
         if len(lengths) != 1:
-            raise ValueError(f"params: every parameter needs the same number of draws, got {lengths}")
+            raise ConfigError(f"params: every parameter needs the same number of draws, got {lengths}")
         n_draws = lengths.pop()
         if draws is not None and draws != n_draws:
-            raise ValueError(f"draws = {draws} but params hold {n_draws} draws")
+            raise ConfigError(f"draws = {draws} but params hold {n_draws} draws")
         table = {k: np.asarray(params[k], dtype=np.float64) if k in params
                  else np.full(n_draws, center[k]) for k in names}
         uset = UncertaintySet(names, center, {}, dist)
     else:
         if draws is None:
-            raise ValueError("give the number of draws (--draws N)")
+            raise ConfigError("give the number of draws (--draws N)")
         n_draws = int(draws)
         spread = DEFAULT_SPREADS.get(ex.name, {}) if spread is None else spread
         uset = UncertaintySet(names, center, spread, dist)
         table = None
     if n_draws < 1:
-        raise ValueError(f"--draws must be >= 1, got {n_draws}")
+        raise ConfigError(f"--draws must be >= 1, got {n_draws}")
     trajectories = int(min(max(int(trajectories), 0), n_draws))
     if trajectories and int(traj_points) < 2:
-        raise ValueError(f"traj_points must be >= 2, got {traj_points}")
+        raise ConfigError(f"traj_points must be >= 2, got {traj_points}")
 
     config = _json_normal({
         "format": FORMAT,
@@ -515,15 +502,15 @@ def run_sweep(
             with open(cfg_path) as f:
                 old = json.load(f)
             if not resume:
-                raise ValueError(f"{out} already holds a sweep; pass --resume to continue it or "
+                raise ConfigError(f"{out} already holds a sweep; pass --resume to continue it or "
                                  f"choose another --out")
             diff = sorted(k for k in set(old) | set(config) if old.get(k) != config.get(k))
             if diff:
-                raise ValueError(f"--resume: {out} holds a different sweep (differs in: "
+                raise ConfigError(f"--resume: {out} holds a different sweep (differs in: "
                                  f"{', '.join(diff)})")
         elif writer:
             os.makedirs(chunk_dir, exist_ok=True)
-            _write_json(cfg_path, config)
+            write_json(cfg_path, config)
 
     n_chunks = math.ceil(n_draws / chunk)
     evaluator = None
@@ -619,8 +606,8 @@ def run_sweep(
     if writer:
         _save_npz_atomic(os.path.join(out, "results.npz"),
                          {**arrays, "metadata_json": np.array(json.dumps(metadata))})
-        _write_json(os.path.join(out, "metadata.json"), metadata)
-        _write_json(os.path.join(out, "summary.json"), summary)
+        write_json(os.path.join(out, "metadata.json"), metadata)
+        write_json(os.path.join(out, "summary.json"), summary)
     return SweepResult(arrays, metadata, summary, traj, out, complete=True)
 
 
@@ -630,9 +617,6 @@ _MAX_EVALUATORS = 8
 
 def _evaluator(ex, ctrl_name, gains, ctrl, sim, chunk, names, method, ts=None) -> ChunkEvaluator:
     """A compiled chunk evaluator, reused while the sweep set-up is unchanged (same process)."""
-    import jax
-    import jax.numpy as jnp
-
     key = json.dumps([ex.name, ctrl_name, {k: np.asarray(v).tolist() for k, v in gains.items()},
                       {k: repr(v) for k, v in sorted(sim.items())}, int(chunk), list(names),
                       method, None if ts is None else np.asarray(ts).tolist(),
@@ -652,27 +636,20 @@ def _chunk_path(chunk_dir: str, c: int) -> str:
 
 
 def _is_writer() -> bool:
-    import jax
-
     return jax.process_index() == 0
 
 
 def _backend() -> str:
-    import jax
-
     return jax.default_backend()
 
 
 def _process_count() -> int:
-    import jax
-
     return jax.process_count()
 
 
 def _trajectories(ex, ctrl_name, gains, ctrl, sim, names, chunk_params, count, points, method,
                   out, resume):
     """e(t), u(t) of draws 0..count−1 at ``points`` equally spaced times (for the figures)."""
-
     idx = np.arange(count, dtype=np.int64)
     t0 = ex.problem().t0
     ts = np.linspace(t0, sim["t1"], points)
@@ -709,49 +686,6 @@ def load_results(path: str) -> SweepResult:
     return SweepResult(arrays, metadata, summary, traj, folder, complete=True)
 
 
-# ---------------------------------------------------------------------------------------------
-# CLI: smcjax sweep
-
-
-def add_cli(subparsers) -> None:
-    from smcjax.cli import add_problem_options
-    from smcjax.uncertainty import DISTRIBUTIONS
-
-    p = subparsers.add_parser(
-        "sweep", help="Monte-Carlo robustness sweep over uncertain actual parameters",
-        description="Simulate N draws of the actual system's parameters around nominal with one "
-                    "controller; chunked, sharded over all JAX devices, resumable.  Writes "
-                    "results.npz, metadata.json and summary.json into --out.",
-    )
-    add_problem_options(p)
-    p.add_argument("--draws", type=int, required=True, metavar="N", help="number of draws")
-    p.add_argument("--spread", action="append", metavar="NAME=FRACTION", default=[],
-                   help="relative spread of a parameter (uniform: half-width; normal: std, cut at "
-                        "3 std); repeatable.  Default: spherical m=0.2 g=0.1 cd=0.25; triple "
-                        "m1=m2=m3=0.1 g=0.05 (the paper's ±10 %% masses, ±5 %% g)")
-    p.add_argument("--dist", choices=DISTRIBUTIONS, default="uniform")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--chunk", type=int, default=1000, metavar="K",
-                   help="draws per compiled chunk (memory grows with K, not N; default 1000)")
-    p.add_argument("--out", default=None, metavar="DIR",
-                   help="output folder (default sweep-SYSTEM-CONTROLLER)")
-    p.add_argument("--resume", action="store_true", help="continue a sweep in --out")
-    p.add_argument("--tol", action="append", metavar="METRIC=VALUE", default=[],
-                   help="report the fraction of draws with max_i |METRIC_i| <= VALUE; repeatable")
-    p.add_argument("--plot", action="store_true", help="write figures into DIR/figures")
-    p.add_argument("--trajectories", type=int, default=None, metavar="N",
-                   help="save e(t), u(t) of the first N draws (default 64 with --plot, else 0)")
-    p.add_argument("--traj-points", type=int, default=201)
-    p.add_argument("--max-steps", type=int, default=None, help="solver step cap per draw")
-    p.add_argument("--method", default=None, help="simulate_batch method (when available)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--cpu-devices", default="auto", metavar="N",
-                   help="on a CPU-only machine, split the host into N JAX devices so the draws are "
-                        "sharded over N cores ('auto' = all cores, the default; 1 = one device). "
-                        "Results do not depend on N.  GPUs/TPUs are always all used.")
-    p.set_defaults(func=_cli)
-
-
 def use_cpu_devices(n: int | str = "auto") -> int:
     """Ask JAX for ``n`` host (CPU) devices (``jax_num_cpu_devices``); ``"auto"`` = ``os.cpu_count()``.
 
@@ -759,9 +693,7 @@ def use_cpu_devices(n: int | str = "auto") -> int:
     the request cannot take effect: ``"auto"`` then keeps the devices there are, an explicit ``n``
     that differs from them gets a :class:`RuntimeWarning`.  Returns the number of devices asked for.
     """
-    import warnings
 
-    import jax
 
     auto = n == "auto"
     if auto:
@@ -769,47 +701,15 @@ def use_cpu_devices(n: int | str = "auto") -> int:
     try:
         n = int(n)
     except (TypeError, ValueError):
-        raise ValueError(f"--cpu-devices must be a positive integer or 'auto', got {n!r}") from None
+        raise ConfigError(f"--cpu-devices must be a positive integer or 'auto', got {n!r}") from None
     if n < 1:
-        raise ValueError(f"--cpu-devices must be >= 1, got {n}")
+        raise ConfigError(f"--cpu-devices must be >= 1, got {n}")
     try:
         jax.config.update("jax_num_cpu_devices", n)
     except RuntimeError as err:  # backends already initialised
         if not auto and len(jax.devices("cpu")) != n:
             warnings.warn(f"use_cpu_devices({n}) has no effect: {err}", RuntimeWarning, stacklevel=2)
     return n
-
-
-def _cli(args) -> int:
-    from smcjax.cli import make_solver, parse_key_values, resolve_run_settings
-
-    if "XLA_FLAGS" not in os.environ or "device_count" not in os.environ["XLA_FLAGS"]:
-        use_cpu_devices(args.cpu_devices)
-    s = resolve_run_settings(args)  # the same controller / gains / step rules as smcjax run
-    ex, name = s["example"], s["controller_name"]
-    spread = parse_key_values(args.spread, "--spread") or None
-    tol = parse_key_values(args.tol, "--tol")
-    fixed = parse_key_values(args.actual, "--actual")
-    out = args.out or f"sweep-{ex.name}-{name}"
-    n_traj = args.trajectories if args.trajectories is not None else (64 if args.plot else 0)
-    sim = s["sim"]
-    t0 = time.perf_counter()
-    r = run_sweep(
-        ex, name, s["gains"], draws=args.draws, spread=spread, dist=args.dist, seed=args.seed,
-        fixed=fixed, chunk=args.chunk, t1=sim["t1"], dt=sim.get("dt"), rtol=sim.get("rtol"),
-        atol=sim.get("atol"), solver=make_solver(args.solver), max_steps=args.max_steps,
-        method=args.method, trajectories=n_traj, traj_points=args.traj_points, tolerances=tol,
-        out=out, resume=args.resume, progress=not args.no_progress,
-    )
-    wall = time.perf_counter() - t0
-    print_summary(r.summary, wall)
-    if args.plot:
-        from smcjax.plots.sweep import save_sweep_figures
-
-        for path in save_sweep_figures(r, os.path.join(out, "figures")):
-            print(f"wrote {path}")
-    print(f"wrote {out}/results.npz, metadata.json, summary.json")
-    return 0
 
 
 def print_summary(summary: dict, wall: float | None = None) -> None:

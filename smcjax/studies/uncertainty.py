@@ -23,6 +23,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from smcjax.errors import ConfigError
+
 DISTRIBUTIONS: tuple[str, ...] = ("uniform", "normal")
 #: the normal distribution is truncated at ± this many standard deviations
 NORMAL_TRUNCATION = 3.0
@@ -36,7 +38,7 @@ MAX_SEED = 2**31 - 1
 
 def check_seed(seed) -> int:
     if isinstance(seed, bool) or int(seed) != seed or not 0 <= int(seed) <= MAX_SEED:
-        raise ValueError(f"seed must be an integer in [0, {MAX_SEED}], got {seed!r}")
+        raise ConfigError(f"seed must be an integer in [0, {MAX_SEED}], got {seed!r}")
     return int(seed)
 
 
@@ -58,23 +60,23 @@ class UncertaintySet:
         object.__setattr__(self, "center", {k: float(self.center[k]) for k in self.names})
         object.__setattr__(self, "spread", {k: float(v) for k, v in self.spread.items()})
         if self.dist not in DISTRIBUTIONS:
-            raise ValueError(f"dist must be one of {', '.join(DISTRIBUTIONS)}, got {self.dist!r}")
+            raise ConfigError(f"dist must be one of {', '.join(DISTRIBUTIONS)}, got {self.dist!r}")
         unknown = sorted(set(self.spread) - set(self.names))
         if unknown:
-            raise ValueError(
+            raise ConfigError(
                 f"--spread: unknown parameter(s) {', '.join(unknown)}; allowed: {', '.join(self.names)}"
             )
         reach = NORMAL_TRUNCATION if self.dist == "normal" else 1.0
         for k, f in self.spread.items():
             if not (np.isfinite(f) and 0.0 <= f * reach < 1.0):
                 bound = "1" if reach == 1.0 else f"1/{NORMAL_TRUNCATION:g}"
-                raise ValueError(
+                raise ConfigError(
                     f"--spread {k}={f}: the fraction must lie in [0, {bound}) for dist={self.dist} "
                     f"so that every draw keeps the sign of the nominal value"
                 )
         for k in self.names:
             if not np.isfinite(self.center[k]):
-                raise ValueError(f"center value of {k} must be finite, got {self.center[k]}")
+                raise ConfigError(f"center value of {k} must be finite, got {self.center[k]}")
 
     @property
     def drawn(self) -> tuple[str, ...]:
@@ -116,7 +118,7 @@ def unit_uniforms(seed: int, indices, n_params: int) -> np.ndarray:
     seed = check_seed(seed)
     idx = np.asarray(indices, dtype=np.int64)
     if idx.ndim != 1 or (idx.size and (idx.min() < 0 or idx.max() >= 2**32)):
-        raise ValueError("draw indices must be a 1-D array of integers in [0, 2**32)")
+        raise ConfigError("draw indices must be a 1-D array of integers in [0, 2**32)")
     if idx.size == 0:
         return np.zeros((0, n_params))
     key = jax.random.key(seed, impl="threefry2x32")
@@ -136,7 +138,7 @@ def standard_draws(seed: int, indices, n_params: int, dist: str) -> np.ndarray:
         lo, hi = nd.cdf(-NORMAL_TRUNCATION), nd.cdf(NORMAL_TRUNCATION)
         inv = np.vectorize(nd.inv_cdf, otypes=[float])
         return inv(lo + u * (hi - lo)) if u.size else u
-    raise ValueError(f"dist must be one of {', '.join(DISTRIBUTIONS)}, got {dist!r}")
+    raise ConfigError(f"dist must be one of {', '.join(DISTRIBUTIONS)}, got {dist!r}")
 
 
 __all__ = ["DEFAULT_SPREADS", "DISTRIBUTIONS", "NORMAL_TRUNCATION", "UncertaintySet",

@@ -1,25 +1,28 @@
 """Tune, then judge on held-out draws: the workflow behind ``smcjax tune`` and ``studies/tuning.py``.
 
-:func:`tune_and_evaluate` runs :func:`smcjax.tune.tune` on training draws (seed ``seed``), then
+:func:`tune_and_evaluate` runs :func:`smcjax.studies.tune.tune` on training draws (seed ``seed``), then
 simulates the *initial* (paper) gains and the tuned gains on held-out draws (seed
 ``heldout_seed``, by default on the paper's full horizon and integrator) and writes into ``out``:
 
 * ``tuning.json``: settings, initial and tuned gains, the ``smcjax run``/``smcjax sweep`` command
   lines that reuse them, the loss curve, seconds per optimisation step, peak memory, and
   before/after metrics on the held-out draws (per draw and reduced);
-* ``loss_curve.png``, ``error_bands.png`` (min–max band of e_i(t) over held-out draws).
+* with ``figures``: ``loss_curve.png``, ``error_bands.png`` (min–max band of e_i(t) over
+  held-out draws).
 """
 
 from __future__ import annotations
 
 import os
 import time
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 
 import jax.numpy as jnp
 import numpy as np
 
-from smcjax.tune import (
+from smcjax._io import write_json
+from smcjax.errors import ConfigError
+from smcjax.studies.tune import (
     LOSS_TERMS,
     LossSpec,
     combine_loss,
@@ -29,6 +32,7 @@ from smcjax.tune import (
     sample_draws,
     tune,
 )
+from smcjax.systems import get_example
 
 
 def heldout_settings(example, t1=None, dt=None, rtol=None, atol=None) -> dict:
@@ -55,21 +59,21 @@ def _summary(terms: Mapping[str, np.ndarray], spec: LossSpec, scales) -> dict:
 def tune_and_evaluate(system: str, controller_name: str | None = None, *, out: str,
                       draws: int = 8, heldout_draws: int = 16, seed: int = 0,
                       heldout_seed: int | None = None, heldout_sim: Mapping | None = None,
-                      band_points: int = 401, log=print, **tune_kwargs) -> dict:
+                      band_points: int = 401, log=print, figures: Callable | None = None,
+                      **tune_kwargs) -> dict:
     """Tune on ``draws`` draws, evaluate initial vs tuned gains on held-out draws, write ``out``.
 
     The held-out loss is normalised by the initial gains' *held-out* means (the horizon may
     differ from training), so the initial gains score objective 1 and effort ratio 1 there; the
-    raw terms are reported too.
+    raw terms are reported too.  ``figures(report, ts, e_initial, e_tuned, out) -> [paths]``
+    draws the figures (the command line passes :func:`smcjax.plots.tuning.save_tuning_figures`).
     """
-    from smcjax.cli import write_json
-    from smcjax.systems import get_example
 
     ex = get_example(system)
     name = controller_name or ex.default_controller
     heldout_seed = seed + 1000 if heldout_seed is None else heldout_seed
     if heldout_seed == seed:
-        raise ValueError("tune: the held-out seed must differ from the training seed")
+        raise ConfigError("tune: the held-out seed must differ from the training seed")
     os.makedirs(out, exist_ok=True)
 
     def progress(step, rec):
@@ -126,28 +130,11 @@ def tune_and_evaluate(system: str, controller_name: str | None = None, *, out: s
         "heldout": {"draws": heldout_draws, "seed": heldout_seed, "sim": sim, "scales": scales,
                     "params": {k: np.asarray(v).tolist() for k, v in hd.items()},
                     **{k: {kk: vv for kk, vv in v.items() if kk != "e"} for k, v in evals.items()}},
-        "coordinates": list(ex.coordinates),
+        "coordinates": list(ex.coordinates), "unit": ex.unit,
     }
     write_json(os.path.join(out, "tuning.json"), report)
     files = [os.path.join(out, "tuning.json")]
-    try:
-        import matplotlib.pyplot as plt
-
-        from smcjax.plots.tuning import plot_error_bands, plot_loss_curve
-
-        fig = plot_loss_curve(report)
-        p = os.path.join(out, "loss_curve.png")
-        fig.savefig(p, dpi=120)
-        plt.close(fig)
-        files.append(p)
-        fig = plot_error_bands(ts, evals["initial"]["e"], evals["tuned"]["e"], ex.coordinates,
-                               ex.unit, title=f"{ex.name} / {name}: held-out draws "
-                                               f"(N={heldout_draws}, seed {heldout_seed})")
-        p = os.path.join(out, "error_bands.png")
-        fig.savefig(p, dpi=120)
-        plt.close(fig)
-        files.append(p)
-    except ImportError as err:  # matplotlib missing: numbers are still written
-        log(f"no figures: {err}")
+    if figures is not None:
+        files += list(figures(report, ts, evals["initial"]["e"], evals["tuned"]["e"], out))
     report["files"] = files
     return report

@@ -15,8 +15,8 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from smcjax.constraints import Constraint
-from smcjax.mechanics import MechanicalSystem
+from smcjax.model.constraints import Constraint
+from smcjax.model.mechanics import MechanicalSystem
 
 
 def symmetric_pinv(G: Float[Array, "p p"], rtol: float | None = None) -> Float[Array, "p p"]:

@@ -33,9 +33,17 @@ import time
 import warnings
 from collections.abc import Callable
 
+import diffrax
+import jax
+import jax.numpy as jnp
 import numpy as np
 
-from smcjax.stability import StepStabilityWarning, dp5_real_stability_limit, spherical_relaxation_rate
+from smcjax._io import write_json
+from smcjax.closedloop.simulate import simulate
+from smcjax.closedloop.stability import StepStabilityWarning, dp5_real_stability_limit, spherical_relaxation_rate
+from smcjax.control.controllers import make_controller
+from smcjax.errors import ConfigError
+from smcjax.systems import get_example
 
 # ---------------------------------------------------------------------------------------------
 # The paper's numbers (Sect. 4) -- kept apart from everything measured.
@@ -59,7 +67,6 @@ TABLE1_RUNS = {"gamma2": "sph-diag", "gamma20": "sph-diag-gamma20", "mu_wide": "
 @dataclasses.dataclass(frozen=True)
 class Settings:
     """Horizons, steps and solver tolerances of one reproduction (``full`` or ``quick``)."""
-
     mode: str = "full"
     sph_t1: float = 10.0
     sph_dt: float = 1e-4  # the paper's fixed step (Sect. 4.1)
@@ -87,10 +94,10 @@ class Settings:
         for name in ("sph_t1", "sph_dt", "sph_stiff_dt", "sph_save_dt", "zoom_dt", "tri_t1",
                      "tri_rtol", "tri_atol", "tri_save_dt"):
             if not getattr(self, name) > 0:
-                raise ValueError(f"Settings.{name} must be > 0, got {getattr(self, name)}")
+                raise ConfigError(f"Settings.{name} must be > 0, got {getattr(self, name)}")
         lo, hi = self.zoom
         if not 0 <= lo < hi <= self.sph_t1:
-            raise ValueError(f"Settings.zoom must satisfy 0 <= start < end <= sph_t1 = "
+            raise ConfigError(f"Settings.zoom must satisfy 0 <= start < end <= sph_t1 = "
                              f"{self.sph_t1}, got {self.zoom}")
 
 
@@ -112,10 +119,7 @@ def _to_numpy(traj) -> dict[str, np.ndarray]:
 
 def _run(name, system, ctrl_name, gains, problem, *, make, setup, save_ts=None, solver=None):
     """One closed-loop run (Eqs. (13), (16)): metrics, saved signals, solver statistics."""
-    import jax
-    import jax.numpy as jnp
 
-    from smcjax.simulate import simulate
 
     controller = make(ctrl_name, gains)
     kw = dict(t1=setup["t1"], dt=setup.get("dt"))
@@ -151,8 +155,6 @@ def spherical_runs(settings: Settings, make: Callable | None = None,
     """The Sect. 4.1 runs: u = 0 (Fig. 4), PID Eq. (57), sign SMC Eq. (30), diagonal SMC Eq. (38)
     with the three gain sets of Table 1 (and the latter two at the paper's step, to record that
     they diverge there)."""
-    from smcjax.controllers import make_controller
-    from smcjax.systems import get_example
 
     make = make_controller if make is None else make
     ex = get_example("spherical-pendulum")
@@ -193,10 +195,7 @@ def triple_runs(settings: Settings, make: Callable | None = None,
                 only: tuple[str, ...] | None = None, log=print) -> dict[str, dict]:
     """The Sect. 4.2 runs: matrix SMC Eq. (47) with Γ = 40, λ_M = 30 (Figs. 24-26) and Γ = 400,
     λ_M = 50 (Figs. 27-29), plus a solver cross-check."""
-    import diffrax
 
-    from smcjax.controllers import make_controller
-    from smcjax.systems import get_example
 
     make = make_controller if make is None else make
     ex = get_example("triple-pendulum")
@@ -318,7 +317,6 @@ def _setup_str(runs, *names):
 def spherical_claims(runs: dict, settings: Settings) -> list[dict]:
     """Fig. 7, 10, 11/8, 12/9, 14, 15, 16/17, 18, Table 1 (Sect. 4.1)."""
     claims = []
-    from smcjax.systems import get_example
 
     ex = get_example("spherical-pendulum")
     ax = ex.coordinates
@@ -765,11 +763,12 @@ def _strip(runs: dict) -> dict:
     return {k: {kk: vv for kk, vv in v.items() if kk != "traj"} for k, v in runs.items()}
 
 
-def reproduce(out: str, settings: Settings | None = None, *, figures: bool = True,
-              log=print) -> dict:
-    """Run every set-up, write figures, Table 1, ``results.json`` and ``REPORT.md`` into ``out``."""
-    import jax
+def reproduce(out: str, settings: Settings | None = None, *,
+              figures: Callable[..., list[str]] | None = None, log=print) -> dict:
+    """Run every set-up, write Table 1, ``results.json`` and ``REPORT.md`` into ``out``.
 
+    ``figures(runs, out, zoom=...) -> [paths]`` draws the paper's figures from the runs (the
+    command line passes :func:`smcjax.plots.paper.paper_figures`; ``None``: no figures)."""
     settings = Settings.full() if settings is None else settings
     os.makedirs(out, exist_ok=True)
     t_start = time.perf_counter()
@@ -781,18 +780,15 @@ def reproduce(out: str, settings: Settings | None = None, *, figures: bool = Tru
     runs = {**sph, **tri}
     claims = spherical_claims(runs, settings) + triple_claims(runs, settings)
     t1 = table1(runs)
-    from smcjax.systems import get_example
 
     ex = get_example("spherical-pendulum")
     hyp_run = runs.get("sph-diag-long") or runs.get("sph-diag")
     hyp = (table1_hypotheses(hyp_run, ex.nominal_params["m"], ex.actual_params["m"])
            if hyp_run is not None and not hyp_run["diverged"] else [])
     fig_files: list[str] = []
-    if figures:
-        from smcjax.plots.paper import paper_figures
-
+    if figures is not None:
         log("figures")
-        fig_files = paper_figures(runs, out, zoom=settings.zoom)
+        fig_files = list(figures(runs, out, zoom=settings.zoom))
     table_md = _write_table1(t1, out) if t1 is not None else ""
     wall = time.perf_counter() - t_start
     results = {
@@ -807,7 +803,6 @@ def reproduce(out: str, settings: Settings | None = None, *, figures: bool = Tru
         "table1_hypotheses": hyp,
         "figures": fig_files,
     }
-    from smcjax.cli import write_json
 
     write_json(os.path.join(out, "results.json"), results)
     with open(os.path.join(out, "REPORT.md"), "w") as f:
@@ -816,28 +811,6 @@ def reproduce(out: str, settings: Settings | None = None, *, figures: bool = Tru
     log(f"{n_ok}/{len(claims)} checks reproduced; wrote {len(fig_files)} figures, table1.csv, "
         f"table1.md, results.json, REPORT.md in {wall:.0f} s")
     return results
-
-
-# ---------------------------------------------------------------------------------------------
-# CLI
-# ---------------------------------------------------------------------------------------------
-
-def add_cli(subparsers) -> None:
-    """``smcjax reproduce [--out DIR] [--quick]``."""
-    p = subparsers.add_parser("reproduce", help="regenerate every figure of Sect. 4, Table 1 and "
-                                                "REPORT.md with verdicts per claim")
-    p.add_argument("--out", default="paper-reproduction", metavar="DIR",
-                   help="output folder (default: paper-reproduction)")
-    p.add_argument("--quick", action="store_true",
-                   help="shorter horizons (spherical 3 s, triple 2 s): a few minutes on 2 cores")
-    p.add_argument("--no-figures", action="store_true", help="skip the PNG files")
-    p.set_defaults(func=_cli)
-
-
-def _cli(args) -> int:
-    settings = Settings.quick() if args.quick else Settings.full()
-    reproduce(args.out, settings, figures=not args.no_figures)
-    return 0
 
 
 __all__ = ["PAPER_TABLE1", "Settings", "reproduce", "spherical_claims", "spherical_runs",

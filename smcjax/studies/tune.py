@@ -62,10 +62,13 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
+import optax
 
 from smcjax.batch import example_builder, simulate_batch
-from smcjax.controllers import controller_gain_keys, make_controller
-from smcjax.uncertainty import DEFAULT_SPREADS, UncertaintySet, check_seed
+from smcjax.control.controllers import controller_gain_keys, make_controller
+from smcjax.errors import ConfigError
+from smcjax.studies.uncertainty import DEFAULT_SPREADS, UncertaintySet, check_seed
+from smcjax.systems import get_example
 
 #: Gains tuned by default for each controller (the issue's B, K, η, ε).
 DEFAULT_TUNED: dict[str, tuple[str, ...]] = {
@@ -78,7 +81,7 @@ DEFAULT_TUNED: dict[str, tuple[str, ...]] = {
 }
 
 #: Relative half-widths of the uniform draws around the nominal parameters: the project's
-#: uncertainty sets (:data:`smcjax.uncertainty.DEFAULT_SPREADS`, shared with ``smcjax sweep``):
+#: uncertainty sets (:data:`smcjax.studies.uncertainty.DEFAULT_SPREADS`, shared with ``smcjax sweep``):
 #: spherical m ±20 %, g ±10 %, C_D ±25 % (a box containing the paper's actual draw m_a = 6,
 #: g_a = 9.81, C_D,a = 0.47, Sect. 4.1); triple ±10 % masses, ±5 % g (Sect. 4.2).
 DRAW_SPREAD = DEFAULT_SPREADS
@@ -101,7 +104,7 @@ def _simulate_draws(build, params, controller, **simulate_kwargs):
     """:func:`smcjax.batch.simulate_batch` on the diffrax path (``jax.vmap`` of ``simulate``).
 
     The diffrax path is the one whose gradients go through ``RecursiveCheckpointAdjoint``; the
-    fixed-step kernel of :mod:`smcjax.fast` is not used here (not shown differentiable).
+    fixed-step kernel of :mod:`smcjax.batch.fixed_step` is not used here (not shown differentiable).
     """
     if "method" in inspect.signature(simulate_batch).parameters:
         simulate_kwargs["method"] = "diffrax"
@@ -113,13 +116,12 @@ def sample_draws(system: str, n: int, seed: int, spread: Mapping[str, float] | N
     """``n`` actual-parameter draws p_j = c_j (1 + f_j ξ_j), ξ_j ~ U(−1, 1), c = nominal.
 
     The same draws as ``smcjax sweep SYSTEM --draws n --seed seed`` (uniform, default spreads):
-    :class:`smcjax.uncertainty.UncertaintySet` draw i depends on (seed, i, j) only.
+    :class:`smcjax.studies.uncertainty.UncertaintySet` draw i depends on (seed, i, j) only.
     """
-    from smcjax.systems import get_example
 
     ex = get_example(system)
     if n < 1:
-        raise ValueError(f"sample_draws: n (the number of draws) must be >= 1, got {n}")
+        raise ConfigError(f"sample_draws: n (the number of draws) must be >= 1, got {n}")
     uset = UncertaintySet(
         names=ex.actual_keys,
         center=dict(ex.nominal_params if nominal is None else nominal),
@@ -157,10 +159,10 @@ class GainParametrisation(eqx.Module):
         allowed = controller_gain_keys(self.controller_name)
         bad = [g for g in self.tuned if g not in allowed]
         if bad:
-            raise ValueError(f"tune: controller {self.controller_name!r} has no gain(s) {bad}; "
+            raise ConfigError(f"tune: controller {self.controller_name!r} has no gain(s) {bad}; "
                              f"its gains are {list(allowed)}")
         if self.max_s_gain is not None and not self.max_s_gain > 0:
-            raise ValueError(f"tune: max_s_gain must be > 0 (or None), got {self.max_s_gain}")
+            raise ConfigError(f"tune: max_s_gain must be > 0 (or None), got {self.max_s_gain}")
 
     @property
     def capped(self) -> bool:
@@ -219,7 +221,7 @@ class GainParametrisation(eqx.Module):
             if self.capped:
                 c = self._s_gain_scale(g) / g["eps"] + g.get("eta", 0.0)
                 if not np.all(c < self.max_s_gain) or not np.all(g.get("eta", 0.0) < 0.5 * self.max_s_gain):
-                    raise ValueError(
+                    raise ConfigError(
                         f"tune: the initial gains have s-gain c = {np.asarray(c).tolist()} (and "
                         f"eta) not below max_s_gain = {self.max_s_gain} (eta < max_s_gain/2); "
                         "raise max_s_gain or start from gains with a larger eps")
@@ -240,7 +242,7 @@ def s_gain(controller_name: str, gains: Mapping[str, float]) -> float:
     elif controller_name == "matrix-smc":
         c = np.asarray(g["lambda_max"]) * np.asarray(g["gamma"]) / np.asarray(g["eps"])
     else:
-        raise ValueError(f"s_gain: defined for diag-smc and matrix-smc, not {controller_name!r}")
+        raise ConfigError(f"s_gain: defined for diag-smc and matrix-smc, not {controller_name!r}")
     return float(np.max(c + np.asarray(g.get("eta", 0.0))))
 
 
@@ -263,19 +265,19 @@ class LossSpec:
     def __post_init__(self):
         bad = sorted(set(self.weights) - set(LOSS_TERMS))
         if bad:
-            raise ValueError(f"loss: unknown term(s) {bad}; choose from {list(LOSS_TERMS)}")
+            raise ConfigError(f"loss: unknown term(s) {bad}; choose from {list(LOSS_TERMS)}")
         if not self.weights or any(not (w >= 0 and math.isfinite(w)) for w in self.weights.values()):
-            raise ValueError(f"loss: weights must be finite and >= 0 (at least one), got {dict(self.weights)}")
+            raise ConfigError(f"loss: weights must be finite and >= 0 (at least one), got {dict(self.weights)}")
         if self.reduce not in ("mean", "cvar"):
-            raise ValueError(f"loss: reduce must be 'mean' or 'cvar', got {self.reduce!r}")
+            raise ConfigError(f"loss: reduce must be 'mean' or 'cvar', got {self.reduce!r}")
         if not 0 <= self.alpha < 1:
-            raise ValueError(f"loss: CVaR alpha must be in [0, 1), got {self.alpha}")
+            raise ConfigError(f"loss: CVaR alpha must be in [0, 1), got {self.alpha}")
         if self.effort_limit is not None and not self.effort_limit > 0:
-            raise ValueError(f"loss: effort_limit must be > 0 or None, got {self.effort_limit}")
+            raise ConfigError(f"loss: effort_limit must be > 0 or None, got {self.effort_limit}")
 
 
 def per_draw_terms(metrics) -> dict[str, jax.Array]:
-    """Σ_i of each loss term per draw, from batched :class:`~smcjax.metrics.Metrics`."""
+    """Σ_i of each loss term per draw, from batched :class:`~smcjax.closedloop.metrics.Metrics`."""
     return {name: jnp.sum(getattr(metrics, field), axis=-1) for name, field in LOSS_TERMS.items()}
 
 
@@ -302,7 +304,6 @@ def combine_loss(terms: Mapping[str, jax.Array], scales: Mapping[str, float], sp
 @dataclasses.dataclass
 class TuningResult:
     """What :func:`tune` returns (all plain Python / NumPy)."""
-
     controller: str
     tuned: tuple[str, ...]
     initial_gains: dict
@@ -322,13 +323,11 @@ def _to_py(x):
 
 
 def _optimizer(name: str, lr: float):
-    import optax
-
     if not lr > 0:
-        raise ValueError(f"tune: lr must be > 0, got {lr}")
+        raise ConfigError(f"tune: lr must be > 0, got {lr}")
     table = {"adam": optax.adam, "sgd": optax.sgd, "adamw": optax.adamw, "rmsprop": optax.rmsprop}
     if name not in table:
-        raise ValueError(f"tune: unknown optimizer {name!r}; choose one of {list(table)}")
+        raise ConfigError(f"tune: unknown optimizer {name!r}; choose one of {list(table)}")
     return table[name](lr)
 
 
@@ -338,7 +337,6 @@ def make_batch_loss(system: str, param: GainParametrisation, spec: LossSpec, sca
 
     Not jitted; wrap with ``jax.jit(jax.value_and_grad(loss, has_aux=True))``.
     """
-    from smcjax.systems import get_example
 
     build = example_builder(get_example(system))
     sim_kwargs = dict(sim_kwargs)
@@ -355,12 +353,10 @@ def make_batch_loss(system: str, param: GainParametrisation, spec: LossSpec, sca
 
 def reference_scales(system: str, controller_name: str, gains, draws, sim_kwargs) -> dict:
     """Batch means of the loss terms for ``gains`` (the normalisation; also 'before' numbers)."""
-    from smcjax.systems import get_example
-
     res = _simulate_draws(example_builder(get_example(system)), draws,
                           make_controller(controller_name, gains), **sim_kwargs)
     if bool(jnp.any(res.diverged)):
-        raise ValueError("tune: the initial gains diverge on some training draws; "
+        raise ConfigError("tune: the initial gains diverge on some training draws; "
                          "choose a smaller dt or other initial gains")
     terms = per_draw_terms(res.metrics)
     return {k: float(jnp.mean(v)) for k, v in terms.items()}
@@ -395,18 +391,16 @@ def tune(
     of θ.  A step whose loss or gradient is not finite (a draw diverged) is rejected and the
     learning rate halved.  Returns the best gains seen (lowest training loss).
     """
-    import optax
 
-    from smcjax.systems import get_example
 
     ex = get_example(system)
     name = controller_name or ex.default_controller
     spec = LossSpec() if loss is None else loss
     tuned = tuple(DEFAULT_TUNED.get(name, ()) if tuned is None else tuned)
     if not tuned:
-        raise ValueError(f"tune: nothing to tune for controller {name!r}")
+        raise ConfigError(f"tune: nothing to tune for controller {name!r}")
     if steps < 0:
-        raise ValueError(f"tune: steps must be >= 0, got {steps}")
+        raise ConfigError(f"tune: steps must be >= 0, got {steps}")
     init = {**ex.gains.get(name, {}), **dict(initial_gains or {})}
     fixed = {k: float(v) for k, v in init.items() if k not in tuned}
     param = GainParametrisation(name, tuned, fixed, max_s_gain)
@@ -414,7 +408,7 @@ def tune(
     n = ex.problem().n
     for k in per_coordinate:
         if k not in ("b", "k") or k not in tuned:
-            raise ValueError(f"tune: per_coordinate gains must be tuned 'b'/'k', got {k!r}")
+            raise ConfigError(f"tune: per_coordinate gains must be tuned 'b'/'k', got {k!r}")
         theta[k] = jnp.broadcast_to(theta[k], (n,))
     start_gains = {k: _to_py(v) for k, v in param.gains(theta).items()}
     draw_params = sample_draws(ex.name, draws, seed)
@@ -480,8 +474,6 @@ def tune(
 def evaluate(system: str, controller_name: str, gains: Mapping, draws, *, save_ts=None,
              **sim_kwargs):
     """Forward-only batch simulation for held-out evaluation: (per-draw terms, result)."""
-    from smcjax.systems import get_example
-
     res = _simulate_draws(example_builder(get_example(system)), draws,
                           make_controller(controller_name, dict(gains)), save_ts=save_ts,
                           **sim_kwargs)
@@ -514,100 +506,3 @@ TRAINING_DEFAULTS: dict[str, dict] = {
 }
 
 
-def parse_loss_option(items: Sequence[str] | None) -> dict[str, float]:
-    """``["ise", "effort=0.1"]`` -> ``{"ise": 1.0, "effort": 0.1}`` (a bare name has weight 1)."""
-    out: dict[str, float] = {}
-    for item in items or []:
-        for part in item.split(","):
-            key, sep, val = part.strip().partition("=")
-            if key not in LOSS_TERMS:
-                raise ValueError(f"--loss: unknown term {key!r}; choose from {', '.join(LOSS_TERMS)}")
-            try:
-                out[key] = float(val) if sep else 1.0
-            except ValueError:
-                raise ValueError(f"--loss {key}: {val!r} is not a number") from None
-    return out or {"ise": 1.0}
-
-
-def add_cli(subparsers) -> None:
-    """``smcjax tune SYSTEM [--controller NAME] [--draws N] [--steps K] [--optimizer adam --lr X]
-    [--loss TERM[=W] ...] [--seed S] [--out DIR]``."""
-    from smcjax.cli import add_problem_options
-
-    p = subparsers.add_parser(
-        "tune", help="tune controller gains by gradients over uncertain draws (optax)",
-        description="Tune B, K, eta, eps (Eqs. (23), (32), (37)) by jax.grad through the closed "
-                    "loop over a batch of uncertain draws; compare with the paper's gains on "
-                    "held-out draws.  --t1/--dt set the TRAINING horizon/step; held-out runs use "
-                    "the paper's set-up unless --heldout-t1 is given.  --gain sets initial gains.")
-    add_problem_options(p)
-    p.add_argument("--draws", type=int, default=8, metavar="N", help="training draws (default 8)")
-    p.add_argument("--steps", type=int, default=30, metavar="K", help="optimiser steps (default 30)")
-    p.add_argument("--optimizer", default="adam", choices=["adam", "adamw", "sgd", "rmsprop"])
-    p.add_argument("--lr", type=float, default=0.1, help="learning rate in θ = log-gain units")
-    p.add_argument("--loss", action="append", metavar="TERM[=W]", default=[],
-                   help=f"loss term and weight, repeatable or comma-separated; terms: "
-                        f"{', '.join(LOSS_TERMS)} (default ise)")
-    p.add_argument("--reduce", choices=["mean", "cvar"], default="mean",
-                   help="reduction over draws (default mean)")
-    p.add_argument("--cvar-alpha", type=float, default=0.75, help="CVaR level α (default 0.75)")
-    p.add_argument("--effort-limit", default="1.0",
-                   help="constraint ΔE <= LIMIT * ΔE(initial gains) (Eq. (58)); 'none' disables")
-    p.add_argument("--tune", default=None, metavar="NAMES",
-                   help="comma-separated gains to tune (default: b,k,eps,eta for the SMCs)")
-    p.add_argument("--per-coordinate", default="", metavar="NAMES",
-                   help="tune these of b,k entry by entry (diag of B, K); no --gain command then")
-    p.add_argument("--max-s-gain", default=None,
-                   help="cap c = Γ/(ε μ_m)+η (Eq. (38)) or λ_M Γ/ε+η (Eq. (47)); 'none' = no cap")
-    p.add_argument("--checkpoints", type=int, default=None,
-                   help="RecursiveCheckpointAdjoint checkpoints (default: diffrax's)")
-    p.add_argument("--seed", type=int, default=0, help="training-draw seed")
-    p.add_argument("--heldout-draws", type=int, default=16)
-    p.add_argument("--heldout-seed", type=int, default=None, help="default SEED + 1000")
-    p.add_argument("--heldout-t1", type=float, default=None, help="default: the paper's t1")
-    p.add_argument("--out", default=None, metavar="DIR", help="default tune-SYSTEM-CONTROLLER")
-    p.set_defaults(func=_cli)
-
-
-def _cli(args) -> int:
-    from smcjax.cli import make_solver, parse_key_values
-    from smcjax.systems import get_example
-    from smcjax.tuning_run import tune_and_evaluate
-
-    ex = get_example(args.system)
-    name = args.controller or ex.default_controller
-    if args.actual:
-        raise ValueError("tune: --actual is not used (actual parameters are drawn); "
-                         "see --draws/--seed")
-    if args.rtol is not None or args.atol is not None:
-        raise ValueError("tune: training uses a fixed step; give --dt, not --rtol/--atol")
-    d = TRAINING_DEFAULTS.get(ex.name, {})
-    t1 = d.get("t1", 1.0) if args.t1 is None else args.t1
-    dt = d.get("dt", 1e-4) if args.dt is None else args.dt
-    cap_arg = args.max_s_gain
-    if cap_arg is None:
-        cap = d.get("max_s_gain") if name in ("diag-smc", "matrix-smc") else None
-    else:
-        cap = None if str(cap_arg).lower() == "none" else float(cap_arg)
-    limit = None if str(args.effort_limit).lower() == "none" else float(args.effort_limit)
-    spec = LossSpec(weights=parse_loss_option(args.loss), reduce=args.reduce,
-                    alpha=args.cvar_alpha, effort_limit=limit)
-    tuned = None if args.tune is None else tuple(s.strip() for s in args.tune.split(",") if s.strip())
-    per = tuple(s.strip() for s in args.per_coordinate.split(",") if s.strip())
-    out = args.out or f"tune-{ex.name}-{name}"
-    rep = tune_and_evaluate(
-        ex.name, name, out=out, draws=args.draws, heldout_draws=args.heldout_draws,
-        seed=args.seed, heldout_seed=args.heldout_seed,
-        heldout_sim=None if args.heldout_t1 is None else dict(t1=args.heldout_t1),
-        steps=args.steps, optimizer=args.optimizer, lr=args.lr, loss=spec, tuned=tuned,
-        initial_gains=parse_key_values(args.gain, "--gain"), max_s_gain=cap, t1=t1, dt=dt,
-        checkpoints=args.checkpoints, per_coordinate=per, solver=make_solver(args.solver))
-    tr = rep["training"]
-    print(f"{tr['seconds_per_step']:.2f} s per optimisation step (compile {tr['compile_seconds']:.1f} s), "
-          f"peak RSS {tr['peak_rss_mb']:.0f} MB")
-    print("tuned gains:", rep["gains"])
-    if rep["run_command"]:
-        print(rep["run_command"])
-    for f in rep["files"]:
-        print(f"wrote {f}")
-    return 0

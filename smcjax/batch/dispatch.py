@@ -5,12 +5,12 @@
 :class:`TrackingProblem` per draw with ``build(params_i)`` and simulates it with one controller
 (or with a batch of controllers when ``batch_controller=True``).
 
-Two integration paths give the same :class:`~smcjax.metrics.Metrics`:
+Two integration paths give the same :class:`~smcjax.closedloop.metrics.Metrics`:
 
 * ``method="diffrax"``: ``jax.vmap`` of :func:`smcjax.simulate.simulate` (any diffrax solver,
   adaptive steps, saved trajectories, diffrax adjoints);
 * ``method="fixed-step"``: the batched fixed-step explicit Runge–Kutta kernel of
-  :mod:`smcjax.fast` (the sweep path: several times faster per draw);
+  :mod:`smcjax.batch.fixed_step` (the sweep path: several times faster per draw);
 * ``method="auto"`` (default): the kernel whenever the request is a fixed-step explicit RK
   integration without ``save_ts``/``stepsize_controller``/``rtol``/``adjoint``, else diffrax.
 """
@@ -22,8 +22,12 @@ from typing import Any
 
 import equinox as eqx
 
-from smcjax.controllers import Controller
-from smcjax.simulate import SimulationResult, TrackingProblem, simulate
+from smcjax.batch.fixed_step import simulate_fixed_step_batch_from_params
+from smcjax.closedloop.simulate import SimulationResult, simulate
+from smcjax.closedloop.tableau import fixed_grid_steps, tableau_of
+from smcjax.control.controllers import Controller
+from smcjax.errors import ConfigError
+from smcjax.model.problem import TrackingProblem
 
 METHODS = ("auto", "diffrax", "fixed-step")
 
@@ -36,8 +40,6 @@ _KERNEL_ONLY = frozenset({"unroll", "chunk_size", "checkpoint_every", "lower_lin
 
 def fixed_step_eligible(simulate_kwargs: dict) -> tuple[bool, str]:
     """Whether ``simulate_batch(..., **kwargs)`` can use the fixed-step kernel, and why not."""
-    from smcjax.fast import fixed_grid_steps, tableau_of
-
     extra = sorted(k for k, v in simulate_kwargs.items() if k not in _FAST_KWARGS and v is not None)
     if extra:
         return False, f"options {', '.join(extra)} need diffrax"
@@ -72,32 +74,30 @@ def simulate_batch(
     ``method``: ``"auto"`` (default), ``"diffrax"`` or ``"fixed-step"`` (see the module
     docstring).  The fixed-step kernel also accepts ``unroll`` (steps per loop iteration),
     ``chunk_size`` (draws per compiled call) and ``checkpoint_every`` (steps per gradient
-    checkpoint); see :func:`smcjax.fast.simulate_fixed_step_batch`.
+    checkpoint); see :func:`smcjax.batch.fixed_step.simulate_fixed_step_batch`.
 
     A draw that diverges is flagged in ``result.diverged[i]`` and does not affect the others
     (each draw is an independent lane).
     """
     if method not in METHODS:
-        raise ValueError(
+        raise ConfigError(
             f"simulate_batch: method must be one of {', '.join(METHODS)}, got {method!r}"
         )
     if method == "auto":
         ok, _ = fixed_step_eligible(simulate_kwargs)
         method = "fixed-step" if ok else "diffrax"
     if method == "fixed-step":
-        from smcjax.fast import simulate_fixed_step_batch_from_params
-
         kw = dict(simulate_kwargs)
         kw.pop("max_steps", None)
         ok, why = fixed_step_eligible(simulate_kwargs)
         if not ok:
-            raise ValueError(f"simulate_batch(method='fixed-step'): {why}")
+            raise ConfigError(f"simulate_batch(method='fixed-step'): {why}")
         return simulate_fixed_step_batch_from_params(
             build, params, controller, batch_controller=batch_controller, **kw
         )
     bad = sorted(_KERNEL_ONLY & set(simulate_kwargs))
     if bad:
-        raise ValueError(
+        raise ConfigError(
             f"simulate_batch(method='diffrax'): {', '.join(bad)} only apply to 'fixed-step'"
         )
     ctrl_axis = 0 if batch_controller else None

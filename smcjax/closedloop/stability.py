@@ -43,7 +43,16 @@ import math
 import warnings
 from collections.abc import Mapping
 
+import diffrax
+import equinox as eqx
+import jax
+import jax.numpy as jnp
 import numpy as np
+
+from smcjax._validation import is_concrete
+from smcjax.closedloop.tableau import tableau_of
+from smcjax.control.controllers import CONTROLLERS, BoundaryLayerSMC, SignSMC, SuperTwistingSMC
+from smcjax.errors import ConfigError
 
 #: a suggested step is this fraction of the largest stable one
 SAFETY = 0.8
@@ -68,22 +77,20 @@ def _full_matrix(tab) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _tableau(solver):
-    from smcjax.fast import tableau_of
-
     if solver is not None and hasattr(solver, "stages") and hasattr(solver, "a"):
-        return solver  # already a smcjax.fast.Tableau
+        return solver  # already a smcjax.closedloop.tableau.Tableau
     return tableau_of(solver)
 
 
 def stability_polynomial(solver=None) -> np.ndarray:
     """Coefficients (ascending powers) of R(z) = 1 + Σ_{k=1}^{s} z^k bᵀA^{k−1}1 of an explicit RK.
 
-    ``solver``: an explicit diffrax solver (default Dopri5) or a :class:`smcjax.fast.Tableau`.
+    ``solver``: an explicit diffrax solver (default Dopri5) or a :class:`smcjax.closedloop.tableau.Tableau`.
     Raises ``ValueError`` for a solver without an explicit Butcher tableau (implicit, IMEX).
     """
     tab = _tableau(solver)
     if tab is None:
-        raise ValueError(
+        raise ConfigError(
             f"stability_polynomial: {type(solver).__name__} has no explicit Butcher tableau "
             "(implicit and IMEX solvers are A-stable in their implicit part)"
         )
@@ -127,14 +134,12 @@ def real_stability_limit(solver=None) -> float:
     s = len(c) - 1
     x = _first_exit(lambda xs: amplification(c, -xs), 2.0 * s * s + 2.0)
     if not math.isfinite(x):
-        raise ValueError("real_stability_limit: |R(z)| <= 1 on the whole scanned negative axis")
+        raise ConfigError("real_stability_limit: |R(z)| <= 1 on the whole scanned negative axis")
     return -x
 
 
 def dp5_real_stability_limit() -> float:
     """The negative real z where |R(z)| = 1 for Dormand–Prince 5 (≈ −3.307)."""
-    import diffrax
-
     return real_stability_limit(diffrax.Dopri5())
 
 
@@ -172,8 +177,6 @@ def max_stable_step(eigenvalues, solver=None) -> float:
 
 
 def _no_linear_rate(controller) -> str | None:
-    from smcjax.controllers import BoundaryLayerSMC, SignSMC, SuperTwistingSMC
-
     if isinstance(controller, SignSMC) and not isinstance(controller, BoundaryLayerSMC):
         return ("sign-smc (Eq. (30)) switches with sgn(s): no linear rate exists, a fixed step "
                 "gives chattering of amplitude ~ h K_i (Eq. (31)) at any step size")
@@ -185,9 +188,6 @@ def _no_linear_rate(controller) -> str | None:
 
 def _feedback_jacobians(controller, M, M_inv):
     """(N_P, N_I, N_D) = ∂u/∂(e, ∫e, ė) at e = ė = ∫e = 0 for one (n, n) mass matrix (JAX arrays)."""
-    import jax
-    import jax.numpy as jnp
-
     n = M.shape[-1]
     z = controller.init_state(n).astype(M.dtype)
     zero = jnp.zeros(n, M.dtype)
@@ -205,9 +205,6 @@ def acceleration_gains(controller, M, M_inv) -> tuple[np.ndarray, np.ndarray, np
     (D_i = μ_m at s = 0); for Eq. (47) they are M⁻¹ G_P, M⁻¹ G_I, M⁻¹ G_D with Eq. (48).
     ``M``, ``M_inv`` may carry leading batch axes (one set of gains per configuration).
     """
-    import jax
-    import jax.numpy as jnp
-
     M = jnp.asarray(M)
     M_inv = jnp.asarray(M_inv)
 
@@ -247,19 +244,16 @@ def _corners(bounds: Mapping[str, tuple[float, float]] | None) -> list[dict[str,
     for k in names:
         lo, hi = bounds[k]
         if not (np.isfinite(lo) and np.isfinite(hi) and lo <= hi):
-            raise ValueError(f"bounds[{k!r}] must be a finite (low, high) pair with low <= high, "
+            raise ConfigError(f"bounds[{k!r}] must be a finite (low, high) pair with low <= high, "
                              f"got {bounds[k]!r}")
     vals = [sorted({float(bounds[k][0]), float(bounds[k][1])}) for k in names]
     return [dict(zip(names, combo, strict=True)) for combo in itertools.product(*vals)]
 
 
 def _with_params(system, params: Mapping[str, float]):
-    import equinox as eqx
-    import jax.numpy as jnp
-
     for k, v in params.items():
         if not hasattr(system, k):
-            raise ValueError(f"bounds: the actual system {type(system).__name__} has no parameter {k!r}")
+            raise ConfigError(f"bounds: the actual system {type(system).__name__} has no parameter {k!r}")
         old = getattr(system, k)
         system = eqx.tree_at(lambda s, k=k: getattr(s, k), system, jnp.asarray(v, jnp.result_type(old)))
     return system
@@ -267,9 +261,6 @@ def _with_params(system, params: Mapping[str, float]):
 
 def _linear_data_impl(nominal, actuals, controller, qs, qcs, t):
     """M_a⁻¹(q_c) M(q) per corner and configuration, and the controller's (N_P, N_I, N_D)."""
-    import jax
-    import jax.numpy as jnp
-
     M = jax.vmap(lambda q: nominal.mass_matrix(q, t))(qs)
     M_inv = jax.vmap(lambda q: nominal.inverse_mass_matrix(q, t))(qs)
     NP, NI, ND = jax.vmap(lambda Mi, Mi_inv: _feedback_jacobians(controller, Mi, Mi_inv))(M, M_inv)
@@ -277,16 +268,8 @@ def _linear_data_impl(nominal, actuals, controller, qs, qcs, t):
     return G, NP, NI, ND
 
 
-def _linear_data(*args):
-    import equinox as eqx
-
-    global _LINEAR_DATA_JIT
-    if _LINEAR_DATA_JIT is None:
-        _LINEAR_DATA_JIT = eqx.filter_jit(_linear_data_impl)
-    return _LINEAR_DATA_JIT(*args)
-
-
-_LINEAR_DATA_JIT = None
+#: compiled once per process (equinox caches the compilation by argument structure)
+_linear_data = eqx.filter_jit(_linear_data_impl)
 
 
 def closed_loop_eigenvalues(problem, controller, *, bounds=None, configurations=None):
@@ -298,20 +281,18 @@ def closed_loop_eigenvalues(problem, controller, *, bounds=None, configurations=
     Returns ``(eigs, worst)``: an array (cases, 3n) of eigenvalues and the case with the fastest
     mode (``{"params": ..., "configuration": ..., "eigenvalue": ...}``).
     """
-    import jax.numpy as jnp
-
     q0 = np.asarray(problem.q0, dtype=float)
     qc0 = np.asarray(problem.actual_initial_state()[0], dtype=float)
     n = q0.shape[0]
     if isinstance(configurations, str):
         if configurations != "angles":
-            raise ValueError(f"configurations must be an array or 'angles', got {configurations!r}")
+            raise ConfigError(f"configurations must be an array or 'angles', got {configurations!r}")
         configurations = np.random.default_rng(0).uniform(-np.pi, np.pi, (N_ANGLE_SAMPLES, n))
     qs, qcs = [q0], [qc0]
     if configurations is not None:
         arr = np.atleast_2d(np.asarray(configurations, dtype=float))
         if arr.ndim != 2 or arr.shape[-1] != n:
-            raise ValueError(f"configurations must have shape (k, {n}), got {arr.shape}")
+            raise ConfigError(f"configurations must have shape (k, {n}), got {arr.shape}")
         qs += list(arr)
         qcs += list(arr)
     qs, qcs = jnp.asarray(np.stack(qs)), jnp.asarray(np.stack(qcs))
@@ -394,8 +375,6 @@ class StabilityReport:
 
 
 def _controller_name(controller) -> str:
-    from smcjax.controllers import CONTROLLERS
-
     for name, cls in CONTROLLERS.items():
         if type(controller) is cls:
             return name
@@ -409,17 +388,15 @@ def check_step(target, controller, dt: float | None, solver=None, *, bounds=None
     * ``target``: a :class:`~smcjax.simulate.TrackingProblem` or a paper example
       (:class:`~smcjax.systems.registry.PaperExample`, its paper actual system).
     * ``bounds``: ``{parameter: (low, high)}`` of the actual system (e.g. the masses of an
-      uncertainty set, :meth:`smcjax.uncertainty.UncertaintySet.bounds`); every corner of the box
+      uncertainty set, :meth:`smcjax.studies.uncertainty.UncertaintySet.bounds`); every corner of the box
       is evaluated.  ``configurations``: extra configurations q (shape (k, n)) besides q₀.
     * ``solver``: a diffrax solver (default Dopri5).  ``dt``: the fixed step (``None`` = adaptive,
       not assessed).
     """
     if not 0 < safety <= 1:
-        raise ValueError(f"check_step: safety must lie in (0, 1], got {safety}")
+        raise ConfigError(f"check_step: safety must lie in (0, 1], got {safety}")
     if dt is not None and not dt > 0:
-        raise ValueError(f"check_step: dt must be > 0, got {dt}")
-    import diffrax
-
+        raise ConfigError(f"check_step: dt must be > 0, got {dt}")
     solver = diffrax.Dopri5() if solver is None else solver
     problem = target.problem() if hasattr(target, "problem") and callable(target.problem) else target
     cname = _controller_name(controller)
@@ -458,9 +435,7 @@ def check_step(target, controller, dt: float | None, solver=None, *, bounds=None
 
 
 def _is_concrete_tree(*trees) -> bool:
-    import jax
-
-    return not any(isinstance(x, jax.core.Tracer) for t in trees for x in jax.tree_util.tree_leaves(t))
+    return all(is_concrete(x) for t in trees for x in jax.tree_util.tree_leaves(t))
 
 
 def warn_if_unstable(problem, controller, dt, solver, *, stacklevel: int = 3) -> StabilityReport | None:
@@ -472,47 +447,10 @@ def warn_if_unstable(problem, controller, dt, solver, *, stacklevel: int = 3) ->
         return None
     try:
         report = check_step(problem, controller, dt, solver)
-    except ValueError:
+    except ConfigError:
         return None
     if report.stable is False:
         warnings.warn(report.message(), StepStabilityWarning, stacklevel=stacklevel)
-    return report
-
-
-def cli_guard(args, settings: dict) -> StabilityReport | None:
-    """``smcjax run``/``sweep``: refuse (``ValueError`` -> exit code 2) an unstable fixed step.
-
-    For ``sweep`` (``args.draws``) the worst case is taken over the uncertainty box of the draws
-    (``--spread``/``--dist``/``--actual``); ``--force`` turns the refusal into a warning.
-    """
-    import sys
-
-    sim = settings["sim"]
-    if "rtol" in sim or sim.get("dt") is None:
-        return None
-    ex, controller = settings["example"], settings["controller"]
-    bounds = None
-    # angle coordinates: M_a(q) changes along the motion, so take the worst case over the torus
-    configurations = "angles" if getattr(ex, "unit", None) == "rad" else None
-    if getattr(args, "draws", None) is not None:
-        from smcjax.cli import parse_key_values
-        from smcjax.uncertainty import DEFAULT_SPREADS, UncertaintySet
-
-        spread = parse_key_values(getattr(args, "spread", []), "--spread") or DEFAULT_SPREADS.get(ex.name, {})
-        center = {**ex.nominal_params, **parse_key_values(args.actual, "--actual")}
-        uset = UncertaintySet(ex.actual_keys, center, spread, getattr(args, "dist", "uniform"))
-        bounds = uset.bounds()
-        problem = ex.problem(actual=center)
-    else:
-        problem = settings["problem"]
-    report = check_step(problem, controller, sim["dt"], sim["solver"], bounds=bounds,
-                        configurations=configurations)
-    if report.stable is False:
-        if getattr(args, "force", False):
-            print(f"warning: {report.message()} (--force: running anyway)", file=sys.stderr)
-            warnings.filterwarnings("ignore", category=StepStabilityWarning)
-        else:
-            raise ValueError(report.message() + " Pass --force to run anyway.")
     return report
 
 
@@ -524,7 +462,6 @@ __all__ = [
     "amplification",
     "check_step",
     "closed_loop_eigenvalues",
-    "cli_guard",
     "dp5_real_stability_limit",
     "error_dynamics_matrix",
     "max_stable_step",

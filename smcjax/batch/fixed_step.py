@@ -3,7 +3,7 @@
 ``simulate_fixed_step_batch(problems, controller, ...)`` integrates a *batch* of closed loops
 (nominal Eq. (13) + actual Eq. (16) + ∫e + the quadratures ΔE_i = ∫|u_i| dt of Eq. (58) and
 ∫e_i² dt) with an explicit Runge–Kutta method on a fixed grid, as one ``lax.fori_loop`` over a
-vectorised step.  It gives the same :class:`~smcjax.metrics.Metrics` as
+vectorised step.  It gives the same :class:`~smcjax.closedloop.metrics.Metrics` as
 ``jax.vmap(simulate)`` with ``diffrax.ConstantStepSize`` (the reference path), but
 
 * it carries only the dynamic states and the running monitors (no diffrax bookkeeping, no
@@ -12,7 +12,7 @@ vectorised step.  It gives the same :class:`~smcjax.metrics.Metrics` as
   7th stage f(t_{k+1}, y_{k+1}) doubling as the monitors' signals (max|e|, max|ė|, max|u|,
   Σ|u_{k+1} − u_k|, max‖δq̈‖∞ of Eq. (20)); diffrax's ``MonitoredSolver`` spends a 7th;
 * with ``lower_linalg`` (default) the per-draw step is *scalarised*
-  (:func:`smcjax._simd._scalar_eval`): the carry is a struct of arrays, one (N,) vector per
+  (:func:`smcjax.batch._lowering.scalarize._scalar_eval`): the carry is a struct of arrays, one (N,) vector per
   scalar of the state, and the loop body holds only elementwise operations on such vectors
   (data movement resolved at trace time, small matrix algebra unrolled, structural zeros such
   as the off-diagonal of M = m I dropped), with a fusion barrier between Runge–Kutta stages;
@@ -28,83 +28,28 @@ other lanes (nothing reduces across the draw axis).
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import math
 
-import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from smcjax._simd import _obj, _scalar_eval, lower_small_linalg
-from smcjax.controllers import Controller
-from smcjax.metrics import Metrics
-from smcjax.simulate import (
+from smcjax.batch._lowering.scalarize import _obj, _scalar_eval, lower_small_linalg
+from smcjax.closedloop.metrics import Metrics
+from smcjax.closedloop.signals import (
+    DYNAMIC_FIELDS,
     ClosedLoopState,
-    SimulationResult,
-    TrackingProblem,
-    _update_monitors,
     closed_loop_signals,
     initial_state,
+    update_monitors,
 )
-
-
-@dataclasses.dataclass(frozen=True)
-class Tableau:
-    """An explicit Butcher tableau (c, A strictly lower, b); ``fsal`` when A's last row is b."""
-
-    name: str
-    c: tuple[float, ...]  # nodes of stages 2..s
-    a: tuple[tuple[float, ...], ...]  # rows of stages 2..s
-    b: tuple[float, ...]
-    fsal: bool
-
-    @property
-    def stages(self) -> int:
-        return len(self.b)
-
-
-def tableau_of(solver) -> Tableau | None:
-    """The Butcher tableau of an explicit diffrax solver (``None`` if it has none).
-
-    Supports every :class:`diffrax.AbstractERK` (Dopri5, Tsit5, Bosh3, Heun, Midpoint, Ralston,
-    Dopri8, ...) and :class:`diffrax.Euler`.  Implicit or IMEX solvers return ``None``.
-    """
-    if solver is None:
-        solver = diffrax.Dopri5()
-    if type(solver) is diffrax.Euler:
-        return Tableau("Euler", (), (), (1.0,), False)
-    if not isinstance(solver, diffrax.AbstractERK):
-        return None
-    tab = solver.tableau
-    if not isinstance(tab, diffrax.ButcherTableau):  # e.g. multi-tableau (IMEX) solvers
-        return None
-    if getattr(tab, "c1", 0.0) != 0.0:
-        return None
-    a = tuple(tuple(float(x) for x in row) for row in tab.a_lower)
-    b = tuple(float(x) for x in tab.b_sol)
-    fsal = bool(tab.fsal) and len(a) > 0 and np.allclose(a[-1], b[:-1], rtol=0, atol=0) \
-        and b[-1] == 0.0
-    return Tableau(type(solver).__name__, tuple(float(x) for x in tab.c), a, b, fsal)
-
-
-def fixed_grid_steps(t0: float, t1: float, dt: float) -> int:
-    """Number of steps of diffrax's ConstantStepSize grid t_k = t₀ + k h (last step clipped).
-
-    diffrax ends the integration at the first t_k > t₁ − 1e-10 (its float64 clipping
-    tolerance), so n = ⌊(t₁ − t₀ − 1e-10)/h⌋ + 1.
-    """
-    if not dt > 0:
-        raise ValueError(f"fixed-step integration needs dt > 0, got dt = {dt}")
-    if not t1 > t0:
-        raise ValueError(f"need t1 > t0 = {t0}, got t1 = {t1}")
-    return int(math.floor((t1 - t0 - 1e-10) / dt)) + 1
-
-
-# The dynamic part of the state (integrated); the monitors are updated after each step.
-_DYN = ("q", "qd", "qc", "qcd", "e_int", "ctrl", "control_cost", "ise")
+from smcjax.closedloop.simulate import SimulationResult
+from smcjax.closedloop.tableau import Tableau, fixed_grid_steps, tableau_of
+from smcjax.control.controllers import Controller
+from smcjax.errors import ConfigError
+from smcjax.model.problem import TrackingProblem
 
 
 def _lane_rhs(problem, controller, t, dyn):
@@ -139,7 +84,7 @@ def build_batch(build, params):
     """
     leaves = jax.tree_util.tree_leaves(params)
     if not leaves:
-        raise ValueError("simulate_batch: params has no array leaves to batch over")
+        raise ConfigError("simulate_batch: params has no array leaves to batch over")
     size = int(jnp.shape(leaves[0])[0])
     problems = eqx.filter_vmap(build)(params)
     bigger = jax.tree_util.tree_map(
@@ -168,7 +113,7 @@ def _fusion_barrier(pred, tree):
 def _lane_step(problem, controller, k, carry, *, tab: Tableau, n, t0, t1, dt, barrier=True,
                rhs=_lane_rhs):
     """One step of one draw: (dyn, monitors, k₁) at t_k -> the same at t_{k+1} (``rhs``: the
-    per-draw right-hand side, e.g. wrapped in :func:`smcjax._simd.lower_small_linalg`)."""
+    per-draw right-hand side, e.g. wrapped in :func:`smcjax.batch._lowering.scalarize.lower_small_linalg`)."""
     dyn, mon, k1 = carry
     dtype = dyn[0].dtype
     kf = k.astype(dtype)
@@ -190,7 +135,7 @@ def _lane_step(problem, controller, k, carry, *, tab: Tableau, n, t0, t1, dt, ba
     else:
         dyn1 = _axpy(dyn, h, tab.b, ks)
         k_next, sig = rhs(problem, controller, tn, dyn1)
-    return dyn1, _update_monitors(mon, sig), k_next
+    return dyn1, update_monitors(mon, sig), k_next
 
 
 def _pack(scalars, shape):
@@ -205,7 +150,7 @@ def _soa_step(problems, axes, controller, ctrl_axis, carry0, step_kw):
     """The step as a function of a struct-of-arrays carry (one (N,) vector per scalar).
 
     The per-draw step is traced once and evaluated scalar by scalar
-    (:func:`smcjax._simd._scalar_eval`), then vmapped: the loop body holds only elementwise
+    (:func:`smcjax.batch._lowering.scalarize._scalar_eval`), then vmapped: the loop body holds only elementwise
     operations on (N,) vectors (no (3, N) slices, concatenations, transposes or small batched
     matrices), which XLA fuses into a few loops.  Returns ``(step, scalars0, unpack)``.
     """
@@ -294,7 +239,7 @@ def _kernel(problems, axes, controller, ctrl_axis, t1, dt, tab: Tableau, unroll,
     dtype = y0.q.dtype
     step_kw = dict(tab=tab, n=n, t0=t0, t1=t1, dt=dt)
     if scalarize and lower_linalg:
-        dyn0 = tuple(getattr(y0, f) for f in _DYN)
+        dyn0 = tuple(getattr(y0, f) for f in DYNAMIC_FIELDS)
         k1_0, _ = eqx.filter_vmap(_lane_rhs, in_axes=(axes, ctrl_axis, None, 0))(
             problems, controller, jnp.asarray(t0, dtype), dyn0)
         step, carry, unpack = _soa_step(problems, axes, controller, ctrl_axis,
@@ -305,7 +250,7 @@ def _kernel(problems, axes, controller, ctrl_axis, t1, dt, tab: Tableau, unroll,
         # Draws on the last (contiguous) axis: every per-draw scalar is one unit-stride vector.
         ax = -1 if draws_last else 0
         rhs = eqx.filter_vmap(lane, in_axes=(axes, ctrl_axis, None, ax), out_axes=ax)
-        dyn0 = tuple(jnp.moveaxis(getattr(y0, f), 0, ax) for f in _DYN)
+        dyn0 = tuple(jnp.moveaxis(getattr(y0, f), 0, ax) for f in DYNAMIC_FIELDS)
         mon0 = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, ax), y0.monitors)
         k1_0, _ = rhs(problems, controller, jnp.asarray(t0, dtype), dyn0)
         vstep = eqx.filter_vmap(functools.partial(_lane_step, rhs=lane, barrier=False, **step_kw),
@@ -372,22 +317,22 @@ def simulate_fixed_step_batch(
     tableau is used (default Dormand–Prince 5).  ``unroll``: steps per loop iteration.
     ``checkpoint_every``: steps per gradient checkpoint (bounds reverse-mode memory).
     ``lower_linalg``: evaluate each draw's small matrix algebra elementwise
-    (:func:`smcjax._simd.lower_small_linalg`; ``False`` keeps XLA's batched LAPACK/dot calls).
+    (:func:`smcjax.batch._lowering.scalarize.lower_small_linalg`; ``False`` keeps XLA's batched LAPACK/dot calls).
     Returns a batched :class:`SimulationResult` (no trajectory) with the metrics of
     :func:`smcjax.simulate.simulate` on the same grid.
     """
     tab = tableau_of(solver)
     if tab is None:
-        raise ValueError(
+        raise ConfigError(
             f"fixed-step kernel needs an explicit Runge-Kutta solver, got {type(solver).__name__}; "
             "use method='diffrax' for implicit/IMEX solvers"
         )
     if dt is None:
-        raise ValueError("fixed-step kernel needs a step dt > 0, got dt = None")
+        raise ConfigError("fixed-step kernel needs a step dt > 0, got dt = None")
     fixed_grid_steps(problems.t0, t1, dt)
     for name, v in (("unroll", unroll), ("checkpoint_every", checkpoint_every)):
         if v is not None and (int(v) != v or v < 1):
-            raise ValueError(f"{name} must be a positive integer, got {v!r}")
+            raise ConfigError(f"{name} must be a positive integer, got {v!r}")
     ctrl_axis = 0 if batch_controller else None
     ce = None if checkpoint_every is None else int(checkpoint_every)
     return _kernel(
@@ -399,7 +344,7 @@ def simulate_fixed_step_batch(
 def _leading_size(tree) -> int:
     sizes = {int(jnp.shape(x)[0]) for x in jax.tree_util.tree_leaves(tree) if jnp.ndim(x) > 0}
     if len(sizes) != 1:
-        raise ValueError(
+        raise ConfigError(
             "simulate_batch: every leaf of params must share one leading (draw) size, "
             f"got {sorted(sizes)}"
         )
@@ -445,7 +390,7 @@ def simulate_fixed_step_batch_from_params(
             lower_linalg=lower_linalg,
         )
     if int(chunk_size) != chunk_size or chunk_size < 1:
-        raise ValueError(f"chunk_size must be a positive integer, got {chunk_size!r}")
+        raise ConfigError(f"chunk_size must be a positive integer, got {chunk_size!r}")
     parts = []
     for start in range(0, size, chunk_size):
         stop = min(start + chunk_size, size)

@@ -17,6 +17,7 @@ import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from smcjax._validation import is_concrete
+from smcjax.errors import ConfigError
 
 Vector = Float[Array, " n"]
 Matrix = Float[Array, "n n"]
@@ -94,14 +95,14 @@ def check_mass_matrix(system: MechanicalSystem, q: ArrayLike, t: ArrayLike = 0.0
     M = np.asarray(system.mass_matrix(q, t))
     n = q.shape[-1]
     if M.shape != (n, n):
-        raise ValueError(f"{name}: mass_matrix(q) has shape {M.shape}, expected ({n}, {n}) for q of length {n}")
+        raise ConfigError(f"{name}: mass_matrix(q) has shape {M.shape}, expected ({n}, {n}) for q of length {n}")
     if not np.all(np.isfinite(M)):
-        raise ValueError(f"{name}: mass_matrix(q) is not finite at q = {np.asarray(q)}")
+        raise ConfigError(f"{name}: mass_matrix(q) is not finite at q = {np.asarray(q)}")
     if not np.allclose(M, M.T, rtol=1e-10, atol=1e-12 * max(1.0, np.abs(M).max())):
-        raise ValueError(f"{name}: mass_matrix(q) is not symmetric at q = {np.asarray(q)}")
+        raise ConfigError(f"{name}: mass_matrix(q) is not symmetric at q = {np.asarray(q)}")
     lam_min = np.linalg.eigvalsh(M).min()
     if not lam_min > 0:
-        raise ValueError(
+        raise ConfigError(
             f"{name}: mass_matrix(q) must be positive definite (Eq. (1), M > 0); "
             f"its smallest eigenvalue is {lam_min:.3g} at q = {np.asarray(q)}"
         )

@@ -1,0 +1,1 @@
+"""The batched kernels' jaxpr rewriting (internal; see README.md beside this file)."""

@@ -1,0 +1,7 @@
+"""``python -m smcjax.cli``."""
+
+import sys
+
+from smcjax.cli.main import main
+
+sys.exit(main())

@@ -1,0 +1,51 @@
+"""The ``smcjax`` command: argument parsing, the exit-status rules, float64.
+
+Each subcommand lives in its own module of this package (``run``, ``sweep``, ``tune``,
+``reproduce``) with ``add_cli(subparsers)``; it turns the parsed options into plain settings,
+calls the library and prints.  Input errors of the library (:class:`smcjax.errors.SmcjaxError`)
+exit with status 2 and a one-line message; anything else is a bug and shows its traceback.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Sequence
+
+import jax
+
+from smcjax.cli import reproduce, run, sweep, tune
+from smcjax.errors import SmcjaxError
+
+#: the subcommand modules, in the order of ``smcjax --help``
+SUBCOMMANDS = (run, sweep, reproduce, tune)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(
+        prog="smcjax",
+        description="FECM reference control + continuous sliding-mode compensators (Cho et al. 2018)",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for mod in SUBCOMMANDS:
+        mod.add_cli(sub)
+    return parser
+
+
+def enable_x64() -> None:
+    jax.config.update("jax_enable_x64", True)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    enable_x64()
+    try:
+        return int(args.func(args) or 0)
+    except SmcjaxError as err:
+        parser.exit(2, f"smcjax {args.command}: error: {err}\n")
+
+
+if __name__ == "__main__":
+    sys.exit(main())

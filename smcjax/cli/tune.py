@@ -1,0 +1,107 @@
+"""``smcjax tune SYSTEM [--controller NAME] [--draws N] [--steps K] [--loss TERM[=W] ...] ...``."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+from smcjax.cli.options import add_problem_options, make_solver, parse_key_values
+from smcjax.errors import ConfigError
+from smcjax.plots.tuning import save_tuning_figures
+from smcjax.studies.tune import LOSS_TERMS, TRAINING_DEFAULTS, LossSpec
+from smcjax.studies.tuning_run import tune_and_evaluate
+from smcjax.systems import get_example
+
+
+def parse_loss_option(items: Sequence[str] | None) -> dict[str, float]:
+    """``["ise", "effort=0.1"]`` -> ``{"ise": 1.0, "effort": 0.1}`` (a bare name has weight 1)."""
+    out: dict[str, float] = {}
+    for item in items or []:
+        for part in item.split(","):
+            key, sep, val = part.strip().partition("=")
+            if key not in LOSS_TERMS:
+                raise ConfigError(f"--loss: unknown term {key!r}; choose from {', '.join(LOSS_TERMS)}")
+            try:
+                out[key] = float(val) if sep else 1.0
+            except ValueError:
+                raise ConfigError(f"--loss {key}: {val!r} is not a number") from None
+    return out or {"ise": 1.0}
+
+
+def add_cli(subparsers) -> None:
+    """``smcjax tune SYSTEM [--controller NAME] [--draws N] [--steps K] [--optimizer adam --lr X]
+    [--loss TERM[=W] ...] [--seed S] [--out DIR]``."""
+    p = subparsers.add_parser(
+        "tune", help="tune controller gains by gradients over uncertain draws (optax)",
+        description="Tune B, K, eta, eps (Eqs. (23), (32), (37)) by jax.grad through the closed "
+                    "loop over a batch of uncertain draws; compare with the paper's gains on "
+                    "held-out draws.  --t1/--dt set the TRAINING horizon/step; held-out runs use "
+                    "the paper's set-up unless --heldout-t1 is given.  --gain sets initial gains.")
+    add_problem_options(p)
+    p.add_argument("--draws", type=int, default=8, metavar="N", help="training draws (default 8)")
+    p.add_argument("--steps", type=int, default=30, metavar="K", help="optimiser steps (default 30)")
+    p.add_argument("--optimizer", default="adam", choices=["adam", "adamw", "sgd", "rmsprop"])
+    p.add_argument("--lr", type=float, default=0.1, help="learning rate in θ = log-gain units")
+    p.add_argument("--loss", action="append", metavar="TERM[=W]", default=[],
+                   help=f"loss term and weight, repeatable or comma-separated; terms: "
+                        f"{', '.join(LOSS_TERMS)} (default ise)")
+    p.add_argument("--reduce", choices=["mean", "cvar"], default="mean",
+                   help="reduction over draws (default mean)")
+    p.add_argument("--cvar-alpha", type=float, default=0.75, help="CVaR level α (default 0.75)")
+    p.add_argument("--effort-limit", default="1.0",
+                   help="constraint ΔE <= LIMIT * ΔE(initial gains) (Eq. (58)); 'none' disables")
+    p.add_argument("--tune", default=None, metavar="NAMES",
+                   help="comma-separated gains to tune (default: b,k,eps,eta for the SMCs)")
+    p.add_argument("--per-coordinate", default="", metavar="NAMES",
+                   help="tune these of b,k entry by entry (diag of B, K); no --gain command then")
+    p.add_argument("--max-s-gain", default=None,
+                   help="cap c = Γ/(ε μ_m)+η (Eq. (38)) or λ_M Γ/ε+η (Eq. (47)); 'none' = no cap")
+    p.add_argument("--checkpoints", type=int, default=None,
+                   help="RecursiveCheckpointAdjoint checkpoints (default: diffrax's)")
+    p.add_argument("--seed", type=int, default=0, help="training-draw seed")
+    p.add_argument("--heldout-draws", type=int, default=16)
+    p.add_argument("--heldout-seed", type=int, default=None, help="default SEED + 1000")
+    p.add_argument("--heldout-t1", type=float, default=None, help="default: the paper's t1")
+    p.add_argument("--out", default=None, metavar="DIR", help="default tune-SYSTEM-CONTROLLER")
+    p.set_defaults(func=tune_command)
+
+
+def tune_command(args) -> int:
+    """``smcjax tune``: tune on training draws, judge on held-out draws, write ``--out``."""
+    ex = get_example(args.system)
+    name = args.controller or ex.default_controller
+    if args.actual:
+        raise ConfigError("tune: --actual is not used (actual parameters are drawn); "
+                         "see --draws/--seed")
+    if args.rtol is not None or args.atol is not None:
+        raise ConfigError("tune: training uses a fixed step; give --dt, not --rtol/--atol")
+    d = TRAINING_DEFAULTS.get(ex.name, {})
+    t1 = d.get("t1", 1.0) if args.t1 is None else args.t1
+    dt = d.get("dt", 1e-4) if args.dt is None else args.dt
+    cap_arg = args.max_s_gain
+    if cap_arg is None:
+        cap = d.get("max_s_gain") if name in ("diag-smc", "matrix-smc") else None
+    else:
+        cap = None if str(cap_arg).lower() == "none" else float(cap_arg)
+    limit = None if str(args.effort_limit).lower() == "none" else float(args.effort_limit)
+    spec = LossSpec(weights=parse_loss_option(args.loss), reduce=args.reduce,
+                    alpha=args.cvar_alpha, effort_limit=limit)
+    tuned = None if args.tune is None else tuple(s.strip() for s in args.tune.split(",") if s.strip())
+    per = tuple(s.strip() for s in args.per_coordinate.split(",") if s.strip())
+    out = args.out or f"tune-{ex.name}-{name}"
+    rep = tune_and_evaluate(
+        ex.name, name, out=out, draws=args.draws, heldout_draws=args.heldout_draws,
+        seed=args.seed, heldout_seed=args.heldout_seed,
+        heldout_sim=None if args.heldout_t1 is None else dict(t1=args.heldout_t1),
+        steps=args.steps, optimizer=args.optimizer, lr=args.lr, loss=spec, tuned=tuned,
+        initial_gains=parse_key_values(args.gain, "--gain"), max_s_gain=cap, t1=t1, dt=dt,
+        checkpoints=args.checkpoints, per_coordinate=per, solver=make_solver(args.solver),
+        figures=save_tuning_figures)
+    tr = rep["training"]
+    print(f"{tr['seconds_per_step']:.2f} s per optimisation step (compile {tr['compile_seconds']:.1f} s), "
+          f"peak RSS {tr['peak_rss_mb']:.0f} MB")
+    print("tuned gains:", rep["gains"])
+    if rep["run_command"]:
+        print(rep["run_command"])
+    for f in rep["files"]:
+        print(f"wrote {f}")
+    return 0
