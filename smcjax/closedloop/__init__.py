@@ -3,6 +3,7 @@ with diffrax, the metrics, and the step-stability guard."""
 
 from smcjax.closedloop.metrics import METRIC_INFO as METRIC_INFO
 from smcjax.closedloop.metrics import Metrics as Metrics
+from smcjax.closedloop.settings import SolverSettings as SolverSettings
 from smcjax.closedloop.signals import ClosedLoopState as ClosedLoopState
 from smcjax.closedloop.signals import Signals as Signals
 from smcjax.closedloop.signals import closed_loop_signals as closed_loop_signals
