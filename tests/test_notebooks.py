@@ -1,17 +1,20 @@
-"""Execute every tutorial notebook (``notebooks/*.ipynb``) at small size, so they cannot rot.
+"""The tutorial notebooks (``notebooks/*.ipynb``): their own source, linted, and executed at small size.
+
+The committed ``.ipynb`` files are the source (edit them in Jupyter or any editor); they are
+committed without outputs, must be valid nbformat and ``ruff check notebooks/``-clean.
 
 Each notebook reads ``SMCJAX_NB_SCALE`` in its first code cell; here it is ``small`` (short
 horizons, few draws).  A notebook whose imports fail (e.g. a missing ``smcjax.studies.sweep``) fails the
 test: nothing is skipped.  The notebooks end with ``assert`` cells, so a run that executes but
-gives wrong numbers fails too.  The committed ``.ipynb`` files must equal what
-``notebooks/_build.py`` generates and carry no outputs.
+gives wrong numbers fails too.
 """
 
 from __future__ import annotations
 
-import importlib.util
 import os
 import re
+import shutil
+import subprocess
 import sys
 from pathlib import Path
 
@@ -32,11 +35,14 @@ CELL_TIMEOUT_S = 600
 _ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
 
 
-def _load_builder():
-    spec = importlib.util.spec_from_file_location("smcjax_notebook_build", NB_DIR / "_build.py")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def _ruff() -> list[str]:
+    """The ruff command: the ``ruff`` module of this interpreter (the ``test`` extra installs it), else PATH."""
+    if subprocess.run([sys.executable, "-m", "ruff", "--version"], capture_output=True).returncode == 0:
+        return [sys.executable, "-m", "ruff"]
+    exe = shutil.which("ruff")
+    if exe is None:
+        pytest.fail("ruff is not installed: pip install -e '.[test]'", pytrace=False)
+    return [exe]
 
 
 def _kernel_env(monkeypatch) -> None:
@@ -54,24 +60,54 @@ def _kernel_env(monkeypatch) -> None:
     monkeypatch.setenv("EQX_ON_ERROR", "nan")
 
 
-def test_every_notebook_is_generated_and_committed():
-    builder = _load_builder()
-    assert tuple(builder.NOTEBOOKS) == NOTEBOOKS
-    for name in NOTEBOOKS:
-        assert (NB_DIR / name).is_file(), f"{name} is missing: run python notebooks/_build.py"
+def test_the_notebooks_are_the_listed_ones():
+    on_disk = tuple(sorted(p.name for p in NB_DIR.glob("*.ipynb")))
+    assert on_disk == NOTEBOOKS, "add a new notebook to NOTEBOOKS (and to the README's list)"
 
 
 @pytest.mark.parametrize("name", NOTEBOOKS)
-def test_committed_notebook_matches_generator_without_outputs(name):
-    builder = _load_builder()
-    committed = nbformat.read(NB_DIR / name, as_version=4)
-    expected = builder.build(name)
-    got = [(c.cell_type, c.source) for c in committed.cells]
-    want = [(c.cell_type, c.source) for c in expected.cells]
-    assert got == want, f"{name} differs from notebooks/_build.py: run python notebooks/_build.py"
-    for cell in committed.cells:
-        if cell.cell_type == "code":
-            assert cell.outputs == [] and cell.execution_count is None, f"{name}: outputs committed"
+def test_notebook_is_valid_and_committed_without_outputs(name):
+    nb = nbformat.read(NB_DIR / name, as_version=4)
+    ids = [c.get("id") for c in nb.cells]
+    assert None not in ids and len(set(ids)) == len(ids), f"{name}: every cell needs its own id"
+    nbformat.validate(nb)  # raises on an invalid notebook (after the id check: it repairs duplicates)
+    assert nb.metadata.get("kernelspec", {}).get("name") == "python3", f"{name}: kernel must be python3"
+    dirty = [
+        i for i, c in enumerate(nb.cells)
+        if c.cell_type == "code" and (c.outputs or c.execution_count is not None)
+    ]
+    assert not dirty, (
+        f"{name}: outputs or execution counts committed in cells {dirty}: "
+        f"clear all outputs in Jupyter, or jupyter nbconvert --clear-output --inplace notebooks/{name}"
+    )
+    assert all(c.cell_type in ("code", "markdown") for c in nb.cells), f"{name}: raw cells"
+
+
+def test_notebooks_are_ruff_clean():
+    """``ruff check notebooks/`` with the project's settings (pyproject.toml), as CI runs it."""
+    proc = subprocess.run(
+        [*_ruff(), "check", "--no-cache", "--output-format", "concise", str(NB_DIR)],
+        cwd=ROOT, capture_output=True, text=True,
+    )
+    assert proc.returncode == 0, f"ruff check notebooks/ failed:\n{proc.stdout}{proc.stderr}"
+    assert "All checks passed" in proc.stdout, proc.stdout + proc.stderr
+
+
+def _code_lines(source: str) -> int:
+    """Lines of user code: not blank, not a comment, not a docstring delimiter line."""
+    return sum(1 for line in source.splitlines() if (s := line.strip()) and not s.startswith(("#", '"""')))
+
+
+def test_own_system_states_how_many_lines_the_user_writes():
+    """02's "What you had to write" gives the number of code lines in its cells tagged ``user-code``."""
+    nb = nbformat.read(NB_DIR / "02_your_own_system.ipynb", as_version=4)
+    user = [c for c in nb.cells if "user-code" in c.metadata.get("tags", [])]
+    assert len(user) == 3, "the 'What you write', set-up and 'Control and simulate' cells carry the tag user-code"
+    (summary,) = [c for c in nb.cells if c.cell_type == "markdown" and c.source.startswith("## What you had to write")]
+    stated = re.search(r"(\d+) lines of code", summary.source)
+    assert stated is not None, "the summary cell must say 'N lines of code'"
+    counted = sum(_code_lines(c.source) for c in user)
+    assert int(stated.group(1)) == counted, f"02 says {stated.group(1)} lines, its user-code cells hold {counted}"
 
 
 @pytest.mark.parametrize("name", NOTEBOOKS)
