@@ -22,7 +22,7 @@ def require(
     predicate: Callable[[np.ndarray], np.ndarray],
     allowed: str,
 ) -> None:
-    """Raise ``ValueError`` naming ``owner.name`` and the allowed range if ``predicate`` fails.
+    """Raise :class:`ConfigError` naming ``owner.name`` and the allowed range if ``predicate`` fails.
 
     ``value`` may be a scalar or an array; every entry must satisfy ``predicate``.  Traced
     values are not checked (they are checked when the module is first built concretely).

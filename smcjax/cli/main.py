@@ -22,6 +22,7 @@ SUBCOMMANDS = (run, sweep, reproduce, tune)
 
 
 def build_parser() -> argparse.ArgumentParser:
+    """The ``smcjax`` parser with one subparser per module of :data:`SUBCOMMANDS`."""
     parser = argparse.ArgumentParser(
         prog="smcjax",
         description="FECM reference control + continuous sliding-mode compensators (Cho et al. 2018)",
@@ -34,10 +35,16 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def enable_x64() -> None:
+    """The command always computes in float64 (the paper's tolerances need it)."""
     jax.config.update("jax_enable_x64", True)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
+    """Run one subcommand; its exit status (0, or 1 for a diverged run).
+
+    A :class:`~smcjax.errors.SmcjaxError` (bad input) exits with status 2 and a one-line message;
+    any other exception is a bug and propagates with its traceback.
+    """
     parser = build_parser()
     args = parser.parse_args(argv)
     enable_x64()

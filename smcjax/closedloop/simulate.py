@@ -35,7 +35,6 @@ def _is_imex(solver) -> bool:
     return isinstance(getattr(solver, "tableau", None), diffrax.MultiButcherTableau)
 
 
-
 #: diffrax's solver statuses, in the order of ``SimulationResult.status`` (0 = successful)
 STATUS_NAMES: tuple[str, ...] = (
     "successful", "max_steps_reached", "singular", "breakdown", "stagnation", "conlim",
@@ -52,7 +51,6 @@ def status_index(result) -> Array:
         if member is not None:
             idx = jnp.where(result == member, i, idx)
     return idx
-
 
 
 class MonitoredSolver(diffrax.AbstractWrappedSolver):

@@ -385,7 +385,7 @@ def check_step(target, controller, dt: float | None, solver=None, *, bounds=None
                configurations=None, safety: float = SAFETY) -> StabilityReport:
     """Compare the fastest closed-loop rate with ``solver``'s stability region at step ``dt``.
 
-    * ``target``: a :class:`~smcjax.simulate.TrackingProblem` or a paper example
+    * ``target``: a :class:`~smcjax.model.problem.TrackingProblem` or a paper example
       (:class:`~smcjax.systems.registry.PaperExample`, its paper actual system).
     * ``bounds``: ``{parameter: (low, high)}`` of the actual system (e.g. the masses of an
       uncertainty set, :meth:`smcjax.studies.uncertainty.UncertaintySet.bounds`); every corner of the box

@@ -64,9 +64,7 @@ class Controller(eqx.Module):
 
     def gain_names(self) -> tuple[str, ...]:
         """The names of the gains (the CLI's ``--gain KEY=VALUE`` keys)."""
-        return tuple(
-            f for f in self.__dataclass_fields__ if not f.startswith("_") and f != "switching"
-        )
+        return _gain_fields(type(self))
 
     def check_dimension(self, n: int) -> None:
         """Raise unless every gain is a scalar or a length-n vector."""
@@ -352,9 +350,12 @@ CONTROLLERS: dict[str, type[Controller]] = {
 
 def controller_gain_keys(name: str) -> tuple[str, ...]:
     """The ``--gain`` keys a controller accepts."""
-    cls = _controller_class(name)
-    keys = [f for f in cls.__dataclass_fields__ if f != "switching"]
-    return tuple(keys)
+    return _gain_fields(_controller_class(name))
+
+
+def _gain_fields(cls: type[Controller]) -> tuple[str, ...]:
+    """The gain fields of a controller class (its switching function ``f(s)`` is not a gain)."""
+    return tuple(f for f in cls.__dataclass_fields__ if not f.startswith("_") and f != "switching")
 
 
 def _controller_class(name: str) -> type[Controller]:
