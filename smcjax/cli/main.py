@@ -9,6 +9,7 @@ exit with status 2 and a one-line message; anything else is a bug and shows its 
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 from collections.abc import Sequence
 
@@ -39,6 +40,31 @@ def enable_x64() -> None:
     jax.config.update("jax_enable_x64", True)
 
 
+def compilation_cache_dir() -> str | None:
+    """Where the command keeps JAX's persistent compilation cache (``None``: off).
+
+    ``SMCJAX_CACHE_DIR`` (``""`` or ``off`` disables it), else JAX's own ``JAX_COMPILATION_CACHE_DIR``,
+    else ``$XDG_CACHE_HOME/smcjax/jax`` (default ``~/.cache/smcjax/jax``).  A second run of the same
+    set-up then loads its compiled programs instead of compiling again.
+    """
+    own = os.environ.get("SMCJAX_CACHE_DIR")
+    if own is not None:
+        return None if own.strip().lower() in ("", "off", "0", "none") else own
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return os.environ["JAX_COMPILATION_CACHE_DIR"]
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "smcjax", "jax")
+
+
+def enable_compilation_cache() -> str | None:
+    """Turn JAX's persistent compilation cache on for this process (see :func:`compilation_cache_dir`)."""
+    path = compilation_cache_dir()
+    if path is not None:
+        jax.config.update("jax_compilation_cache_dir", os.path.abspath(path))
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.5)
+    return path
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     """Run one subcommand; its exit status (0, or 1 for a diverged run).
 
@@ -48,6 +74,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     enable_x64()
+    enable_compilation_cache()
     try:
         return int(args.func(args) or 0)
     except SmcjaxError as err:
