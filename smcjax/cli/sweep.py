@@ -5,7 +5,8 @@ from __future__ import annotations
 import os
 import time
 
-from smcjax.cli.options import add_problem_options, make_solver, parse_key_values, resolve_run_settings
+from smcjax.cli.options import add_problem_options, check_output_dir, parse_key_values, resolve_run_settings
+from smcjax.plots.sweep import save_sweep_figures
 from smcjax.studies.sweep import print_summary, run_sweep, use_cpu_devices
 from smcjax.studies.uncertainty import DISTRIBUTIONS
 
@@ -46,8 +47,6 @@ def add_cli(subparsers) -> None:
     p.set_defaults(func=sweep_command)
 
 
-
-
 def sweep_command(args) -> int:
     """``smcjax sweep``: run (or resume) a sweep, print its summary, optionally draw figures."""
     if "XLA_FLAGS" not in os.environ or "device_count" not in os.environ["XLA_FLAGS"]:
@@ -58,21 +57,18 @@ def sweep_command(args) -> int:
     tol = parse_key_values(args.tol, "--tol")
     fixed = parse_key_values(args.actual, "--actual")
     out = args.out or f"sweep-{ex.name}-{name}"
+    check_output_dir(out, "--out")
     n_traj = args.trajectories if args.trajectories is not None else (64 if args.plot else 0)
-    sim = s["sim"]
     t0 = time.perf_counter()
     r = run_sweep(
         ex, name, s["gains"], draws=args.draws, spread=spread, dist=args.dist, seed=args.seed,
-        fixed=fixed, chunk=args.chunk, t1=sim["t1"], dt=sim.get("dt"), rtol=sim.get("rtol"),
-        atol=sim.get("atol"), solver=make_solver(args.solver), max_steps=args.max_steps,
-        method=args.method, trajectories=n_traj, traj_points=args.traj_points, tolerances=tol,
-        out=out, resume=args.resume, progress=not args.no_progress,
+        fixed=fixed, chunk=args.chunk, settings=s["settings"], method=args.method,
+        trajectories=n_traj, traj_points=args.traj_points, tolerances=tol, out=out,
+        resume=args.resume, progress=not args.no_progress,
     )
     wall = time.perf_counter() - t0
     print_summary(r.summary, wall)
     if args.plot:
-        from smcjax.plots.sweep import save_sweep_figures  # matplotlib only when asked for
-
         for path in save_sweep_figures(r, os.path.join(out, "figures")):
             print(f"wrote {path}")
     print(f"wrote {out}/results.npz, metadata.json, summary.json")

@@ -1,0 +1,240 @@
+"""Configuration of a Monte-Carlo sweep: validated inputs, the chunk layout and the configuration hash.
+
+:func:`make_setup` turns the arguments of :func:`smcjax.studies.sweep.run_sweep` into one
+:class:`SweepSetup`: the controller of Eqs. (30)/(34)/(38)/(42)/(57) with its gains, the
+:class:`~smcjax.closedloop.settings.SolverSettings`, the source of the draws (an
+:class:`~smcjax.studies.uncertainty.UncertaintySet` and a seed, or an explicit table), the
+:class:`ChunkLayout` and the JSON ``config`` recorded in ``sweep.json`` with its SHA-256
+(``config_sha256``, carried by every chunk file so that a resume cannot mix sweeps).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+from collections.abc import Mapping
+
+import numpy as np
+
+from smcjax.closedloop.metrics import METRIC_INFO
+from smcjax.closedloop.settings import SolverSettings
+from smcjax.control.controllers import Controller, make_controller
+from smcjax.errors import ConfigError
+from smcjax.studies.uncertainty import DEFAULT_SPREADS, UncertaintySet, check_seed
+from smcjax.systems import PaperExample, get_example
+
+#: version of the sweep folder's layout; /2: chunks sized from the work (:class:`ChunkLayout`),
+#: chunk files carrying the configuration hash, their index and a checksum of their arrays
+FORMAT = "smcjax-sweep/2"
+#: every device's share of a chunk is padded to a multiple of this many draws: XLA's vectorised
+#: CPU loops then run every draw through the same instructions, so results are bit-identical for
+#: any chunk size (a batch with a scalar remainder can differ in the last ulp).  Across device
+#: counts the per-device program is a separate compile: flags, statuses and step counts are
+#: identical, float metrics agree to round-off (measured <= 3e-15 relative; bitwise with the
+#: fast kernel's ``lower_linalg=False``)
+LANES = 8
+PRNG = "threefry2x32: draw i, parameter j <- fold_in(fold_in(key(seed), i), j)"
+
+
+@dataclasses.dataclass(frozen=True)
+class ChunkLayout:
+    """How ``draws`` = N draws are cut into chunks of at most ``chunk`` = K draws.
+
+    n_chunks = ⌈N / K⌉ chunks of ``per_chunk`` = ⌈N / n_chunks⌉ draws (the last one may hold
+    fewer); chunk c holds the draws [c·per_chunk, min(N, (c+1)·per_chunk)).  Every chunk is
+    computed at :meth:`padded` draws, ``per_chunk`` rounded up to LANES × devices: one shape (one
+    compile) and less than one lane group of padding per chunk.
+    """
+
+    draws: int
+    chunk: int
+
+    def __post_init__(self):
+        for option, v in (("--draws", self.draws), ("--chunk", self.chunk)):
+            if isinstance(v, bool) or int(v) != v or v < 1:
+                raise ConfigError(f"{option} must be an integer >= 1, got {v!r}")
+        object.__setattr__(self, "draws", int(self.draws))
+        object.__setattr__(self, "chunk", int(self.chunk))
+
+    @property
+    def per_chunk(self) -> int:
+        return math.ceil(self.draws / math.ceil(self.draws / self.chunk))
+
+    @property
+    def n_chunks(self) -> int:
+        return math.ceil(self.draws / self.per_chunk)
+
+    def indices(self, c: int) -> np.ndarray:
+        """The draw indices of chunk ``c``."""
+        return np.arange(c * self.per_chunk, min(self.draws, (c + 1) * self.per_chunk), dtype=np.int64)
+
+    def padded(self, n_devices: int = 1) -> int:
+        """Draws computed per chunk on ``n_devices`` devices (:class:`ChunkEvaluator`'s ``size``)."""
+        lane = LANES * int(n_devices)
+        return math.ceil(self.per_chunk / lane) * lane
+
+    def to_dict(self) -> dict:
+        return {"chunks": self.n_chunks, "draws_per_chunk": self.per_chunk}
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepSetup:
+    """Everything a sweep computes from, validated; ``config`` is the JSON of ``sweep.json``."""
+
+    example: PaperExample
+    controller_name: str
+    gains: dict
+    controller: Controller
+    settings: SolverSettings
+    method: str | None
+    uncertainty: UncertaintySet
+    table: dict[str, np.ndarray] | None
+    seed: int
+    layout: ChunkLayout
+    trajectories: int
+    traj_points: int
+    config: dict
+    config_sha256: str
+
+    @property
+    def names(self) -> tuple[str, ...]:
+        """The actual-system parameters, in the order that fixes their random streams."""
+        return tuple(self.example.actual_keys)
+
+    def chunk_params(self, idx: np.ndarray) -> dict[str, np.ndarray]:
+        """Parameter values of the draws ``idx`` (independent of how the draws are chunked)."""
+        if self.table is None:
+            return self.uncertainty.sample(self.seed, idx)
+        return {k: self.table[k][idx] for k in self.names}
+
+
+def config_digest(config: Mapping) -> str:
+    """SHA-256 of the configuration's canonical JSON (sorted keys, no spaces)."""
+    text = json.dumps(config, sort_keys=True, separators=(",", ":"), allow_nan=True)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def params_digest(params: Mapping[str, np.ndarray]) -> str:
+    h = hashlib.sha256()
+    for k in sorted(params):
+        h.update(k.encode())
+        h.update(np.ascontiguousarray(params[k], dtype=np.float64).tobytes())
+    return h.hexdigest()
+
+
+def resolve_settings(example, settings=None, **options) -> SolverSettings:
+    """``settings`` as given, or :meth:`SolverSettings.resolve` of ``t1, dt, rtol, atol, solver, max_steps``."""
+    given = sorted(k for k, v in options.items() if v is not None)
+    if settings is None:
+        return SolverSettings.resolve(example, **options)
+    if not isinstance(settings, SolverSettings):
+        raise ConfigError(f"settings must be a SolverSettings, got {type(settings).__name__}")
+    if given:
+        raise ConfigError(f"give either settings or {', '.join(given)}, not both")
+    return settings
+
+
+def check_tolerances(tolerances: Mapping[str, float] | None) -> dict[str, float]:
+    """The ``--tol`` metric tolerances, checked before any computation."""
+    out = {}
+    for k, v in dict(tolerances or {}).items():
+        if k not in METRIC_INFO:
+            raise ConfigError(f"--tol: unknown metric {k!r}; choose from: {', '.join(METRIC_INFO)}")
+        try:
+            tol = float(v)
+        except (TypeError, ValueError):
+            raise ConfigError(f"--tol {k}: {v!r} is not a number") from None
+        if not (math.isfinite(tol) and tol > 0):
+            raise ConfigError(f"--tol {k}: the tolerance must be finite and > 0, got {v!r}")
+        out[k] = tol
+    return out
+
+
+def _explicit_table(params, names, center, draws) -> dict[str, np.ndarray]:
+    """Explicit parameter draws: every parameter the same length; missing ones at ``center``."""
+    bad = sorted(set(params) - set(names))
+    if bad:
+        raise ConfigError(f"params: unknown parameter(s) {', '.join(bad)}; allowed: {', '.join(names)}")
+    arrays = {k: np.asarray(v, dtype=np.float64) for k, v in params.items()}
+    shapes = {v.shape for v in arrays.values()}
+    if len(shapes) != 1 or len(next(iter(shapes))) != 1:
+        raise ConfigError(f"params: every parameter needs a 1-D array of the same length, got shapes {shapes}")
+    n_draws = next(iter(shapes))[0]
+    if draws is not None and draws != n_draws:
+        raise ConfigError(f"draws = {draws} but params hold {n_draws} draws")
+    return {k: arrays[k] if k in arrays else np.full(n_draws, center[k]) for k in names}
+
+
+def resolve_draws(ex, *, draws, spread, dist, fixed, params):
+    """``(uncertainty set, explicit table or None, number of draws)`` from the draw options."""
+    names = ex.actual_keys
+    fixed = dict(fixed or {})
+    unknown = sorted(set(fixed) - set(names))
+    if unknown:
+        raise ConfigError(f"unknown fixed parameter(s) {', '.join(unknown)}; allowed: {', '.join(names)}")
+    center = {**ex.nominal_params, **fixed}
+    if params is not None:
+        if spread:
+            raise ConfigError("give either explicit params or a spread, not both")
+        table = _explicit_table(params, names, center, draws)
+        return UncertaintySet(names, center, {}, dist), table, len(table[names[0]])
+    if draws is None:
+        raise ConfigError("give the number of draws (--draws N)")
+    spread = DEFAULT_SPREADS.get(ex.name, {}) if spread is None else spread
+    return UncertaintySet(names, center, spread, dist), None, draws
+
+
+def sweep_config(ex, name, gains, settings, method, uset, table, seed, layout, trajectories,
+                 traj_points) -> dict:
+    """The JSON configuration of a sweep (``sweep.json``): what its results depend on."""
+    return json.loads(json.dumps({
+        "format": FORMAT,
+        "system": ex.name,
+        "section": ex.section,
+        "controller": name,
+        "gains": {k: np.asarray(v).tolist() for k, v in gains.items()},
+        "uncertainty": uset.to_dict(),
+        "bounds": uset.bounds(),
+        "nominal": dict(ex.nominal_params),
+        "explicit_params_sha256": None if table is None else params_digest(table),
+        "seed": seed,
+        "prng": PRNG,
+        "draws": layout.draws,
+        "chunk": layout.chunk,
+        "chunk_layout": layout.to_dict(),
+        "simulation": {**settings.to_dict(), "method": method},
+        "trajectories": {"count": trajectories, "points": traj_points},
+        "coordinates": list(ex.coordinates),
+        "coordinate_unit": ex.unit,
+    }))
+
+
+def make_setup(example, controller=None, gains=None, *, draws=None, spread=None, dist="uniform",
+               seed=0, fixed=None, params=None, chunk=1000, settings=None, method=None,
+               trajectories=0, traj_points=201, **solver_options) -> SweepSetup:
+    """Validate :func:`~smcjax.studies.sweep.run_sweep`'s arguments into a :class:`SweepSetup`.
+
+    ``solver_options``: ``t1, dt, rtol, atol, solver, max_steps`` (or one ``settings``).
+    """
+    ex = get_example(example) if isinstance(example, str) else example
+    name = controller or ex.default_controller
+    all_gains = {**ex.gains.get(name, {}), **dict(gains or {})}
+    ctrl = make_controller(name, all_gains)
+    ctrl.check_dimension(len(ex.coordinates))
+    settings = resolve_settings(ex, settings, **solver_options)
+    seed = check_seed(seed)
+    uset, table, n_draws = resolve_draws(ex, draws=draws, spread=spread, dist=dist, fixed=fixed, params=params)
+    layout = ChunkLayout(n_draws, chunk)
+    trajectories = int(min(max(int(trajectories), 0), layout.draws))
+    if trajectories and int(traj_points) < 2:
+        raise ConfigError(f"traj_points must be >= 2, got {traj_points}")
+    config = sweep_config(ex, name, all_gains, settings, method, uset, table, seed, layout,
+                          trajectories, int(traj_points))
+    return SweepSetup(ex, name, all_gains, ctrl, settings, method, uset, table, seed, layout,
+                      trajectories, int(traj_points), config, config_digest(config))
+
+
+__all__ = ["FORMAT", "LANES", "ChunkLayout", "SweepSetup", "check_tolerances", "config_digest",
+           "make_setup", "params_digest", "resolve_draws", "resolve_settings", "sweep_config"]

@@ -1,0 +1,298 @@
+"""Evaluation of a sweep: one compiled, sharded computation per chunk shape, and the chunk loop.
+
+:class:`ChunkEvaluator` integrates a chunk of draws (nominal Eq. (13) + actual Eq. (16) closed
+loops, :func:`smcjax.batch.simulate_batch`) ``jax.shard_map``-ped over a 1-D
+:class:`jax.sharding.Mesh` of all ``jax.devices()``: each device integrates its own slice and
+nothing is reduced across draws, so a diverging draw cannot touch the others and the result does
+not depend on the device count.  :func:`evaluate_chunks` runs the chunks of a
+:class:`~smcjax.studies.sweep_config.ChunkLayout` that a resume did not find, with a progress bar,
+saving each one through the :class:`~smcjax.studies.sweep_store.SweepStore` as it finishes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import os
+import sys
+import time
+import warnings
+from collections.abc import Mapping
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.experimental import multihost_utils
+from jax.sharding import Mesh, NamedSharding, PartitionSpec
+
+from smcjax.batch import example_builder, simulate_batch
+from smcjax.closedloop.metrics import METRIC_INFO
+from smcjax.closedloop.settings import SolverSettings
+from smcjax.errors import ConfigError
+from smcjax.studies.sweep_config import LANES, SweepSetup
+from smcjax.studies.sweep_store import SweepStore
+
+#: draws per CPU device above which a multi-device sweep warns (a stall was seen at 8192)
+CPU_SHARD_WARN = 4096
+CHUNK_KEYS = ("draw_index", "diverged", "nonfinite", "status", "num_steps", "mass_inv_diag_min",
+              "mass_inv_diag_max", "mass_norm2", "mass_offdiag_rel", *METRIC_INFO)
+
+
+def _mass_bounds(example, params, qc1, t1):
+    """1/diag(M_a), the off-diagonal size of M_a and M_a itself at (q_c(t0), t0) and (q_c(t1), t1)."""
+    problem = example.problem(actual=params)
+    qc0, _ = problem.actual_initial_state()
+    act = problem.actual
+    Ms = jnp.stack([act.mass_matrix(qc0, problem.t0), act.mass_matrix(qc1, t1)])
+    d = jnp.diagonal(Ms, axis1=1, axis2=2)
+    inv = 1.0 / d
+    off = jnp.max(jnp.abs(Ms - jax.vmap(jnp.diag)(d))) / jnp.max(jnp.abs(d))
+    # ‖M_a‖₂ is taken on the host (ChunkEvaluator.__call__): a batched LAPACK SVD inside the
+    # sharded program deadlocked with 2 host devices on a 2-core machine (benchmarks/README.md).
+    return {"mass_inv_diag_min": jnp.min(inv, axis=0), "mass_inv_diag_max": jnp.max(inv, axis=0),
+            "mass_offdiag_rel": off, "_mass_matrices": Ms}
+
+
+class ChunkEvaluator:
+    """One compiled computation for a chunk of up to ``chunk`` draws, sharded over ``jax.devices()``.
+
+    Every chunk is padded (with copies of its last draw) to ``size`` = n_devices × a multiple of
+    :data:`LANES` ≥ ``chunk``, so all chunks of a sweep compile once and a draw's result does not
+    depend on the chunk size or on the device count.  ``sim``: a
+    :class:`~smcjax.closedloop.settings.SolverSettings` or ``simulate_batch`` keyword arguments;
+    ``save_ts`` adds e(t) and u(t) at those times.
+    """
+
+    def __init__(self, example, controller, sim, chunk: int, names, *, save_ts=None,
+                 method: str | None = None):
+        self.devices = jax.devices()
+        self.n_devices = len(self.devices)
+        per_device = int(math.ceil(chunk / self.n_devices / LANES)) * LANES
+        if self.n_devices > 1 and self.devices[0].platform == "cpu" and per_device > CPU_SHARD_WARN:
+            warnings.warn(
+                f"sweep: {per_device} draws per host device; with several CPU devices a run at "
+                f"8192 draws per device stalled in benchmarks/run.py (2 devices, 2 cores). Keep "
+                f"--chunk <= {CPU_SHARD_WARN * self.n_devices} or use --cpu-devices 1.",
+                RuntimeWarning, stacklevel=3)
+        self.size = per_device * self.n_devices
+        self.names = tuple(names)
+        self.mesh = Mesh(np.array(self.devices), ("draws",))
+        self.sharding = NamedSharding(self.mesh, PartitionSpec("draws"))
+        build = example_builder(example)
+        kw = sim.simulate_kwargs() if isinstance(sim, SolverSettings) else dict(sim)
+        t1 = kw["t1"]
+        if save_ts is not None:
+            kw["save_ts"] = save_ts
+        if method is not None:
+            kw["method"] = method
+
+        def local(p):
+            res = simulate_batch(build, p, controller, **kw)
+            out = {k: getattr(res.metrics, k) for k in METRIC_INFO}
+            out["diverged"] = res.diverged
+            out["nonfinite"] = ~jax.vmap(lambda m: m.all_finite())(res.metrics)
+            out["status"] = jnp.asarray(res.status, jnp.int32)
+            out["num_steps"] = jnp.asarray(res.num_steps, jnp.int32)
+            out.update(jax.vmap(lambda pi, qc: _mass_bounds(example, pi, qc, t1))(
+                p, res.final_state.qc))
+            if save_ts is not None:
+                out["e"] = res.trajectory.e
+                out["u"] = res.trajectory.u
+            return out
+
+        spec = PartitionSpec("draws")
+        self._fn = jax.jit(jax.shard_map(local, mesh=self.mesh, in_specs=spec, out_specs=spec,
+                                         check_vma=False))
+        self._compiled = None
+        self.compile_s = 0.0
+        self.last_run_s = 0.0
+
+    @property
+    def compiled(self) -> bool:
+        return self._compiled is not None
+
+    def __call__(self, params: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        k = len(params[self.names[0]])
+        if not 0 < k <= self.size:
+            raise ConfigError(f"a chunk holds 1..{self.size} draws, got {k}")
+        dtype = jnp.zeros(()).astype(float).dtype  # float64 when x64 is enabled
+        arrays = {}
+        for name in self.names:
+            v = np.asarray(params[name], dtype=dtype)
+            v = np.concatenate([v, np.repeat(v[-1:], self.size - k)])
+            arrays[name] = jax.make_array_from_callback((self.size,), self.sharding,
+                                                        lambda idx, v=v: v[idx])
+        if self._compiled is None:
+            t = time.perf_counter()
+            self._compiled = self._fn.lower(arrays).compile()
+            self.compile_s = time.perf_counter() - t
+        t = time.perf_counter()
+        out = self._compiled(arrays)
+        if jax.process_count() > 1:
+            out = multihost_utils.process_allgather(out, tiled=True)
+        out = {name: np.asarray(v)[:k] for name, v in out.items()}
+        ms = out.pop("_mass_matrices")  # (k, 2, n, n): M_a at t0 and t1
+        out["mass_norm2"] = np.max(np.linalg.norm(ms, ord=2, axis=(2, 3)), axis=1)
+        self.last_run_s = time.perf_counter() - t
+        return out
+
+
+_EVALUATORS: dict[str, ChunkEvaluator] = {}
+_MAX_EVALUATORS = 8
+
+
+def chunk_evaluator(setup: SweepSetup, chunk: int, ts=None) -> ChunkEvaluator:
+    """A compiled evaluator for chunks of ``chunk`` draws, reused while the set-up is unchanged (same process).
+
+    The key holds what the compiled program depends on (not the seed or the number of draws).
+    """
+    sim = setup.settings.simulate_kwargs()
+    key = json.dumps([setup.example.name, setup.controller_name,
+                      {k: np.asarray(v).tolist() for k, v in setup.gains.items()},
+                      {k: repr(v) for k, v in sorted(sim.items())}, int(chunk), list(setup.names),
+                      setup.method, None if ts is None else np.asarray(ts).tolist(),
+                      [str(d) for d in jax.devices()], str(jnp.zeros(()).astype(float).dtype)])
+    ev = _EVALUATORS.get(key)
+    if ev is None:
+        save_ts = None if ts is None else jnp.asarray(ts)
+        ev = ChunkEvaluator(setup.example, setup.controller, sim, chunk, setup.names, save_ts=save_ts,
+                            method=setup.method)
+        if len(_EVALUATORS) >= _MAX_EVALUATORS:
+            _EVALUATORS.pop(next(iter(_EVALUATORS)))
+        _EVALUATORS[key] = ev
+    return ev
+
+
+@dataclasses.dataclass
+class ChunkRun:
+    """The chunks of a sweep (None: not computed), whether all are there, and the timings."""
+
+    chunks: list[dict | None]
+    complete: bool
+    timing: dict
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        """The present chunks' arrays, concatenated in draw order."""
+        present = [a for a in self.chunks if a is not None]
+        return {k: np.concatenate([a[k] for a in present]) for k in present[0]} if present else {}
+
+
+@dataclasses.dataclass
+class _Timer:
+    padded: int
+    compile_s: float = 0.0
+    run_s: float = 0.0
+    chunks: int = 0
+    draws: int = 0
+    chunk_run_s: list = dataclasses.field(default_factory=list)
+    devices: list = dataclasses.field(default_factory=list)
+
+    def add(self, ev: ChunkEvaluator, compiled_now: bool, draws: int) -> None:
+        if compiled_now:
+            self.compile_s = ev.compile_s
+        self.chunk_run_s.append(ev.last_run_s)
+        self.run_s += ev.last_run_s
+        self.chunks += 1
+        self.draws += draws
+        self.devices = [str(d) for d in ev.devices]
+
+    def timing(self) -> dict:
+        return {
+            "compile_s": self.compile_s, "run_s": self.run_s, "chunks_computed": self.chunks,
+            "draws_computed": self.draws,
+            "draws_per_s": (self.draws / self.run_s) if self.draws and self.run_s > 0 else None,
+            "chunk_run_s": self.chunk_run_s, "devices": self.devices, "padded_chunk": self.padded,
+            "lanes_computed": self.chunks * self.padded,
+        }
+
+
+def _progress_bar(setup: SweepSetup, done: int, progress: bool):
+    if progress:
+        from tqdm.auto import tqdm  # progress bar only: tqdm is not needed by the numerics
+    else:
+        # plain tqdm: tqdm.auto warns in kernels without ipywidgets even when disabled
+        from tqdm import tqdm
+    return tqdm(total=setup.layout.draws, initial=done, unit="draw", disable=not progress,
+                desc=f"sweep {setup.example.name}/{setup.controller_name}", file=sys.stderr,
+                dynamic_ncols=True)
+
+
+def compute_chunk(setup: SweepSetup, ev: ChunkEvaluator, idx: np.ndarray) -> dict[str, np.ndarray]:
+    """The per-draw arrays of the draws ``idx``: index, parameters, metrics, flags, mass bounds."""
+    p = setup.chunk_params(idx)
+    res = ev(p)
+    return {"draw_index": idx, **{f"param_{k}": np.asarray(p[k], np.float64) for k in setup.names}, **res}
+
+
+def evaluate_chunks(setup: SweepSetup, store: SweepStore, *, max_chunks: int | None = None,
+                    progress: bool = True) -> ChunkRun:
+    """Reuse the chunks ``store`` verifies, compute (and save) the others, at most ``max_chunks`` new ones."""
+    layout = setup.layout
+    keys = (*CHUNK_KEYS, *(f"param_{k}" for k in setup.names))
+    chunks = [store.load_chunk(c, layout.indices(c), keys) for c in range(layout.n_chunks)]
+    timer = _Timer(padded=layout.padded(len(jax.devices())))
+    bar = _progress_bar(setup, sum(len(a["draw_index"]) for a in chunks if a is not None), progress)
+    complete, ev = True, None
+    try:
+        for c in range(layout.n_chunks):
+            if chunks[c] is not None:
+                continue
+            if max_chunks is not None and timer.chunks >= max_chunks:
+                complete = False
+                break
+            if ev is None:
+                ev = chunk_evaluator(setup, layout.per_chunk)
+            fresh = not ev.compiled
+            idx = layout.indices(c)
+            chunks[c] = compute_chunk(setup, ev, idx)
+            store.save_chunk(c, chunks[c])
+            timer.add(ev, fresh, len(idx))
+            bar.update(len(idx))
+            bar.set_postfix(chunk=f"{c + 1}/{layout.n_chunks}",
+                            rate=f"{len(idx) / max(ev.last_run_s, 1e-9):.1f} draws/s")
+    finally:
+        bar.close()
+    return ChunkRun(chunks, complete, timer.timing())
+
+
+def compute_trajectories(setup: SweepSetup, store: SweepStore) -> dict[str, np.ndarray]:
+    """e(t), u(t) of draws 0..count−1 at ``traj_points`` equally spaced times (for the figures)."""
+    idx = np.arange(setup.trajectories, dtype=np.int64)
+    ts = np.linspace(setup.example.problem().t0, setup.settings.t1, setup.traj_points)
+    old = store.load_trajectories(idx, ts)
+    if old is not None:
+        return old
+    ev = chunk_evaluator(setup, setup.trajectories, ts)
+    res = ev(setup.chunk_params(idx))
+    data = {"draw_index": idx, "ts": ts, "e": res["e"], "u": res["u"], "diverged": res["diverged"]}
+    store.save_trajectories(data)
+    return data
+
+
+def use_cpu_devices(n: int | str = "auto") -> int:
+    """Ask JAX for ``n`` host (CPU) devices (``jax_num_cpu_devices``); ``"auto"`` = ``os.cpu_count()``.
+
+    Must run before JAX's backends start (the first ``jax.devices()`` or computation).  Afterwards
+    the request cannot take effect: ``"auto"`` then keeps the devices there are, an explicit ``n``
+    that differs from them gets a :class:`RuntimeWarning`.  Returns the number of devices asked for.
+    """
+    auto = n == "auto"
+    if auto:
+        n = os.cpu_count() or 1
+    try:
+        n = int(n)
+    except (TypeError, ValueError):
+        raise ConfigError(f"--cpu-devices must be a positive integer or 'auto', got {n!r}") from None
+    if n < 1:
+        raise ConfigError(f"--cpu-devices must be >= 1, got {n}")
+    try:
+        jax.config.update("jax_num_cpu_devices", n)
+    except RuntimeError as err:  # backends already initialised
+        if not auto and len(jax.devices("cpu")) != n:
+            warnings.warn(f"use_cpu_devices({n}) has no effect: {err}", RuntimeWarning, stacklevel=2)
+    return n
+
+
+__all__ = ["CHUNK_KEYS", "CPU_SHARD_WARN", "ChunkEvaluator", "ChunkRun", "chunk_evaluator", "compute_chunk",
+           "compute_trajectories", "evaluate_chunks", "use_cpu_devices"]

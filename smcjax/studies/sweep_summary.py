@@ -1,0 +1,195 @@
+"""What a sweep reports: the paper's assumptions per draw, the metadata and ``summary.json``.
+
+Per draw, besides the metrics of ``smcjax run``:
+
+* ‖δq̈‖∞ < Γ (Eq. (21)), with max_t ‖δq̈(t)‖∞ over the accepted solver steps (Eq. (20));
+* diagonal controllers (sign / boundary-layer / diagonal / super-twisting SMC):
+  μ_m < 1/μ_i < μ_M (Eq. (29)) and M_a diagonal (Eq. (27));
+* the matrix controller: ‖M_a‖₂ < λ_M (Eq. (41));
+
+the mass conditions are evaluated at the actual system's state at t₀ and at t₁ (the only states
+kept per draw; exact for the spherical pendulum, whose M_a = m_a I is constant).  The statistics
+over draws are those of :mod:`smcjax.studies.stats`.
+"""
+
+from __future__ import annotations
+
+import importlib.metadata as md
+import platform
+from collections.abc import Mapping
+
+import jax
+import numpy as np
+
+from smcjax._version import __version__
+from smcjax.closedloop.metrics import METRIC_INFO
+from smcjax.closedloop.simulate import STATUS_NAMES
+from smcjax.control.controllers import controller_gain_keys
+from smcjax.studies.stats import summarize
+from smcjax.studies.sweep_config import FORMAT, SweepSetup
+
+#: relative size of the off-diagonal entries of M_a below which M_a counts as diagonal (Eq. (27))
+DIAGONAL_TOL = 1e-12
+#: per-draw arrays besides the metrics (name -> (unit, description))
+EXTRA_INFO: dict[str, tuple[str, str]] = {
+    "draw_index": ("-", "index i of the draw (its random stream is fold_in(key(seed), i))"),
+    "diverged": ("bool", "solver failed or some metric is not finite"),
+    "nonfinite": ("bool", "some metric is NaN or inf"),
+    "status": ("-", "diffrax status, index into metadata['status_names'] (0 = successful)"),
+    "num_steps": ("-", "solver steps taken"),
+    "mass_inv_diag_min": ("1/mass unit", "min over {t0, t1} of 1/μ_i, μ_i = (M_a)_ii (Eq. (29))"),
+    "mass_inv_diag_max": ("1/mass unit", "max over {t0, t1} of 1/μ_i (Eq. (29))"),
+    "mass_norm2": ("mass unit", "max over {t0, t1} of ‖M_a‖₂ (Eq. (41))"),
+    "mass_offdiag_rel": ("-", "max over {t0, t1} of max_ij≠ |M_a,ij| / max_i |M_a,ii|"),
+    "assume_gamma": ("bool", "max_t ‖δq̈‖∞ < Γ over accepted steps (Eq. (21))"),
+    "assume_mass": ("bool", "Eq. (29) and M_a diagonal (diagonal SMCs) or Eq. (41) (matrix SMC), "
+                            "at t0 and t1"),
+    "assumptions_held": ("bool", "assume_gamma and assume_mass and not diverged"),
+}
+PARAM_UNITS = {"m": "kg", "m1": "kg", "m2": "kg", "m3": "kg", "g": "m/s^2", "cd": "-"}
+
+
+def assumption_flags(arrays: Mapping[str, np.ndarray], controller: str, gains: Mapping) -> dict:
+    """Per-draw flags of the paper's assumptions for this controller (empty for none / PID).
+
+    ``assume_gamma``: max‖δq̈‖∞ < Γ (Eq. (21)); ``assume_mass``: μ_m < 1/μ_i < μ_M with M_a
+    diagonal (Eqs. (27), (29)) or ‖M_a‖₂ < λ_M (Eq. (41)); ``assumptions_held``: all and not diverged.
+    """
+    keys = set(controller_gain_keys(controller))
+    g = {k: np.asarray(v, dtype=float) for k, v in gains.items()}
+    out = {}
+    if "gamma" in keys:
+        out["assume_gamma"] = arrays["max_uncertainty_inf_norm"] < np.min(g["gamma"])
+    if {"mu_min", "mu_max"} <= keys:
+        inside = (g["mu_min"] < arrays["mass_inv_diag_min"]) & (arrays["mass_inv_diag_max"] < g["mu_max"])
+        out["assume_mass"] = np.all(inside, axis=1) & (arrays["mass_offdiag_rel"] <= DIAGONAL_TOL)
+    elif "lambda_max" in keys:
+        out["assume_mass"] = arrays["mass_norm2"] < np.min(g["lambda_max"])
+    if out:
+        held = ~np.asarray(arrays["diverged"], dtype=bool)
+        for v in out.values():
+            held = held & v
+        out["assumptions_held"] = held
+    return out
+
+
+def component_labels(metadata: Mapping) -> dict[str, list[str]]:
+    return {k: v["components"] for k, v in metadata["arrays"].items() if "components" in v}
+
+
+def _metric_entry(ex, k: str, v: np.ndarray) -> dict:
+    unit, per_coord = METRIC_INFO[k]
+    if per_coord:
+        components = list(ex.coordinates)
+    elif v.ndim == 2:
+        components = [f"phi{i + 1}" for i in range(v.shape[1])]
+    else:
+        components = [k]
+    return {"description": unit, "unit": unit, "components": components, "coordinate_unit": ex.unit}
+
+
+def array_info(ex, arrays: Mapping[str, np.ndarray]) -> dict:
+    """Shape, dtype, unit, description (and components) of every per-draw array."""
+    info = {}
+    for k, v in arrays.items():
+        entry = {"shape": list(v.shape), "dtype": str(v.dtype)}
+        if k in METRIC_INFO:
+            entry.update(_metric_entry(ex, k, v))
+        elif k.startswith("param_"):
+            entry["description"] = f"actual-system parameter {k[6:]}"
+            entry["unit"] = PARAM_UNITS.get(k[6:], "-")
+        elif k in EXTRA_INFO:
+            entry["unit"], entry["description"] = EXTRA_INFO[k]
+            if k.startswith("mass_inv_diag"):
+                entry["components"] = list(ex.coordinates)
+        info[k] = entry
+    return info
+
+
+def package_versions() -> dict[str, str]:
+    out = {"python": platform.python_version()}
+    for pkg in ("smcjax", "jax", "jaxlib", "diffrax", "equinox", "numpy"):
+        try:
+            out[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            if pkg == "smcjax":
+                out[pkg] = __version__
+    return out
+
+
+def sweep_metadata(setup: SweepSetup, arrays: Mapping[str, np.ndarray], *, complete: bool,
+                   timing: dict, resume: dict) -> dict:
+    """The content of ``metadata.json`` (also inside ``results.npz``)."""
+    return {
+        "format": FORMAT,
+        "config": setup.config,
+        "config_sha256": setup.config_sha256,
+        "complete": complete,
+        "status_names": list(STATUS_NAMES),
+        "arrays": array_info(setup.example, arrays),
+        "versions": package_versions(),
+        "platform": {"machine": platform.machine(), "system": platform.system(),
+                     "jax_backend": jax.default_backend(), "process_count": jax.process_count()},
+        "timing": timing,
+        "resume": resume,
+    }
+
+
+def summarize_sweep(arrays: Mapping[str, np.ndarray], metadata: Mapping,
+                    tolerances: Mapping[str, float] | None = None) -> dict:
+    """The content of ``summary.json`` (see :mod:`smcjax.studies.stats` for the statistics)."""
+    diverged = np.asarray(arrays["diverged"], dtype=bool)
+    n = int(diverged.size)
+    valid = ~diverged
+    s = summarize(arrays, list(METRIC_INFO), valid=valid, labels=component_labels(metadata),
+                  tolerances=tolerances)
+    status_names = metadata["status_names"]
+    counts = np.bincount(np.asarray(arrays["status"], dtype=np.int64), minlength=len(status_names))
+    assumptions = {}
+    for k in ("assume_gamma", "assume_mass", "assumptions_held"):
+        if k in arrays:
+            assumptions[k] = {"fraction": float(np.mean(arrays[k])) if n else float("nan"),
+                              "statement": EXTRA_INFO[k][1]}
+    cfg = metadata["config"]
+    return {
+        "system": cfg["system"], "controller": cfg["controller"], "gains": cfg["gains"],
+        "uncertainty": cfg["uncertainty"], "seed": cfg["seed"], "draws": n,
+        "valid_draws": int(valid.sum()), "diverged_draws": int(diverged.sum()),
+        "fraction_diverged": float(diverged.mean()) if n else float("nan"),
+        "nonfinite_draws": int(np.sum(arrays["nonfinite"])),
+        "status_counts": {status_names[i]: int(c) for i, c in enumerate(counts) if c},
+        "statistics_over": "valid (non-diverged) draws; std is the population std (ddof=0); "
+                           "cvar95 = mean of the values >= q95",
+        "assumptions": assumptions or None,
+        "assumptions_note": None if assumptions else
+        f"controller {cfg['controller']!r} makes no assumption of the paper's form",
+        "metrics": s["metrics"],
+        "within_tolerance": s["within_tolerance"],
+        "tolerance_rule": "max over components of |metric| <= tol; diverged draws count as outside",
+        "timing": metadata.get("timing"),
+    }
+
+
+def print_summary(summary: dict, wall: float | None = None) -> None:
+    """Print a sweep's summary: draws, divergences, timing, metric quantiles, assumption fractions."""
+    t = summary.get("timing") or {}
+    print(f"{summary['system']} / {summary['controller']}: {summary['draws']} draws, "
+          f"{summary['diverged_draws']} diverged, status {summary['status_counts']}")
+    if t.get("draws_per_s"):
+        print(f"  compile {t['compile_s']:.1f} s, run {t['run_s']:.1f} s "
+              f"({t['draws_per_s']:.2f} draws/s on {len(t['devices'])} device(s))"
+              + (f", wall {wall:.1f} s" if wall else ""))
+    print(f"  {'metric (max over coords)':<28}{'q50':>11}{'q95':>11}{'q99':>11}{'max':>11}{'cvar95':>11}")
+    for k in ("max_abs_error", "final_abs_error", "control_cost", "max_abs_control",
+              "total_variation", "max_uncertainty_inf_norm"):
+        m = summary["metrics"][k]
+        d = m.get("max_over_components") or {s: v[0] for s, v in m["per_component"].items()}
+        print(f"  {k:<28}" + "".join(f"{d[s]:>11.3g}" for s in ("q50", "q95", "q99", "max", "cvar95")))
+    for k, v in (summary.get("assumptions") or {}).items():
+        print(f"  fraction {k:<20} {v['fraction']:.4f}   ({v['statement']})")
+    for k, v in summary["within_tolerance"].items():
+        print(f"  fraction {k} <= {v['tol']:g}: {v['fraction']:.4f}")
+
+
+__all__ = ["DIAGONAL_TOL", "EXTRA_INFO", "array_info", "assumption_flags", "component_labels",
+           "package_versions", "print_summary", "summarize_sweep", "sweep_metadata"]
