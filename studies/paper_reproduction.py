@@ -10,6 +10,11 @@ from __future__ import annotations
 import argparse
 import sys
 
+import jax
+
+from smcjax.plots.paper import paper_figures
+from smcjax.studies.reproduce import Settings, reproduce
+
 
 def main(argv=None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -17,13 +22,7 @@ def main(argv=None) -> int:
     p.add_argument("--quick", action="store_true", help="shorter horizons (a few minutes)")
     p.add_argument("--no-figures", action="store_true")
     args = p.parse_args(argv)
-
-    import jax
-
-    jax.config.update("jax_enable_x64", True)
-    from smcjax.plots.paper import paper_figures
-    from smcjax.studies.reproduce import Settings, reproduce
-
+    jax.config.update("jax_enable_x64", True)  # as `smcjax reproduce`: the paper's tolerances need float64
     reproduce(args.out, Settings.quick() if args.quick else Settings.full(),
               figures=None if args.no_figures else paper_figures)
     return 0

@@ -27,6 +27,10 @@ import time
 
 import jax
 
+from smcjax.plots.tuning import save_tuning_figures
+from smcjax.studies.tune import LossSpec
+from smcjax.studies.tuning_run import tune_and_evaluate
+
 SETTINGS = {
     "spherical-pendulum": dict(
         controller="diag-smc", draws=8, steps=40, lr=0.1, t1=1.0, dt=2e-4, max_s_gain=5e4,
@@ -49,9 +53,6 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="tiny settings (smoke test)")
     args = ap.parse_args(argv)
     jax.config.update("jax_enable_x64", True)
-    from smcjax.plots.tuning import save_tuning_figures
-    from smcjax.studies.tune import LossSpec
-    from smcjax.studies.tuning_run import tune_and_evaluate
 
     lines = ["# Gain tuning study", ""]
     for system in args.systems:

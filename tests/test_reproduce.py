@@ -19,12 +19,29 @@ import json
 import os
 
 import equinox as eqx
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from smcjax.cli import build_parser
+from smcjax.closedloop.simulate import simulate
 from smcjax.control.controllers import make_controller
+from smcjax.errors import ConfigError
 from smcjax.plots.paper import paper_figures
-from smcjax.studies.reproduce import Settings, reproduce, spherical_claims, spherical_runs
+from smcjax.studies.reproduce import (
+    SPHERICAL_CLAIMS,
+    TRIPLE_CLAIMS,
+    Settings,
+    evaluate_claims,
+    reproduce,
+    setup_record,
+    spherical_claims,
+    spherical_runs,
+    spherical_specs,
+    triple_claims,
+    triple_specs,
+)
+from smcjax.systems import get_example
 
 FIGS = [f"fig{n:02d}.png" for n in (*range(2, 21), *range(22, 30))]
 
@@ -106,11 +123,6 @@ def _numpy_dqdd0():
 
 def test_fig07_signal_matches_numpy_oracle():
     """The δq̈ plotted in Fig. 7 at t = 0 equals a hand-coded Eq. (55)."""
-    import jax.numpy as jnp
-
-    from smcjax.closedloop.simulate import simulate
-    from smcjax.systems import get_example
-
     ex = get_example("spherical-pendulum")
     res = simulate(ex.problem(), make_controller("diag-smc", ex.gains["diag-smc"]), t1=1e-3,
                    dt=1e-4, save_ts=jnp.array([0.0]))
@@ -178,7 +190,61 @@ def test_claims_fail_on_a_sign_flipped_controller(out, flip):
 
 
 def test_cli_registration():
-    from smcjax.cli import build_parser
-
     args = build_parser().parse_args(["reproduce", "--quick", "--out", "somewhere"])
     assert args.quick and args.out == "somewhere" and callable(args.func)
+
+
+def test_claims_come_in_registry_order(results):
+    """Every check of the quick run has its runs: one claim per registry entry, in order."""
+    assert [c["id"] for c in results["claims"]] == [*SPHERICAL_CLAIMS, *TRIPLE_CLAIMS]
+
+
+def _triple_run(name, errors, rates, cost, gamma=40.0, lambda_max=30.0, diverged=False):
+    return {"name": name, "controller": "matrix-smc", "diverged": diverged, "steps": 100,
+            "gains": {"gamma": gamma, "lambda_max": lambda_max, "eps": 1e-2},
+            "setup": {"solver": "Dopri5", "dt": None, "rtol": 1e-8, "atol": 1e-12, "t1": 2.0},
+            "metrics": {"max_abs_error": errors, "max_abs_error_rate": rates, "control_cost": cost,
+                        "max_abs_control": [1.0, 1.0, 1.0]}}
+
+
+def test_each_claim_check_is_a_function_of_the_runs():
+    """Checks evaluated one by one on hand-made runs: pass, fail, and no claim without the runs."""
+    s = Settings.quick()
+    assert evaluate_claims(SPHERICAL_CLAIMS, {}, s) == [] and triple_claims({}, s) == []
+    a = _triple_run("tri-g40", [4e-5, 2e-5, 1e-5], [3e-4, 1e-4, 2e-4], [1.0, 2.0, 3.0])
+    c = TRIPLE_CLAIMS["fig24_error_order"]({"tri-g40": a}, s)
+    assert c["id"] == "fig24_error_order" and c["reproduced"] and c["measured"]["order"] == -5
+    assert "tri-g40: matrix-smc" in c["setup"] and "rtol 1e-08" in c["setup"]
+    big = _triple_run("tri-g40", [2e-4, 2e-5, 1e-5], [3e-4, 1e-4, 2e-4], [1.0, 2.0, 3.0])
+    assert not TRIPLE_CLAIMS["fig24_error_order"]({"tri-g40": big}, s)["reproduced"]
+    same = _triple_run("tri-g400", [4e-6, 2e-6, 1e-6], [3e-5, 1e-5, 2e-5], [1.001, 2.0, 3.0], 400.0, 50.0)
+    more = _triple_run("tri-g400", [4e-6, 2e-6, 1e-6], [3e-5, 1e-5, 2e-5], [1.1, 2.0, 3.0], 400.0, 50.0)
+    assert TRIPLE_CLAIMS["fig29_effort_unchanged"]({"tri-g40": a, "tri-g400": same}, s)["reproduced"]
+    assert not TRIPLE_CLAIMS["fig29_effort_unchanged"]({"tri-g40": a, "tri-g400": more}, s)["reproduced"]
+    ratio = TRIPLE_CLAIMS["fig27_28_smaller"]({"tri-g40": a, "tri-g400": same}, s)["measured"]["rho_ratio"]
+    assert ratio == pytest.approx(400 * 50 / (40 * 30))
+    gone = {**same, "diverged": True}
+    assert TRIPLE_CLAIMS["fig27_28_smaller"]({"tri-g40": a, "tri-g400": gone}, s) is None
+    assert [c["id"] for c in triple_claims({"tri-g40": a, "tri-g400": same}, s)] == [
+        "fig24_error_order", "fig25_error_rate_order", "fig27_28_smaller", "fig29_effort_unchanged"]
+
+
+def test_run_setups_are_solver_settings():
+    """The paper's set-ups as SolverSettings: DP5 fixed 1e-4 (5e-5 for the stiff gains), adaptive
+    rtol 1e-8 / atol 1e-12 (Kvaerno5 for Γ = 400), recorded in results.json's old shape."""
+    sph = {spec.name: spec.setup for spec in spherical_specs(Settings.full())}
+    assert (sph["sph-diag"].dt, sph["sph-diag"].adaptive, sph["sph-diag"].solver) == (1e-4, False, "dopri5")
+    assert sph["sph-diag-gamma20"].dt == 5e-5 and sph["sph-diag-long"].t1 == 40.0
+    tri = {spec.name: spec.setup for spec in triple_specs(Settings.full())}
+    assert (tri["tri-g40"].rtol, tri["tri-g40"].atol, tri["tri-g40"].dt) == (1e-8, 1e-12, None)
+    assert tri["tri-g400"].solver == "kvaerno5" and tri["tri-g400-dopri5-probe"].t1 == 0.05
+    assert setup_record(sph["sph-diag"]) == {"solver": "Dopri5", "dt": 1e-4, "t1": 10.0}
+    assert list(setup_record(tri["tri-g400"])) == ["solver", "dt", "rtol", "atol", "t1"]
+    assert "sph-diag-long" not in {spec.name for spec in spherical_specs(Settings.quick())}
+
+
+@pytest.mark.parametrize("field, value", [("tri_rtol", 0.0), ("sph_dt", -1e-4), ("sph_long_t1", 0.0),
+                                          ("tri_dp5_probe_t1", float("inf")), ("tri_t1", float("nan"))])
+def test_settings_refuse_non_positive_values(field, value):
+    with pytest.raises(ConfigError, match=f"Settings.{field}"):
+        Settings(**{field: value})

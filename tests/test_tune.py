@@ -4,14 +4,18 @@ Small problems only (2 draws, 0.2 s horizon, dt = 2e-4): one value_and_grad comp
 the tests through the module-scoped ``tuned`` fixture.
 """
 
+import json
 import math
+import shlex
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from smcjax import cli
 from smcjax.control.controllers import make_controller
+from smcjax.errors import ConfigError
 from smcjax.studies.tune import (
     GainParametrisation,
     LossSpec,
@@ -22,6 +26,8 @@ from smcjax.studies.tune import (
     sample_draws,
     tune,
 )
+from smcjax.studies.tuning_run import heldout_settings, tune_and_evaluate
+from smcjax.systems import get_example
 
 SYSTEM = "spherical-pendulum"
 SIM = dict(t1=0.2, dt=2e-4)
@@ -77,8 +83,6 @@ def test_batch_loss_gradient_matches_central_differences(tuned):
 @pytest.mark.parametrize("name", ["diag-smc", "matrix-smc", "pid", "boundary-layer-smc"])
 def test_extreme_parameters_still_give_valid_controllers(name):
     """Any finite θ maps to gains the controllers accept; the s-gain cap holds by construction."""
-    from smcjax.systems import get_example
-
     ex = get_example(SYSTEM)
     tuned_names = {
         "diag-smc": ("b", "k", "eps", "eta", "gamma", "mu_min", "mu_max"),
@@ -174,12 +178,6 @@ def test_sign_smc_gradient_is_only_pathwise():
 def test_cli_tune_writes_reusable_gains(tmp_path, capsys):
     """``smcjax tune`` end to end at toy size: tuning.json with the loss curve, held-out before/after
     on another seed, and a ``smcjax run`` command that the run parser accepts as is."""
-    import json
-    import shlex
-
-    from smcjax import cli
-    from smcjax.control.controllers import make_controller
-
     out = tmp_path / "tune"
     argv = ["tune", SYSTEM, "--draws", "2", "--steps", "2", "--lr", "0.2", "--seed", "3",
             "--t1", str(SIM["t1"]), "--dt", str(SIM["dt"]), "--loss", "ise", "--loss", "effort=0.1",
@@ -202,3 +200,59 @@ def test_cli_tune_writes_reusable_gains(tmp_path, capsys):
     with pytest.raises(SystemExit):
         cli.main(["tune", SYSTEM, "--loss", "iae", "--out", str(out)])
     assert "unknown term" in capsys.readouterr().err
+
+
+def test_heldout_settings_are_the_paper_setup_unless_overridden():
+    """One resolver (SolverSettings.resolve): the example's stepping only when no stepping option is
+    given, so a user's dt never inherits the example's tolerances and a 0 is never replaced."""
+    sph, tri = get_example("spherical-pendulum"), get_example("triple-pendulum")
+    s = heldout_settings(sph)
+    assert (s.t1, s.dt, s.adaptive, s.solver) == (10.0, 1e-4, False, "dopri5")
+    s = heldout_settings(tri, t1=2.0)
+    assert (s.t1, s.dt, s.rtol, s.atol) == (2.0, None, 1e-8, 1e-12)
+    s = heldout_settings(tri, dt=1e-5)
+    assert (s.dt, s.adaptive) == (1e-5, False)
+    assert heldout_settings(sph, rtol=1e-6, atol=1e-9).simulate_kwargs()["rtol"] == 1e-6
+    for kwargs, option in ((dict(rtol=0.0, atol=1e-12), "rtol"), (dict(rtol=1e-6), "atol"),
+                           (dict(t1=0.0), "t1"), (dict(dt=-1e-4), "dt"), (dict(solver="rk4"), "solver")):
+        with pytest.raises(ConfigError, match=option):
+            heldout_settings(tri, **kwargs)
+
+
+@pytest.mark.parametrize("kwargs, option", [(dict(dt=0.0), "dt"), (dict(t1=-1.0), "t1"),
+                                            (dict(dt=None), "dt"), (dict(solver="rk4"), "solver"),
+                                            (dict(lr=0.0), "lr")])
+def test_tune_refuses_a_bad_training_setup_before_compiling(monkeypatch, kwargs, option):
+    monkeypatch.setattr("smcjax.studies.tune.reference_scales", _must_not_run)
+    with pytest.raises(ConfigError, match=option):
+        tune(SYSTEM, "diag-smc", draws=1, steps=1, **kwargs)
+
+
+def _must_not_run(*args, **kwargs):
+    raise AssertionError("the bad option must be refused before any simulation")
+
+
+@pytest.mark.parametrize("heldout_sim, option", [(dict(t1=0.0), "t1"), (dict(rtol=1e-6), "atol")])
+def test_heldout_setup_is_checked_before_training(tmp_path, monkeypatch, heldout_sim, option):
+    monkeypatch.setattr("smcjax.studies.tuning_run.tune", _must_not_run)
+    with pytest.raises(ConfigError, match=option):
+        tune_and_evaluate(SYSTEM, out=str(tmp_path / "t"), heldout_sim=heldout_sim, log=lambda *a: None)
+
+
+@pytest.mark.parametrize("extra, message", [
+    (["--dt", "0"], "--dt must be finite and > 0"),
+    (["--t1", "-1"], "--t1 must be finite and > 0"),
+    (["--rtol", "1e-6", "--atol", "1e-9"], "training uses a fixed step"),
+    (["--actual", "m=5"], "--actual is not used"),
+    (["--solver", "rk4"], "unknown solver"),
+    (["--heldout-t1", "0"], "--heldout-t1"),
+    (["--max-s-gain", "big"], "--max-s-gain"),
+    (["--effort-limit", "x"], "--effort-limit"),
+])
+def test_cli_tune_refuses_bad_options_up_front(tmp_path, monkeypatch, capsys, extra, message):
+    """Exit status 2 with the option named, before any training (nothing replaced by a default)."""
+    monkeypatch.setattr("smcjax.cli.tune.tune_and_evaluate", _must_not_run)
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["tune", SYSTEM, "--out", str(tmp_path / "t"), *extra])
+    assert exc.value.code == 2
+    assert message in capsys.readouterr().err

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from smcjax.cli.options import add_problem_options, make_solver, parse_key_values
+from smcjax.cli.options import add_problem_options, as_option_names, check_output_dir, parse_key_values
+from smcjax.closedloop.settings import SolverSettings
 from smcjax.errors import ConfigError
 from smcjax.plots.tuning import save_tuning_figures
 from smcjax.studies.tune import LOSS_TERMS, TRAINING_DEFAULTS, LossSpec
-from smcjax.studies.tuning_run import tune_and_evaluate
+from smcjax.studies.tuning_run import heldout_settings, tune_and_evaluate
 from smcjax.systems import get_example
 
 
@@ -65,37 +66,74 @@ def add_cli(subparsers) -> None:
     p.set_defaults(func=tune_command)
 
 
+def _number_or_none(value, option: str) -> float | None:
+    """``'none'`` -> ``None``, else the number (a :class:`ConfigError` naming ``option`` otherwise)."""
+    if value is None or str(value).strip().lower() == "none":
+        return None
+    try:
+        return float(value)
+    except ValueError:
+        raise ConfigError(f"{option}: {value!r} is neither a number nor 'none'") from None
+
+
+def training_settings(args, example) -> SolverSettings:
+    """The fixed-step training set-up from ``--t1/--dt/--solver`` (the system's defaults for the rest).
+
+    ``--actual`` (the actual parameters are drawn) and ``--rtol/--atol`` (training uses a fixed
+    step) are refused; zero or negative values are errors naming the option.
+    """
+    if args.actual:
+        raise ConfigError("tune: --actual is not used (actual parameters are drawn); "
+                          "see --draws/--seed")
+    if args.rtol is not None or args.atol is not None:
+        raise ConfigError("tune: training uses a fixed step; give --dt, not --rtol/--atol")
+    d = TRAINING_DEFAULTS.get(example.name, {})
+    try:
+        return SolverSettings(t1=d.get("t1", 1.0) if args.t1 is None else args.t1,
+                              dt=d.get("dt", 1e-4) if args.dt is None else args.dt, solver=args.solver)
+    except ConfigError as err:
+        raise ConfigError(f"tune: {as_option_names(str(err))}") from None
+
+
+def _heldout_sim(args, example) -> dict | None:
+    """``--heldout-t1`` as ``heldout_sim`` of :func:`tune_and_evaluate`, checked before training."""
+    if args.heldout_t1 is None:
+        return None
+    try:
+        heldout_settings(example, t1=args.heldout_t1)
+    except ConfigError as err:
+        raise ConfigError(f"tune: --heldout-t1: {err}") from None
+    return dict(t1=args.heldout_t1)
+
+
+def _loss_spec(args) -> LossSpec:
+    return LossSpec(weights=parse_loss_option(args.loss), reduce=args.reduce, alpha=args.cvar_alpha,
+                    effort_limit=_number_or_none(args.effort_limit, "--effort-limit"))
+
+
+def _names(text: str | None) -> tuple[str, ...]:
+    return tuple(s.strip() for s in (text or "").split(",") if s.strip())
+
+
 def tune_command(args) -> int:
     """``smcjax tune``: tune on training draws, judge on held-out draws, write ``--out``."""
     ex = get_example(args.system)
     name = args.controller or ex.default_controller
-    if args.actual:
-        raise ConfigError("tune: --actual is not used (actual parameters are drawn); "
-                         "see --draws/--seed")
-    if args.rtol is not None or args.atol is not None:
-        raise ConfigError("tune: training uses a fixed step; give --dt, not --rtol/--atol")
-    d = TRAINING_DEFAULTS.get(ex.name, {})
-    t1 = d.get("t1", 1.0) if args.t1 is None else args.t1
-    dt = d.get("dt", 1e-4) if args.dt is None else args.dt
-    cap_arg = args.max_s_gain
-    if cap_arg is None:
-        cap = d.get("max_s_gain") if name in ("diag-smc", "matrix-smc") else None
+    training = training_settings(args, ex)
+    if args.max_s_gain is None:
+        cap = TRAINING_DEFAULTS.get(ex.name, {}).get("max_s_gain") if name in ("diag-smc", "matrix-smc") else None
     else:
-        cap = None if str(cap_arg).lower() == "none" else float(cap_arg)
-    limit = None if str(args.effort_limit).lower() == "none" else float(args.effort_limit)
-    spec = LossSpec(weights=parse_loss_option(args.loss), reduce=args.reduce,
-                    alpha=args.cvar_alpha, effort_limit=limit)
-    tuned = None if args.tune is None else tuple(s.strip() for s in args.tune.split(",") if s.strip())
-    per = tuple(s.strip() for s in args.per_coordinate.split(",") if s.strip())
+        cap = _number_or_none(args.max_s_gain, "--max-s-gain")
     out = args.out or f"tune-{ex.name}-{name}"
+    check_output_dir(out, "--out")
     rep = tune_and_evaluate(
         ex.name, name, out=out, draws=args.draws, heldout_draws=args.heldout_draws,
-        seed=args.seed, heldout_seed=args.heldout_seed,
-        heldout_sim=None if args.heldout_t1 is None else dict(t1=args.heldout_t1),
-        steps=args.steps, optimizer=args.optimizer, lr=args.lr, loss=spec, tuned=tuned,
-        initial_gains=parse_key_values(args.gain, "--gain"), max_s_gain=cap, t1=t1, dt=dt,
-        checkpoints=args.checkpoints, per_coordinate=per, solver=make_solver(args.solver),
-        figures=save_tuning_figures)
+        seed=args.seed, heldout_seed=args.heldout_seed, heldout_sim=_heldout_sim(args, ex),
+        steps=args.steps, optimizer=args.optimizer, lr=args.lr, loss=_loss_spec(args),
+        tuned=None if args.tune is None else _names(args.tune),
+        initial_gains=parse_key_values(args.gain, "--gain"), max_s_gain=cap, t1=training.t1,
+        dt=training.dt, checkpoints=args.checkpoints, per_coordinate=_names(args.per_coordinate),
+        solver=training.solver, figures=save_tuning_figures)
     tr = rep["training"]
     print(f"{tr['seconds_per_step']:.2f} s per optimisation step (compile {tr['compile_seconds']:.1f} s), "
           f"peak RSS {tr['peak_rss_mb']:.0f} MB")

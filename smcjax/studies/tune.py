@@ -65,6 +65,7 @@ import numpy as np
 import optax
 
 from smcjax.batch import example_builder, simulate_batch
+from smcjax.closedloop.settings import SolverSettings
 from smcjax.control.controllers import controller_gain_keys, make_controller
 from smcjax.errors import ConfigError
 from smcjax.studies.uncertainty import DEFAULT_SPREADS, UncertaintySet, check_seed
@@ -118,7 +119,6 @@ def sample_draws(system: str, n: int, seed: int, spread: Mapping[str, float] | N
     The same draws as ``smcjax sweep SYSTEM --draws n --seed seed`` (uniform, default spreads):
     :class:`smcjax.studies.uncertainty.UncertaintySet` draw i depends on (seed, i, j) only.
     """
-
     ex = get_example(system)
     if n < 1:
         raise ConfigError(f"sample_draws: n (the number of draws) must be >= 1, got {n}")
@@ -337,7 +337,6 @@ def make_batch_loss(system: str, param: GainParametrisation, spec: LossSpec, sca
 
     Not jitted; wrap with ``jax.jit(jax.value_and_grad(loss, has_aux=True))``.
     """
-
     build = example_builder(get_example(system))
     sim_kwargs = dict(sim_kwargs)
 
@@ -362,6 +361,84 @@ def reference_scales(system: str, controller_name: str, gains, draws, sim_kwargs
     return {k: float(jnp.mean(v)) for k, v in terms.items()}
 
 
+def _training_setup(t1: float, dt: float, solver, checkpoints: int | None) -> tuple[dict, dict]:
+    """Validated fixed-step training set-up: (forward kwargs, kwargs with the checkpointed adjoint).
+
+    ``solver``: ``None`` (Dormand–Prince 5), a name of :data:`smcjax.closedloop.settings.SOLVERS`
+    or an instance of one of those diffrax solvers (used as given).
+    """
+    setup = SolverSettings(t1=t1, dt=dt, solver="dopri5" if solver is None else solver)
+    forward = setup.simulate_kwargs()
+    if solver is not None and not isinstance(solver, str):
+        forward["solver"] = solver
+    adjoint = diffrax.RecursiveCheckpointAdjoint(checkpoints=checkpoints)
+    return forward, {**forward, "adjoint": adjoint}
+
+
+def _initial_theta(param: GainParametrisation, init: Mapping, per_coordinate: Sequence[str],
+                   n: int) -> dict[str, jax.Array]:
+    """θ of the initial gains; the ``per_coordinate`` gains (b, k) broadcast to n entries (Eq. (23))."""
+    theta = param.theta({k: init[k] for k in param.tuned})
+    for k in per_coordinate:
+        if k not in ("b", "k") or k not in param.tuned:
+            raise ConfigError(f"tune: per_coordinate gains must be tuned 'b'/'k', got {k!r}")
+        theta[k] = jnp.broadcast_to(theta[k], (n,))
+    return theta
+
+
+def _compile(loss_fn, theta, draws):
+    """``jax.jit(value_and_grad(loss))`` compiled ahead of time: (compiled, seconds, XLA temp MB)."""
+    vg = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))
+    t0 = time.perf_counter()
+    compiled = vg.lower(theta, draws).compile()
+    compile_s = time.perf_counter() - t0
+    try:
+        xla_temp_mb = compiled.memory_analysis().temp_size_in_bytes / 2**20
+    except Exception:  # noqa: BLE001 - not every backend reports it
+        xla_temp_mb = None
+    return compiled, compile_s, xla_temp_mb
+
+
+def _step_record(step, value, aux, grad, gains, tuned, finite) -> dict:
+    return {"step": step, "loss": float(value), "objective": float(aux["objective"]),
+            "effort_ratio": float(aux["effort_ratio"]), "penalty": float(aux["penalty"]),
+            "diverged_draws": int(jnp.sum(aux["diverged"])), "accepted": finite,
+            "gains": {k: _to_py(v) for k, v in gains.items() if k in tuned},
+            "grad": {k: _to_py(v) for k, v in grad.items()}}
+
+
+def _optimise(compiled, theta, draws, opt, steps: int, param: GainParametrisation, callback):
+    """``steps`` optimiser updates of θ: (history, best θ, seconds per evaluation).
+
+    A step whose loss or gradient is not finite is rejected: θ goes back to the best point and
+    the learning rate is halved.
+    """
+    state = opt.init(theta)
+    history, best, best_loss, step_times = [], theta, math.inf, []
+    scale_lr = 1.0
+    for step in range(steps + 1):
+        t0 = time.perf_counter()
+        (value, aux), grad = jax.block_until_ready(compiled(theta, draws))
+        step_times.append(time.perf_counter() - t0)
+        finite = bool(jnp.isfinite(value)) and all(
+            bool(jnp.all(jnp.isfinite(g))) for g in jax.tree_util.tree_leaves(grad))
+        rec = _step_record(step, value, aux, grad, param.gains(theta), param.tuned, finite)
+        history.append(rec)
+        if callback is not None:
+            callback(step, rec)
+        if finite and float(value) < best_loss:
+            best_loss, best = float(value), theta
+        if step == steps:
+            break
+        if not finite:  # back off from the last good point with a smaller step
+            theta, scale_lr = best, scale_lr * 0.5
+            state = opt.init(theta)
+            continue
+        updates, state = opt.update(grad, state, theta)
+        theta = optax.apply_updates(theta, jax.tree_util.tree_map(lambda u: scale_lr * u, updates))
+    return history, best, step_times
+
+
 def tune(
     system: str,
     controller_name: str | None = None,
@@ -379,7 +456,7 @@ def tune(
     dt: float = 2e-4,
     checkpoints: int | None = None,
     per_coordinate: Sequence[str] = (),
-    solver: diffrax.AbstractSolver | None = None,
+    solver: diffrax.AbstractSolver | str | None = None,
     callback: Callable[[int, dict], None] | None = None,
 ) -> TuningResult:
     """Tune ``tuned`` gains of ``controller_name`` on ``draws`` draws (seed ``seed``) with optax.
@@ -391,8 +468,6 @@ def tune(
     of θ.  A step whose loss or gradient is not finite (a draw diverged) is rejected and the
     learning rate halved.  Returns the best gains seen (lowest training loss).
     """
-
-
     ex = get_example(system)
     name = controller_name or ex.default_controller
     spec = LossSpec() if loss is None else loss
@@ -401,71 +476,28 @@ def tune(
         raise ConfigError(f"tune: nothing to tune for controller {name!r}")
     if steps < 0:
         raise ConfigError(f"tune: steps must be >= 0, got {steps}")
+    forward, with_adjoint = _training_setup(t1, dt, solver, checkpoints)
+    opt = _optimizer(optimizer, lr)
     init = {**ex.gains.get(name, {}), **dict(initial_gains or {})}
-    fixed = {k: float(v) for k, v in init.items() if k not in tuned}
-    param = GainParametrisation(name, tuned, fixed, max_s_gain)
-    theta = param.theta({k: init[k] for k in tuned})
-    n = ex.problem().n
-    for k in per_coordinate:
-        if k not in ("b", "k") or k not in tuned:
-            raise ConfigError(f"tune: per_coordinate gains must be tuned 'b'/'k', got {k!r}")
-        theta[k] = jnp.broadcast_to(theta[k], (n,))
+    param = GainParametrisation(name, tuned, {k: float(v) for k, v in init.items() if k not in tuned},
+                                max_s_gain)
+    theta = _initial_theta(param, init, per_coordinate, ex.problem().n)
     start_gains = {k: _to_py(v) for k, v in param.gains(theta).items()}
     draw_params = sample_draws(ex.name, draws, seed)
-    adjoint = diffrax.RecursiveCheckpointAdjoint(checkpoints=checkpoints)
-    sim_kwargs = dict(t1=t1, dt=dt, adjoint=adjoint, solver=solver)
-    scales = reference_scales(ex.name, name, start_gains, draw_params,
-                              dict(t1=t1, dt=dt, solver=solver))
-    loss_fn = make_batch_loss(ex.name, param, spec, scales, sim_kwargs=sim_kwargs)
-    vg = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))
-    t0 = time.perf_counter()
-    compiled = vg.lower(theta, draw_params).compile()
-    compile_s = time.perf_counter() - t0
-    try:
-        xla_temp_mb = compiled.memory_analysis().temp_size_in_bytes / 2**20
-    except Exception:  # noqa: BLE001 - not every backend reports it
-        xla_temp_mb = None
-
-    opt = _optimizer(optimizer, lr)
-    state = opt.init(theta)
-    history, best, best_loss, step_times = [], theta, math.inf, []
-    scale_lr = 1.0
-    for step in range(steps + 1):
-        t0 = time.perf_counter()
-        (value, aux), grad = jax.block_until_ready(compiled(theta, draw_params))
-        step_times.append(time.perf_counter() - t0)
-        finite = bool(jnp.isfinite(value)) and all(
-            bool(jnp.all(jnp.isfinite(g))) for g in jax.tree_util.tree_leaves(grad))
-        rec = {"step": step, "loss": float(value), "objective": float(aux["objective"]),
-               "effort_ratio": float(aux["effort_ratio"]), "penalty": float(aux["penalty"]),
-               "diverged_draws": int(jnp.sum(aux["diverged"])), "accepted": finite,
-               "gains": {k: _to_py(v) for k, v in param.gains(theta).items() if k in tuned},
-               "grad": {k: _to_py(v) for k, v in grad.items()}}
-        history.append(rec)
-        if callback is not None:
-            callback(step, rec)
-        if finite and float(value) < best_loss:
-            best_loss, best = float(value), theta
-        if step == steps:
-            break
-        if not finite:  # back off from the last good point with a smaller step
-            theta, scale_lr = best, scale_lr * 0.5
-            state = opt.init(theta)
-            continue
-        updates, state = opt.update(grad, state, theta)
-        theta = optax.apply_updates(theta, jax.tree_util.tree_map(lambda u: scale_lr * u, updates))
-
-    gains = {k: _to_py(v) for k, v in param.gains(best).items()}
+    scales = reference_scales(ex.name, name, start_gains, draw_params, forward)
+    loss_fn = make_batch_loss(ex.name, param, spec, scales, sim_kwargs=with_adjoint)
+    compiled, compile_s, xla_temp_mb = _compile(loss_fn, theta, draw_params)
+    history, best, step_times = _optimise(compiled, theta, draw_params, opt, steps, param, callback)
     return TuningResult(
-        controller=name, tuned=tuned, initial_gains=start_gains, gains=gains, history=history,
-        scales=scales,
+        controller=name, tuned=tuned, initial_gains=start_gains,
+        gains={k: _to_py(v) for k, v in param.gains(best).items()}, history=history, scales=scales,
         seconds_per_step=float(np.median(step_times[1:] if len(step_times) > 1 else step_times)),
         compile_seconds=compile_s,
         peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         xla_temp_mb=xla_temp_mb,
         settings=dict(system=ex.name, draws=draws, steps=steps, optimizer=optimizer, lr=lr,
-                      seed=seed, t1=t1, dt=dt, checkpoints=checkpoints, max_s_gain=max_s_gain,
-                      solver=type(solver).__name__ if solver is not None else "Dopri5",
+                      seed=seed, t1=forward["t1"], dt=forward["dt"], checkpoints=checkpoints,
+                      max_s_gain=max_s_gain, solver=type(forward["solver"]).__name__,
                       per_coordinate=list(per_coordinate),
                       loss=dataclasses.asdict(spec) | {"weights": dict(spec.weights)}),
     )
@@ -490,13 +522,6 @@ def gains_command(system: str, controller_name: str, gains: Mapping) -> str | No
     return " ".join(parts)
 
 
-__all__ = [
-    "DEFAULT_TUNED", "DRAW_SPREAD", "LOSS_TERMS", "GainParametrisation", "LossSpec", "TuningResult",
-    "combine_loss", "evaluate", "gains_command", "make_batch_loss", "per_draw_terms",
-    "reduce_draws", "reference_scales", "s_gain", "sample_draws", "tune",
-]
-
-
 #: Training set-up per paper system when ``smcjax tune`` gets no --t1/--dt/--max-s-gain:
 #: spherical: c ≤ 5e4 keeps h·c/m_a ≤ 2.5 at h = 2e-4 (m_a ≥ 4 kg; DP5 is stable to ≈ 3.3);
 #: triple: the paper's c = λ_M Γ/ε + η ≈ 1.2e5 needs explicit steps ≈ 1e-5 (stiff).
@@ -506,3 +531,8 @@ TRAINING_DEFAULTS: dict[str, dict] = {
 }
 
 
+__all__ = [
+    "DEFAULT_TUNED", "DRAW_SPREAD", "LOSS_TERMS", "TRAINING_DEFAULTS", "GainParametrisation", "LossSpec",
+    "TuningResult", "combine_loss", "evaluate", "gains_command", "make_batch_loss", "per_draw_terms",
+    "reduce_draws", "reference_scales", "s_gain", "sample_draws", "tune",
+]

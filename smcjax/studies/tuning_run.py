@@ -21,10 +21,12 @@ import jax.numpy as jnp
 import numpy as np
 
 from smcjax._io import write_json
+from smcjax.closedloop.settings import SolverSettings
 from smcjax.errors import ConfigError
 from smcjax.studies.tune import (
     LOSS_TERMS,
     LossSpec,
+    TuningResult,
     combine_loss,
     evaluate,
     gains_command,
@@ -35,12 +37,16 @@ from smcjax.studies.tune import (
 from smcjax.systems import get_example
 
 
-def heldout_settings(example, t1=None, dt=None, rtol=None, atol=None) -> dict:
-    """The simulate kwargs for held-out evaluation: the paper's set-up unless overridden."""
-    t1 = example.t1 if t1 is None else t1
-    if rtol is not None or (dt is None and example.dt is None):
-        return dict(t1=t1, dt=dt, rtol=rtol or example.rtol, atol=atol or example.atol)
-    return dict(t1=t1, dt=example.dt if dt is None else dt)
+def heldout_settings(example, t1=None, dt=None, rtol=None, atol=None, solver=None,
+                     max_steps=None) -> SolverSettings:
+    """The held-out set-up: the paper example's (horizon, step or tolerances) unless overridden.
+
+    :meth:`SolverSettings.resolve`: the example's stepping is used only when none of
+    ``dt``/``rtol``/``atol`` is given; ``rtol`` without ``atol`` (or the reverse), zero or
+    negative values are a :class:`~smcjax.errors.ConfigError` naming the option.
+    """
+    return SolverSettings.resolve(example, t1=t1, dt=dt, rtol=rtol, atol=atol, solver=solver,
+                                  max_steps=max_steps)
 
 
 def _summary(terms: Mapping[str, np.ndarray], spec: LossSpec, scales) -> dict:
@@ -56,45 +62,26 @@ def _summary(terms: Mapping[str, np.ndarray], spec: LossSpec, scales) -> dict:
     return out
 
 
-def tune_and_evaluate(system: str, controller_name: str | None = None, *, out: str,
-                      draws: int = 8, heldout_draws: int = 16, seed: int = 0,
-                      heldout_seed: int | None = None, heldout_sim: Mapping | None = None,
-                      band_points: int = 401, log=print, figures: Callable | None = None,
-                      **tune_kwargs) -> dict:
-    """Tune on ``draws`` draws, evaluate initial vs tuned gains on held-out draws, write ``out``.
-
-    The held-out loss is normalised by the initial gains' *held-out* means (the horizon may
-    differ from training), so the initial gains score objective 1 and effort ratio 1 there; the
-    raw terms are reported too.  ``figures(report, ts, e_initial, e_tuned, out) -> [paths]``
-    draws the figures (the command line passes :func:`smcjax.plots.tuning.save_tuning_figures`).
-    """
-
-    ex = get_example(system)
-    name = controller_name or ex.default_controller
-    heldout_seed = seed + 1000 if heldout_seed is None else heldout_seed
-    if heldout_seed == seed:
-        raise ConfigError("tune: the held-out seed must differ from the training seed")
-    os.makedirs(out, exist_ok=True)
-
+def _progress(log) -> Callable[[int, dict], None]:
+    """The per-step callback of :func:`tune`: one log line per optimisation step."""
     def progress(step, rec):
         log(f"step {step:3d}  loss {rec['loss']:.6g}  objective {rec['objective']:.6g}  "
             f"effort/ref {rec['effort_ratio']:.4f}  "
             + "  ".join(f"{k}={v:.5g}" for k, v in rec["gains"].items() if np.ndim(v) == 0)
             + ("" if rec["accepted"] else "  (rejected: non-finite, lr halved)"))
+    return progress
 
-    t0 = time.perf_counter()
-    res = tune(system, name, draws=draws, seed=seed, callback=progress, **tune_kwargs)
-    tune_wall = time.perf_counter() - t0
-    spec = LossSpec(**res.settings["loss"])
 
-    sim = heldout_settings(ex, **(heldout_sim or {}))
-    hd = sample_draws(ex.name, heldout_draws, heldout_seed)
-    ts = np.linspace(ex.problem().t0, sim["t1"], band_points)
-    paper = {k: float(v) for k, v in ex.gains.get(name, {}).items()}
+def _evaluate_heldout(ex, name: str, candidates: Mapping[str, Mapping], draws, sim: SolverSettings,
+                      ts: np.ndarray, spec: LossSpec, log) -> tuple[dict, dict]:
+    """Simulate each gain set of ``candidates`` on the held-out ``draws``: (evaluations, scales).
+
+    The loss is normalised by the *first* candidate's held-out means (the initial gains score 1).
+    """
     evals, scales = {}, None
-    for label, gains in (("initial", paper), ("tuned", res.gains)):
+    for label, gains in candidates.items():
         t0 = time.perf_counter()
-        terms, r = evaluate(ex.name, name, gains, hd, save_ts=ts, **sim)
+        terms, r = evaluate(ex.name, name, gains, draws, save_ts=ts, **sim.simulate_kwargs())
         wall = time.perf_counter() - t0
         diverged = np.asarray(r.diverged)
         if scales is None:
@@ -107,16 +94,19 @@ def tune_and_evaluate(system: str, controller_name: str | None = None, *, out: s
                 for f in LOSS_TERMS.values()},
             "e": np.asarray(r.trajectory.e),
         }
-        log(f"held-out {label:8s}: loss {evals[label]['metrics']['loss']:.6g}  "
-            f"ise mean {evals[label]['metrics']['ise']['mean']:.4g}  "
-            f"effort mean {evals[label]['metrics']['effort']['mean']:.4g}  "
-            f"max_error max {evals[label]['metrics']['max_error']['max']:.4g}  "
+        m = evals[label]["metrics"]
+        log(f"held-out {label:8s}: loss {m['loss']:.6g}  ise mean {m['ise']['mean']:.4g}  "
+            f"effort mean {m['effort']['mean']:.4g}  max_error max {m['max_error']['max']:.4g}  "
             f"({wall:.1f} s, {int(diverged.sum())} diverged)")
+    return evals, scales
 
+
+def _tuning_report(ex, name: str, res: TuningResult, tune_wall: float, paper: dict, heldout: dict) -> dict:
+    """The ``tuning.json`` content (``heldout``: draws, seed, sim, scales, params, evaluations)."""
     run_cmd = gains_command(ex.name, name, res.gains)
     sweep_cmd = None if run_cmd is None else (
-        run_cmd.replace("smcjax run", "smcjax sweep", 1) + f" --draws 1000 --seed {heldout_seed}")
-    report = {
+        run_cmd.replace("smcjax run", "smcjax sweep", 1) + f" --draws 1000 --seed {heldout['seed']}")
+    return {
         "system": ex.name, "controller": name, "tuned": list(res.tuned),
         "initial_gains": paper, "gains": res.gains,
         "run_command": run_cmd, "sweep_command": sweep_cmd,
@@ -127,14 +117,52 @@ def tune_and_evaluate(system: str, controller_name: str | None = None, *, out: s
         "loss_curve": [{k: h[k] for k in ("step", "loss", "objective", "effort_ratio", "penalty",
                                           "accepted", "diverged_draws", "gains")}
                        for h in res.history],
-        "heldout": {"draws": heldout_draws, "seed": heldout_seed, "sim": sim, "scales": scales,
-                    "params": {k: np.asarray(v).tolist() for k, v in hd.items()},
-                    **{k: {kk: vv for kk, vv in v.items() if kk != "e"} for k, v in evals.items()}},
+        "heldout": heldout,
         "coordinates": list(ex.coordinates), "unit": ex.unit,
     }
+
+
+def tune_and_evaluate(system: str, controller_name: str | None = None, *, out: str,
+                      draws: int = 8, heldout_draws: int = 16, seed: int = 0,
+                      heldout_seed: int | None = None, heldout_sim: Mapping | None = None,
+                      band_points: int = 401, log=print, figures: Callable | None = None,
+                      **tune_kwargs) -> dict:
+    """Tune on ``draws`` draws, evaluate initial vs tuned gains on held-out draws, write ``out``.
+
+    ``heldout_sim``: keyword arguments of :func:`heldout_settings` (``t1``, ``dt``, ``rtol``,
+    ``atol``, ``solver``, ``max_steps``), checked before training starts.  The held-out loss is
+    normalised by the initial gains' *held-out* means (the horizon may differ from training), so
+    the initial gains score objective 1 and effort ratio 1 there; the raw terms are reported too.
+    ``figures(report, ts, e_initial, e_tuned, out) -> [paths]`` draws the figures (the command
+    line passes :func:`smcjax.plots.tuning.save_tuning_figures`).
+    """
+    ex = get_example(system)
+    name = controller_name or ex.default_controller
+    heldout_seed = seed + 1000 if heldout_seed is None else heldout_seed
+    if heldout_seed == seed:
+        raise ConfigError("tune: the held-out seed must differ from the training seed")
+    sim = heldout_settings(ex, **(heldout_sim or {}))
+    hd = sample_draws(ex.name, heldout_draws, heldout_seed)
+    os.makedirs(out, exist_ok=True)
+
+    t0 = time.perf_counter()
+    res = tune(system, name, draws=draws, seed=seed, callback=_progress(log), **tune_kwargs)
+    tune_wall = time.perf_counter() - t0
+
+    spec = LossSpec(**res.settings["loss"])
+    ts = np.linspace(ex.problem().t0, sim.t1, band_points)
+    paper = {k: float(v) for k, v in ex.gains.get(name, {}).items()}
+    evals, scales = _evaluate_heldout(ex, name, {"initial": paper, "tuned": res.gains}, hd, sim, ts, spec, log)
+    heldout = {"draws": heldout_draws, "seed": heldout_seed, "sim": sim.to_dict(), "scales": scales,
+               "params": {k: np.asarray(v).tolist() for k, v in hd.items()},
+               **{k: {kk: vv for kk, vv in v.items() if kk != "e"} for k, v in evals.items()}}
+    report = _tuning_report(ex, name, res, tune_wall, paper, heldout)
     write_json(os.path.join(out, "tuning.json"), report)
     files = [os.path.join(out, "tuning.json")]
     if figures is not None:
         files += list(figures(report, ts, evals["initial"]["e"], evals["tuned"]["e"], out))
     report["files"] = files
     return report
+
+
+__all__ = ["heldout_settings", "tune_and_evaluate"]
