@@ -197,7 +197,7 @@ def _diffrax_peer(t1: float, dt: float, lower: bool = False):
     import jax.numpy as jnp
 
     from smcjax.batch import example_builder
-    from smcjax.batch._lowering.scalarize import lower_small_linalg
+    from smcjax.batch._lowering import lower_small_linalg
     from smcjax.batch.fixed_step import fixed_grid_steps
     from smcjax.closedloop.signals import ClosedLoopState, closed_loop_signals, initial_state
 

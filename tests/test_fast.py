@@ -16,8 +16,14 @@ import numpy as np
 import pytest
 
 from smcjax.batch import example_builder, fixed_step_eligible, simulate_batch
-from smcjax.batch.fixed_step import fixed_grid_steps, simulate_fixed_step_batch_from_params, tableau_of
+from smcjax.batch.fixed_step import (
+    fixed_grid_steps,
+    lane_rhs,
+    simulate_fixed_step_batch_from_params,
+    tableau_of,
+)
 from smcjax.closedloop.metrics import METRIC_INFO
+from smcjax.closedloop.signals import DYNAMIC_FIELDS, closed_loop_signals, initial_state, vector_field
 from smcjax.control.controllers import make_controller
 from smcjax.systems import get_example
 
@@ -163,3 +169,21 @@ def test_bad_arguments_raise_clear_errors(spherical):
         simulate_batch(b, p, c, method="fixed-step", t1=0.01, dt=-1e-3)
     with pytest.raises(ValueError, match="only apply to 'fixed-step'"):
         simulate_batch(b, p, c, method="diffrax", t1=0.01, unroll=2)
+
+
+def test_lane_rhs_is_the_closed_loop_vector_field():
+    """lane_rhs (shared by the batched kernels) = the diffrax path's vector field, and its
+    signals are closed_loop_signals at the same point."""
+    ex = get_example("spherical-pendulum")
+    problem = ex.problem()
+    ctrl = make_controller("super-twisting", ex.gains["super-twisting"])
+    y = initial_state(problem, ctrl)
+    y = jax.tree_util.tree_map(lambda x: x + 0.01 * jnp.arange(x.size).reshape(x.shape), y)
+    t = 0.3
+    d, sig = lane_rhs(problem, ctrl, t, tuple(getattr(y, f) for f in DYNAMIC_FIELDS))
+    ref = vector_field(t, y, (problem, ctrl))
+    assert len(d) == len(DYNAMIC_FIELDS)
+    for f, x in zip(DYNAMIC_FIELDS, d, strict=True):
+        np.testing.assert_array_equal(x, getattr(ref, f), err_msg=f)
+    for a, b in zip(sig, closed_loop_signals(problem, ctrl, t, y), strict=True):
+        np.testing.assert_array_equal(a, b)

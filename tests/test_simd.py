@@ -1,4 +1,4 @@
-"""smcjax.batch._lowering.scalarize.lower_small_linalg: the rewritten function equals the original one.
+"""smcjax.batch._lowering (lower_small_linalg, scalarize): the rewritten function equals the original one.
 
 Every test checks two things: the values agree with the unrewritten primitives (up to the
 round-off of a different summation order: ~1e-15 relative on well-conditioned inputs), and the
@@ -13,7 +13,7 @@ import jax.scipy.linalg as jsl
 import numpy as np
 import pytest
 
-from smcjax.batch._lowering.scalarize import MAX_DOT_CONTRACTION, MAX_FACTOR_SIZE, lower_small_linalg
+from smcjax.batch._lowering import MAX_DOT_CONTRACTION, MAX_FACTOR_SIZE, lower_small_linalg, scalarize
 from smcjax.model.fecm import symmetric_pinv
 
 RTOL = 1e-12
@@ -335,8 +335,6 @@ def _mixed_fun(x, M, k):
 
 
 def test_scalarize_matches_the_original_under_vmap(rng):
-    from smcjax.batch._lowering.scalarize import scalarize
-
     n = 5
     x = jnp.asarray(rng.normal(size=(n, 3)))
     M = jnp.asarray(rng.normal(size=(n, 3, 3)))
@@ -350,8 +348,6 @@ def test_scalarize_matches_the_original_under_vmap(rng):
 
 def test_scalarize_body_is_elementwise(rng):
     """Inside, every operation acts on one scalar per draw (no slice/concatenate/transpose)."""
-    from smcjax.batch._lowering.scalarize import scalarize
-
     def f(x, M):
         return M @ jnp.concatenate([x[1:], x[:1]]), jnp.sum(x * x)
 
@@ -363,3 +359,144 @@ def test_scalarize_body_is_elementwise(rng):
     assert body and all(v.aval.shape == (4,) for e in body for v in e.outvars)
     assert "dot_general" not in names and "concatenate" not in names
     assert names.count("slice") == 3 + 9  # only splitting the inputs into their scalars
+
+
+# --- the fence's reliance on JAX's jaxpr layout (see smcjax/batch/_lowering/README.md) ---------
+
+def _eqns(fun, *args):
+    """Every equation of ``fun``'s jaxpr, nested jaxprs included."""
+    out = []
+
+    def walk(jaxpr):
+        for eqn in jaxpr.eqns:
+            out.append(eqn)
+            for sub in jax.extend.core.jaxprs_in_params(eqn.params):
+                walk(sub)
+
+    walk(jax.make_jaxpr(fun)(*args).jaxpr)
+    return out
+
+
+def _one(fun, name, *args):
+    found = [e for e in _eqns(fun, *args) if e.primitive.name == name]
+    assert found, f"JAX no longer emits a {name!r} equation here"
+    return found[0]
+
+
+def test_jax_jaxpr_layout_is_the_one_the_lowering_reads(rng):
+    """A JAX upgrade that renames a primitive or a parameter the lowering reads fails here, with
+    the name of what changed (the rewrite would silently stop applying, or stop working)."""
+    from smcjax.batch._lowering.linalg import RULES, linalg_rule
+    from smcjax.batch._lowering.trace import INLINED_CALLS, cond_branches, inlined_jaxpr
+
+    x2, x3, v3 = jnp.eye(2), jnp.eye(3) * 2.0, jnp.ones(3)
+    small = {
+        "dot_general": (lambda a, b: a @ b, x3, v3),
+        "eigh": (jnp.linalg.eigh, x2),
+        "sort": (jnp.sort, v3[:2]),
+        "cholesky": (jnp.linalg.cholesky, x3),
+        "triangular_solve": (lambda a, b: jsl.solve_triangular(a, b, lower=True), x3, x3),
+    }
+    assert set(small) == set(RULES)
+    for name, (f, *args) in small.items():
+        eqn = _one(f, name, *args)
+        rule = RULES[name]
+        assert rule.required <= set(eqn.params) <= rule.known, (
+            f"JAX changed the parameters of {name}: {sorted(eqn.params)}; the rule in "
+            f"smcjax/batch/_lowering/linalg.py knows {sorted(rule.known)}")
+        assert linalg_rule(eqn) is rule
+    # call-like equations: the inlined body is a ClosedJaxpr under the parameter we read
+    cj = jax.custom_jvp(lambda a: a * 2.0)
+    cj.defjvp(lambda p, t: (p[0] * 2.0, t[0] * 2.0))
+    cv = jax.custom_vjp(lambda a: a * 2.0)
+    cv.defvjp(lambda a: (a * 2.0, None), lambda _, g: (g * 2.0,))
+    for name, f in (("jit", jax.jit(lambda a: a + 1.0)), ("custom_jvp_call", cj),
+                    ("custom_vjp_call", cv)):
+        eqn = _one(f, name, v3)
+        assert name in INLINED_CALLS
+        assert isinstance(inlined_jaxpr(eqn), jax.extend.core.ClosedJaxpr), (name, sorted(eqn.params))
+    eqn = _one(lambda a: jax.lax.cond(a[0] > 0, lambda z: z, lambda z: -z, a), "cond", v3)
+    assert all(isinstance(b, jax.extend.core.ClosedJaxpr) for b in cond_branches(eqn))
+    eqn = _one(lambda a: jax.lax.platform_dependent(a, cpu=lambda z: z, default=lambda z: -z),
+               "platform_index", v3)
+    assert eqn.params["platforms"] == (("cpu",), None)
+    # literals are jax.extend.core.Literal with .val and .aval
+    lits = [v for e in _eqns(lambda a: a * 3.0, v3) for v in e.invars
+            if isinstance(v, jax.extend.core.Literal)]
+    assert lits and float(lits[0].val) == 3.0 and lits[0].aval.shape == ()
+
+
+def test_an_unknown_parameter_keeps_the_primitive(rng):
+    """A parameter the rule does not know (a future JAX option) means: bind unchanged."""
+    from smcjax.batch._lowering.linalg import linalg_rule
+
+    eqn = _one(jnp.linalg.eigh, "eigh", jnp.eye(2))
+    assert linalg_rule(eqn) is not None
+    assert linalg_rule(eqn.replace(params={**eqn.params, "new_option": 1})) is None
+    missing = {k: v for k, v in eqn.params.items() if k != "lower"}
+    assert linalg_rule(eqn.replace(params=missing)) is None
+
+
+def test_bind_unchanged_is_eval_jaxpr(rng):
+    """Equations bound one at a time (literals, a repeated operand, a loop, a custom_jvp) give
+    jax.core.eval_jaxpr's values."""
+    import jax.core
+
+    from smcjax.batch._lowering.trace import bind_unchanged, interpret
+
+    def f(x):
+        y = jax.lax.fori_loop(0, 3, lambda i, c: c * 1.5 + x, x)
+        return jnp.cumsum(y * y + 2.0), jax.nn.relu(y - 1.0)
+
+    x = jnp.asarray(rng.normal(size=4))
+    closed = jax.make_jaxpr(f)(x)
+    got = interpret(closed.jaxpr, closed.consts, [x], bind_unchanged)
+    ref = jax.core.eval_jaxpr(closed.jaxpr, closed.consts, x)
+    close(got, ref, rtol=0)
+
+
+def test_scalarize_gather_out_of_bounds_is_the_fill_value(rng):
+    """jnp.take with known indices, one out of bounds: NaN there (the fill value), as jnp.take."""
+    def f(x):
+        return jnp.take(x, jnp.array([2, 0, 7])), jnp.take(x, jnp.array([1, 9]), fill_value=-4.0)
+
+    X = jnp.asarray(rng.normal(size=(5, 3)))
+    ref = jax.vmap(f)(X)
+    got = jax.jit(jax.vmap(scalarize(f)))(X)
+    for a, b in zip(jax.tree_util.tree_leaves(ref), jax.tree_util.tree_leaves(got), strict=True):
+        np.testing.assert_array_equal(np.asarray(b), np.asarray(a))
+    assert np.isnan(np.asarray(got[0])[:, 2]).all() and (np.asarray(got[1])[:, 1] == -4.0).all()
+
+
+def test_scalarize_platform_dependent_takes_this_backends_branch(rng):
+    def f(x):
+        return (jax.lax.platform_dependent(x, cpu=lambda z: 2.0 * z, default=lambda z: 3.0 * z),
+                jax.lax.platform_dependent(x, tpu=lambda z: 4.0 * z, default=lambda z: 5.0 * z))
+
+    X = jnp.asarray(rng.normal(size=(4, 2)))
+    got = jax.vmap(scalarize(f))(X)
+    ref = jax.vmap(f)(X)
+    close(got, ref, rtol=0)
+    if jax.default_backend() == "cpu":
+        assert "cond" not in primitives(jax.vmap(scalarize(f)), X)  # resolved at trace time
+
+
+def test_scalarize_binds_other_primitives_unchanged(rng):
+    """A loop, a cumulative sum and a callback inside: bound unchanged on the re-assembled
+    arrays, and a callback with known operands runs when the function runs, not at trace time."""
+    calls = []
+
+    def f(x):
+        jax.debug.callback(lambda v: calls.append(float(v)), jnp.float64(1.0))
+        y = jax.lax.fori_loop(0, 3, lambda i, c: c * 0.5 + x, x)
+        return jnp.cumsum(y), jnp.linalg.norm(y)
+
+    X = jnp.asarray(rng.normal(size=(3, 4)))
+    g = jax.jit(jax.vmap(scalarize(f)))
+    lowered = g.lower(X)
+    assert calls == []
+    got = lowered.compile()(X)
+    jax.effects_barrier()
+    assert calls  # ran with the compiled function
+    calls.clear()
+    close(got, jax.vmap(f)(X), rtol=1e-13)

@@ -188,7 +188,7 @@ def test_two_devices_equal_one(base, tmp_path):
         two = dict(z)
     # Flags, statuses and step counts are identical; floating-point metrics agree to round-off.
     # They are bitwise identical with lower_linalg=False (XLA's library calls); the elementwise
-    # rewrite of smcjax.batch._lowering.scalarize leaves instruction selection (FMA contraction) to each compile, and
+    # rewrite of smcjax.batch._lowering leaves instruction selection (FMA contraction) to each compile, and
     # the 2-device program is a separate compile (measured: <= 3e-15 relative).
     exact = [k for k in COMPARED if not np.issubdtype(np.asarray(two[k]).dtype, np.floating)]
     assert_same(base.arrays, two, keys=exact)

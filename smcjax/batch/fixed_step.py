@@ -12,11 +12,13 @@ vectorised step.  It gives the same :class:`~smcjax.closedloop.metrics.Metrics` 
   7th stage f(t_{k+1}, y_{k+1}) doubling as the monitors' signals (max|e|, max|ė|, max|u|,
   Σ|u_{k+1} − u_k|, max‖δq̈‖∞ of Eq. (20)); diffrax's ``MonitoredSolver`` spends a 7th;
 * with ``lower_linalg`` (default) the per-draw step is *scalarised*
-  (:func:`smcjax.batch._lowering.scalarize._scalar_eval`): the carry is a struct of arrays, one (N,) vector per
-  scalar of the state, and the loop body holds only elementwise operations on such vectors
-  (data movement resolved at trace time, small matrix algebra unrolled, structural zeros such
-  as the off-diagonal of M = m I dropped), with a fusion barrier between Runge–Kutta stages;
-  measured 1.5–1.8x faster than the vmapped (3, N)-array body on the spherical pendulum;
+  (:func:`smcjax.batch._lowering.evaluate_scalar`): the carry is a struct of arrays, one (N,)
+  vector per scalar of the state, and the loop body holds only elementwise operations on such
+  vectors (data movement resolved at trace time, small matrix algebra unrolled, structural zeros
+  such as the off-diagonal of M = m I dropped), with a fusion barrier between Runge–Kutta
+  stages; measured 1.5–1.8x faster than the vmapped (3, N)-array body with unrolled linear
+  algebra, several times faster than the plain vmapped body (``lower_linalg=False``, batched
+  LAPACK) on the spherical pendulum (numbers: ``smcjax/batch/_lowering/README.md``);
 * the draw axis is laid out for SIMD and processed in cache-sized chunks, and a batch whose
   draws are sharded over several devices (e.g. two host CPU devices) runs on all of them.
 
@@ -36,13 +38,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from smcjax.batch._lowering.scalarize import _obj, _scalar_eval, lower_small_linalg
+from smcjax.batch._lowering import evaluate_scalar, pack_scalars, scalar_objects
 from smcjax.closedloop.metrics import Metrics
 from smcjax.closedloop.signals import (
     DYNAMIC_FIELDS,
     ClosedLoopState,
     closed_loop_signals,
     initial_state,
+    state_derivatives,
     update_monitors,
 )
 from smcjax.closedloop.simulate import SimulationResult
@@ -52,12 +55,18 @@ from smcjax.errors import ConfigError
 from smcjax.model.problem import TrackingProblem
 
 
-def _lane_rhs(problem, controller, t, dyn):
-    """Right-hand side of one draw: d/dt (q, q̇, q_c, q̇_c, ∫e, z, ΔE, ∫e²) and the signals."""
+def lane_rhs(problem: TrackingProblem, controller: Controller, t, dyn: tuple):
+    """Right-hand side of one draw: ``(derivatives, signals)``.
+
+    ``dyn`` = (q, q̇, q_c, q̇_c, ∫e, z, ΔE, ∫e²), the fields :data:`DYNAMIC_FIELDS` of
+    :class:`ClosedLoopState` (nominal q, actual q_c).  ``derivatives``: their time derivatives,
+    q̈ of the nominal system Eq. (13), q̈_c of the actual one Eq. (16), e = q_c − q (Eq. (17)),
+    the controller's own state rate, |u| (the integrand of ΔE, Eq. (58)) and e².  ``signals``:
+    the :class:`~smcjax.closedloop.signals.Signals` at (t, dyn), for the monitors.
+    """
     y = ClosedLoopState(*dyn, monitors=None)
     sig = closed_loop_signals(problem, controller, t, y)
-    d = (y.qd, sig.qdd, y.qcd, sig.qcdd, sig.e, sig.ctrl_dot, jnp.abs(sig.u), sig.e**2)
-    return d, sig
+    return state_derivatives(y, sig), sig
 
 
 def _axpy(y, h, coeffs, ks):
@@ -110,10 +119,9 @@ def _fusion_barrier(pred, tree):
                         tree)
 
 
-def _lane_step(problem, controller, k, carry, *, tab: Tableau, n, t0, t1, dt, barrier=True,
-               rhs=_lane_rhs):
-    """One step of one draw: (dyn, monitors, k₁) at t_k -> the same at t_{k+1} (``rhs``: the
-    per-draw right-hand side, e.g. wrapped in :func:`smcjax.batch._lowering.scalarize.lower_small_linalg`)."""
+def _lane_step(problem, controller, k, carry, *, tab: Tableau, n, t0, t1, dt, barrier=True):
+    """One step of one draw: (dyn, monitors, k₁) at t_k -> the same at t_{k+1}; ``barrier``:
+    a fusion barrier between stages (the scalarised body needs it, the vmapped one does not)."""
     dyn, mon, k1 = carry
     dtype = dyn[0].dtype
     kf = k.astype(dtype)
@@ -124,7 +132,7 @@ def _lane_step(problem, controller, k, carry, *, tab: Tableau, n, t0, t1, dt, ba
     sig = None
     for i in range(1, tab.stages):
         yi = _axpy(dyn, h, tab.a[i - 1], ks)
-        ki, sig = rhs(problem, controller, tk + tab.c[i - 1] * h, yi)
+        ki, sig = lane_rhs(problem, controller, tk + tab.c[i - 1] * h, yi)
         if barrier and i < tab.stages - 1:
             # keep XLA from re-computing each stage inside every later stage's fusions
             yi, ki = _fusion_barrier(h > 0, (yi, ki))
@@ -134,152 +142,166 @@ def _lane_step(problem, controller, k, carry, *, tab: Tableau, n, t0, t1, dt, ba
         k_next = ks[-1]
     else:
         dyn1 = _axpy(dyn, h, tab.b, ks)
-        k_next, sig = rhs(problem, controller, tn, dyn1)
+        k_next, sig = lane_rhs(problem, controller, tn, dyn1)
     return dyn1, update_monitors(mon, sig), k_next
 
 
-def _pack(scalars, shape):
-    """An object array of the given shape holding ``scalars`` (row-major)."""
-    o = np.empty(len(scalars), object)
-    for i, e in enumerate(scalars):
-        o[i] = e
-    return o.reshape(shape)
+# --- the scalarised struct-of-arrays step -------------------------------------------------------
+
+def _param_leaves(problems, axes, controller, ctrl_axis):
+    """The array leaves of ``(problems, controller)``, whether each is batched (leading draw
+    axis) or shared, and ``rebuild(leaves) -> (problems, controller)``."""
+    def flags(tree, batched):  # one bool per leaf of ``tree``
+        return jax.tree_util.tree_map(lambda y: batched and eqx.is_array(y), tree)
+
+    params = (problems, controller)
+    batched = (jax.tree_util.tree_map(lambda a, x: flags(x, a == 0), axes, problems,
+                                      is_leaf=lambda x: x is None),
+               flags(controller, ctrl_axis == 0))
+    is_array = jax.tree_util.tree_leaves(jax.tree_util.tree_map(eqx.is_array, params))
+    arrays, static = eqx.partition(params, eqx.is_array)
+    leaves, treedef = jax.tree_util.tree_flatten(arrays)
+    bflags = [f for f, a in zip(jax.tree_util.tree_leaves(batched), is_array, strict=True) if a]
+
+    def rebuild(flat):
+        return eqx.combine(jax.tree_util.tree_unflatten(treedef, list(flat)), static)
+
+    return leaves, bflags, rebuild
+
+
+def _per_draw(x, batched):
+    return jax.ShapeDtypeStruct(x.shape[1:] if batched else x.shape, x.dtype)
+
+
+def _scalars(x, batched):
+    """An array -> its scalars ((N,) vectors where batched), row-major."""
+    shape = x.shape[1:] if batched else x.shape
+    return [x[(slice(None),) + i] if batched else x[i] for i in np.ndindex(shape)]
+
+
+def _parts(seq, sizes):
+    """``seq`` cut into consecutive pieces of the given sizes."""
+    out, off = [], 0
+    for m in sizes:
+        out.append(seq[off:off + m])
+        off += m
+    return out
+
+
+def _join(scalars, specs, treedef, nb):
+    """The inverse of :func:`_scalars` over a pytree: (N,) vectors -> (N, ...) arrays."""
+    out = []
+    for part, sp in zip(_parts(scalars, [math.prod(s.shape) for s in specs]), specs, strict=True):
+        x = jnp.stack(part, axis=-1) if part else jnp.zeros((nb, 0), sp.dtype)
+        out.append(x.reshape((nb,) + sp.shape))
+    return jax.tree_util.tree_unflatten(treedef, out)
 
 
 def _soa_step(problems, axes, controller, ctrl_axis, carry0, step_kw):
     """The step as a function of a struct-of-arrays carry (one (N,) vector per scalar).
 
     The per-draw step is traced once and evaluated scalar by scalar
-    (:func:`smcjax.batch._lowering.scalarize._scalar_eval`), then vmapped: the loop body holds only elementwise
-    operations on (N,) vectors (no (3, N) slices, concatenations, transposes or small batched
-    matrices), which XLA fuses into a few loops.  Returns ``(step, scalars0, unpack)``.
+    (:func:`smcjax.batch._lowering.evaluate_scalar`), then vmapped: the loop body holds only
+    elementwise operations on (N,) vectors (no (3, N) slices, concatenations, transposes or
+    small batched matrices), which XLA fuses into a few loops.  Returns ``(step, scalars0, unpack)``.
     """
-    is_leaf = lambda x: x is None  # noqa: E731
-    # per-draw parameters, split into batched and shared leaves
-    pb = jax.tree_util.tree_map(
-        lambda a, x: jax.tree_util.tree_map(lambda y: a == 0 and eqx.is_array(y), x),
-        axes, problems, is_leaf=is_leaf)
-    pc = jax.tree_util.tree_map(lambda y: ctrl_axis == 0 and eqx.is_array(y), controller)
-    params = (problems, controller)
-    flags = (pb, pc)
-    arrs, static = eqx.partition(params, eqx.is_array)
-    leaves, treedef = jax.tree_util.tree_flatten(arrs)
-    bflags = [f for f, x in zip(jax.tree_util.tree_leaves(flags),
-                                jax.tree_util.tree_leaves(jax.tree_util.tree_map(
-                                    lambda y: eqx.is_array(y), params)), strict=True) if x]
-    assert len(bflags) == len(leaves)
+    leaves, batched, rebuild = _param_leaves(problems, axes, controller, ctrl_axis)
     c_leaves, c_def = jax.tree_util.tree_flatten(carry0)
-    nb = c_leaves[0].shape[0]
-
-    def spec(x, batched):
-        return jax.ShapeDtypeStruct(x.shape[1:] if batched else x.shape, x.dtype)
-
-    p_specs = [spec(x, b) for x, b in zip(leaves, bflags, strict=True)]
-    c_specs = [spec(x, True) for x in c_leaves]
+    p_specs = [_per_draw(x, b) for x, b in zip(leaves, batched, strict=True)]
+    c_specs = [_per_draw(x, True) for x in c_leaves]
 
     def flat_step(k, *flat):
-        p = eqx.combine(jax.tree_util.tree_unflatten(treedef, flat[: len(leaves)]), static)
-        c = jax.tree_util.tree_unflatten(c_def, flat[len(leaves):])
-        return jax.tree_util.tree_leaves(_lane_step(*p, k, c, **step_kw))
+        problem, ctrl = rebuild(flat[: len(leaves)])
+        carry = jax.tree_util.tree_unflatten(c_def, flat[len(leaves):])
+        return jax.tree_util.tree_leaves(_lane_step(problem, ctrl, k, carry, **step_kw))
 
-    closed = jax.make_jaxpr(flat_step)(jax.ShapeDtypeStruct((), jnp.asarray(0).dtype),
-                                        *p_specs, *c_specs)
+    k_spec = jax.ShapeDtypeStruct((), jnp.asarray(0).dtype)
+    closed = jax.make_jaxpr(flat_step)(k_spec, *p_specs, *c_specs)
+    scalars = [_scalars(x, b) for x, b in zip(leaves, batched, strict=True)]
+    shared = [s for s, b in zip(scalars, batched, strict=True) if not b]
+    c_sizes = [math.prod(sp.shape) for sp in c_specs]
 
-    def split(x, batched):  # an array -> its scalars ((N,) vectors where batched)
-        shape = x.shape[1:] if batched else x.shape
-        return [x[(slice(None),) + i] if batched else x[i] for i in np.ndindex(shape)]
+    def lane(p_batched, k, cs):  # one draw, everything scalar
+        it_b, it_s = iter(p_batched), iter(shared)
+        ins = [pack_scalars(next(it_b) if b else next(it_s), sp.shape)
+               for b, sp in zip(batched, p_specs, strict=True)]
+        ins += [pack_scalars(part, sp.shape)
+                for part, sp in zip(_parts(cs, c_sizes), c_specs, strict=True)]
+        outs = evaluate_scalar(closed.jaxpr, closed.consts, scalar_objects(k), *ins)
+        return tuple(jnp.asarray(e, sp.dtype) for o, sp in zip(outs, c_specs, strict=True)
+                     for e in o.reshape(-1))
 
-    pb_scalars, pu_scalars, where = [], [], []
-    for x, b in zip(leaves, bflags, strict=True):
-        s = split(x, b)
-        where.append((b, len(pb_scalars) if b else len(pu_scalars), len(s)))
-        (pb_scalars if b else pu_scalars).extend(s)
-    c_sizes = [math.prod(s.shape) for s in c_specs]
-
-    def lane(pbs, pus, k, cs):  # one draw, everything scalar
-        ins = []
-        for (b, off, m), sp in zip(where, p_specs, strict=True):
-            src = pbs if b else pus
-            ins.append(_pack(src[off:off + m], sp.shape))
-        off = 0
-        for m, sp in zip(c_sizes, c_specs, strict=True):
-            ins.append(_pack(cs[off:off + m], sp.shape))
-            off += m
-        outs = _scalar_eval(closed.jaxpr, closed.consts, _obj(k), *ins)
-        res = []
-        for o, sp in zip(outs, c_specs, strict=True):
-            res.extend(jnp.asarray(e, sp.dtype) for e in o.reshape(-1))
-        return tuple(res)
-
-    vlane = jax.vmap(lane, in_axes=(0, None, None, 0))
+    p_batched = tuple(s for s, b in zip(scalars, batched, strict=True) if b)
+    vlane = jax.vmap(lane, in_axes=(0, None, 0))
 
     def step(k, cs):
-        return vlane(tuple(pb_scalars), tuple(pu_scalars), k, cs)
+        return vlane(p_batched, k, cs)
 
-    scalars0 = tuple(e for x in c_leaves for e in split(x, True))
+    scalars0 = tuple(e for x in c_leaves for e in _scalars(x, True))
+    nb = c_leaves[0].shape[0]
+    return step, scalars0, functools.partial(_join, specs=c_specs, treedef=c_def, nb=nb)
 
-    def unpack(cs):
-        out, off = [], 0
-        for m, sp in zip(c_sizes, c_specs, strict=True):
-            part = cs[off:off + m]
-            off += m
-            x = jnp.stack(part, axis=-1) if m else jnp.zeros((nb, 0), sp.dtype)
-            out.append(x.reshape((nb,) + sp.shape))
-        return jax.tree_util.tree_unflatten(c_def, out)
 
-    return step, scalars0, unpack
+# --- the kernel ----------------------------------------------------------------------------------
+
+def _scalarised_loop(problems, axes, controller, ctrl_axis, y0, step_kw):
+    """``(step, carry0, to_axis0)`` of the scalarised struct-of-arrays body (``lower_linalg``)."""
+    dyn0 = tuple(getattr(y0, f) for f in DYNAMIC_FIELDS)
+    t0 = jnp.asarray(step_kw["t0"], y0.q.dtype)
+    k1_0, _ = eqx.filter_vmap(lane_rhs, in_axes=(axes, ctrl_axis, None, 0))(
+        problems, controller, t0, dyn0)
+    return _soa_step(problems, axes, controller, ctrl_axis, (dyn0, y0.monitors, k1_0), step_kw)
+
+
+def _vmapped_loop(problems, axes, controller, ctrl_axis, y0, step_kw):
+    """``(step, carry0, to_axis0)`` of ``vmap`` of the per-draw step (``lower_linalg=False``),
+    draws on the last (contiguous) axis: every per-draw scalar is one unit-stride vector."""
+    ax = -1
+    rhs = eqx.filter_vmap(lane_rhs, in_axes=(axes, ctrl_axis, None, ax), out_axes=ax)
+    dyn0 = tuple(jnp.moveaxis(getattr(y0, f), 0, ax) for f in DYNAMIC_FIELDS)
+    mon0 = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, ax), y0.monitors)
+    k1_0, _ = rhs(problems, controller, jnp.asarray(step_kw["t0"], y0.q.dtype), dyn0)
+    vstep = eqx.filter_vmap(functools.partial(_lane_step, barrier=False, **step_kw),
+                            in_axes=(axes, ctrl_axis, None, ax), out_axes=ax)
+
+    def step(k, carry):
+        return vstep(problems, controller, k, carry)
+
+    def to_axis0(c):
+        return jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, ax, 0), c)
+
+    return step, (dyn0, mon0, k1_0), to_axis0
+
+
+def _run_steps(step, carry, n, unroll, checkpoint_every):
+    """``n`` steps of ``step(k, carry)``; with ``checkpoint_every`` B, reverse mode stores one
+    carry per block of B steps and recomputes the steps inside a block (memory ~ (n/B + B)
+    carries instead of n·stages)."""
+    if checkpoint_every is None or checkpoint_every >= n:
+        return jax.lax.fori_loop(0, n, step, carry, unroll=unroll)
+    B = int(checkpoint_every)
+    nblocks, rest = divmod(n, B)
+
+    @jax.checkpoint
+    def block(j, c):
+        return jax.lax.fori_loop(j * B, (j + 1) * B, step, c, unroll=unroll)
+
+    carry = jax.lax.fori_loop(0, nblocks, block, carry)
+    if rest:
+        carry = jax.lax.fori_loop(nblocks * B, n, step, carry, unroll=unroll)
+    return carry
 
 
 @eqx.filter_jit
 def _kernel(problems, axes, controller, ctrl_axis, t1, dt, tab: Tableau, unroll, checkpoint_every,
-            lower_linalg, draws_last=True, scalarize=True):
+            lower_linalg):
     t0 = problems.t0
     n = fixed_grid_steps(t0, t1, dt)
     y0 = eqx.filter_vmap(initial_state, in_axes=(axes, ctrl_axis))(problems, controller)
-    dtype = y0.q.dtype
     step_kw = dict(tab=tab, n=n, t0=t0, t1=t1, dt=dt)
-    if scalarize and lower_linalg:
-        dyn0 = tuple(getattr(y0, f) for f in DYNAMIC_FIELDS)
-        k1_0, _ = eqx.filter_vmap(_lane_rhs, in_axes=(axes, ctrl_axis, None, 0))(
-            problems, controller, jnp.asarray(t0, dtype), dyn0)
-        step, carry, unpack = _soa_step(problems, axes, controller, ctrl_axis,
-                                        (dyn0, y0.monitors, k1_0), step_kw)
-        to_axis0 = unpack
-    else:
-        lane = lower_small_linalg(_lane_rhs) if lower_linalg else _lane_rhs
-        # Draws on the last (contiguous) axis: every per-draw scalar is one unit-stride vector.
-        ax = -1 if draws_last else 0
-        rhs = eqx.filter_vmap(lane, in_axes=(axes, ctrl_axis, None, ax), out_axes=ax)
-        dyn0 = tuple(jnp.moveaxis(getattr(y0, f), 0, ax) for f in DYNAMIC_FIELDS)
-        mon0 = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, ax), y0.monitors)
-        k1_0, _ = rhs(problems, controller, jnp.asarray(t0, dtype), dyn0)
-        vstep = eqx.filter_vmap(functools.partial(_lane_step, rhs=lane, barrier=False, **step_kw),
-                                in_axes=(axes, ctrl_axis, None, ax), out_axes=ax)
-
-        def step(k, carry):
-            return vstep(problems, controller, k, carry)
-
-        carry = (dyn0, mon0, k1_0)
-
-        def to_axis0(c):
-            return jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, ax, 0), c)
-
-    if checkpoint_every is None or checkpoint_every >= n:
-        carry = jax.lax.fori_loop(0, n, step, carry, unroll=unroll)
-    else:
-        # Reverse mode stores one carry per block of ``checkpoint_every`` steps and recomputes
-        # the steps inside a block (memory ~ (n/B + B) carries instead of n·stages).
-        B = int(checkpoint_every)
-        nblocks, rest = divmod(n, B)
-
-        @jax.checkpoint
-        def block(j, c):
-            return jax.lax.fori_loop(j * B, (j + 1) * B, step, c, unroll=unroll)
-
-        carry = jax.lax.fori_loop(0, nblocks, block, carry)
-        if rest:
-            carry = jax.lax.fori_loop(nblocks * B, n, step, carry, unroll=unroll)
-    dyn, mon, _ = to_axis0(carry)
+    loop = _scalarised_loop if lower_linalg else _vmapped_loop
+    step, carry, to_axis0 = loop(problems, axes, controller, ctrl_axis, y0, step_kw)
+    dyn, mon, _ = to_axis0(_run_steps(step, carry, n, unroll, checkpoint_every))
     final = ClosedLoopState(*dyn, monitors=mon)
     metrics = eqx.filter_vmap(Metrics.from_state, in_axes=(axes, 0, None))(problems, final, t1)
     finite = jax.vmap(Metrics.all_finite)(metrics)
@@ -316,8 +338,9 @@ def simulate_fixed_step_batch(
     axis 0 (see :func:`build_batch`).  ``solver``: an explicit diffrax solver whose Butcher
     tableau is used (default Dormand–Prince 5).  ``unroll``: steps per loop iteration.
     ``checkpoint_every``: steps per gradient checkpoint (bounds reverse-mode memory).
-    ``lower_linalg``: evaluate each draw's small matrix algebra elementwise
-    (:func:`smcjax.batch._lowering.scalarize.lower_small_linalg`; ``False`` keeps XLA's batched LAPACK/dot calls).
+    ``lower_linalg``: the scalarised struct-of-arrays loop body, each draw's small matrix algebra
+    unrolled elementwise (see the module docstring); ``False``: ``vmap`` of the per-draw step,
+    with XLA's batched LAPACK/dot calls.
     Returns a batched :class:`SimulationResult` (no trajectory) with the metrics of
     :func:`smcjax.simulate.simulate` on the same grid.
     """
@@ -408,6 +431,7 @@ def simulate_fixed_step_batch_from_params(
 __all__ = [
     "Tableau",
     "build_batch",
+    "lane_rhs",
     "fixed_grid_steps",
     "simulate_fixed_step_batch",
     "simulate_fixed_step_batch_from_params",

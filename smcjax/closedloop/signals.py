@@ -89,14 +89,17 @@ def closed_loop_signals(problem: TrackingProblem, controller: Controller, t, y: 
     return Signals(qdd, qcdd, e, e_dot, u, ctrl_dot, Qc, Qu, dqdd)
 
 
+def state_derivatives(y: ClosedLoopState, sig: Signals) -> tuple:
+    """d/dt of the :data:`DYNAMIC_FIELDS`: (q̇, q̈ Eq. (13), q̇_c, q̈_c Eq. (16), e, ż, |u| (Eq. (58)), e²)."""
+    return (y.qd, sig.qdd, y.qcd, sig.qcdd, sig.e, sig.ctrl_dot, jnp.abs(sig.u), sig.e**2)
+
+
 def vector_field(t, y: ClosedLoopState, args):
+    """The closed loop's right-hand side as a diffrax vector field (monitors have zero rate)."""
     problem, controller = args
     sig = closed_loop_signals(problem, controller, t, y)
     zeros = jax.tree_util.tree_map(jnp.zeros_like, y.monitors)
-    return ClosedLoopState(
-        q=y.qd, qd=sig.qdd, qc=y.qcd, qcd=sig.qcdd, e_int=sig.e, ctrl=sig.ctrl_dot,
-        control_cost=jnp.abs(sig.u), ise=sig.e**2, monitors=zeros,
-    )
+    return ClosedLoopState(*state_derivatives(y, sig), monitors=zeros)
 
 
 def update_monitors(mon: Monitors, sig: Signals) -> Monitors:
@@ -135,4 +138,4 @@ def initial_state(problem: TrackingProblem, controller: Controller) -> ClosedLoo
 
 
 __all__ = ["DYNAMIC_FIELDS", "ClosedLoopState", "Monitors", "Signals", "closed_loop_signals",
-           "initial_state", "ode_norm", "update_monitors", "vector_field"]
+           "initial_state", "ode_norm", "state_derivatives", "update_monitors", "vector_field"]
