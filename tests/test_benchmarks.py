@@ -8,6 +8,7 @@ O(1) numbers, so ~1e-10 of its scale; a wrong coefficient or a missing stage is 
 
 import importlib.util
 import os
+import sys
 
 import numpy as np
 import pytest
@@ -59,3 +60,130 @@ def test_horizon_rule():
 def test_rel_diff_is_scale_relative():
     assert bench.rel_diff([1.0, 2.0], [1.0, 2.0]) == 0.0
     assert bench.rel_diff([1.0, 2.2], [1.0, 2.0]) == pytest.approx(0.1)
+
+
+# ---------------------------------------------------------------------------------------------
+# the C peer (benchmarks/c_peer): the same closed loop in plain C, built with the system's cc
+
+_CPEER_INIT = os.path.join(os.path.dirname(_PATH), "c_peer", "__init__.py")
+_cspec = importlib.util.spec_from_file_location("smcjax_benchmark_c_peer", _CPEER_INIT)
+c_peer = importlib.util.module_from_spec(_cspec)
+sys.modules[_cspec.name] = c_peer  # dataclasses look their module up in sys.modules
+_cspec.loader.exec_module(c_peer)
+
+needs_cc = pytest.mark.skipif(
+    not c_peer.available(),
+    reason="no C compiler (`cc` not on PATH and $CC unset): the C peer cannot be built",
+)
+
+#: (workload, system, controller, gains, t1, stepping); W1-Γ20 is the paper's second Sect. 4.1 set
+#: (at h = 5e-5: h = 1e-4 is outside DP5's stability region for Γ = 20, see smcjax's step guard)
+_CPEER_CASES = {
+    "W1-fixed": ("spherical-pendulum", "diag-smc", c_peer.PAPER_GAINS["W1"], 0.05, dict(dt=1e-4)),
+    "W1-G20-fixed": ("spherical-pendulum", "diag-smc", {**c_peer.PAPER_GAINS["W1"], "gamma": 20.0},
+                     0.05, dict(dt=5e-5)),
+    "W2-fixed": ("triple-pendulum", "matrix-smc", c_peer.PAPER_GAINS["W2"], 0.05, dict(dt=1e-5)),
+    # the other controller on each system (smcjax's registry gains for them)
+    "spherical-matrix-smc": ("spherical-pendulum", "matrix-smc", {"b": 10.0, "k": 5.0, "gamma": 2.0, "eps": 1e-3,
+                                                                 "lambda_max": 10.0, "eta": 0.0}, 0.02, dict(dt=5e-5)),
+    "triple-diag-smc": ("triple-pendulum", "diag-smc", {"b": 10.0, "k": 10.0, "gamma": 40.0, "mu_min": 0.05,
+                                                       "mu_max": 0.3, "eps": 1e-2, "eta": 50.0}, 0.02, dict(dt=1e-5)),
+    "W1-adaptive": ("spherical-pendulum", "diag-smc", c_peer.PAPER_GAINS["W1"], 0.2,
+                    dict(rtol=1e-6, atol=1e-9)),
+    "W2-adaptive": ("triple-pendulum", "matrix-smc", c_peer.PAPER_GAINS["W2"], 0.2,
+                    dict(rtol=1e-6, atol=1e-9)),
+    "W3-adaptive": ("triple-pendulum", "matrix-smc", c_peer.PAPER_GAINS["W3"], 0.05,
+                    dict(rtol=1e-6, atol=1e-9)),
+}
+_CPEER_METRICS = ("max_abs_error", "max_abs_error_rate", "control_cost", "max_abs_control",
+                  "total_variation", "integral_squared_error", "final_abs_error",
+                  "max_uncertainty_inf_norm", "final_constraint_residual")
+
+
+def _smcjax_runs(system, controller, gains, draws, t1, stepping):
+    """smcjax.simulate per draw (dt=None for adaptive runs: diffrax's own first step)."""
+    from smcjax import simulate
+    from smcjax.control.controllers import make_controller
+    from smcjax.systems import get_example
+
+    ex = get_example(system)
+    ctrl = make_controller(controller, gains)
+    kw = dict(stepping) if "dt" in stepping else dict(stepping, dt=None)
+    n = len(next(iter(draws.values())))
+    return [simulate(ex.problem(actual={k: float(v[i]) for k, v in draws.items()}), ctrl, t1=t1, **kw)
+            for i in range(n)]
+
+
+@needs_cc
+@pytest.mark.parametrize("case", list(_CPEER_CASES))
+def test_c_peer_matches_smcjax_simulate(case):
+    """Fixed step: the C peer's metrics equal smcjax's to ~1e-9 (round-off; a wrong term or
+    stage is >= 1e-4).  Adaptive: the same accepted/rejected step counts and metrics to 1e-4
+    (the step sequence is the same; only round-off in the error estimate differs)."""
+    from smcjax.studies.tune import sample_draws
+
+    system, controller, gains, t1, stepping = _CPEER_CASES[case]
+    draws = {k: np.asarray(v) for k, v in sample_draws(system, 2, 0).items()}
+    res = c_peer.simulate(system, controller, gains, draws, t1=t1, processes=2, **stepping)
+    ref = _smcjax_runs(system, controller, gains, draws, t1, stepping)
+    tol = 1e-9 if "dt" in stepping else 1e-4
+    assert not res.diverged.any()
+    for q in _CPEER_METRICS:
+        want = np.stack([np.asarray(getattr(r.metrics, q)) for r in ref])
+        assert bench.rel_diff(res.metrics[q], want) < tol, q
+    steps = np.array([int(r.num_accepted_steps) for r in ref])
+    rejected = np.array([int(r.num_rejected_steps) for r in ref])
+    if "dt" in stepping:
+        assert np.all(res.num_steps == steps) and np.all(res.num_rejected_steps == 0)
+    else:
+        assert np.all(np.abs(res.num_accepted_steps - steps) <= 2), (res.num_accepted_steps, steps)
+        assert np.all(np.abs(res.num_rejected_steps - rejected) <= 2), (res.num_rejected_steps, rejected)
+        assert rejected.sum() > 0  # the controller's reject branch is exercised
+
+
+@needs_cc
+def test_c_peer_split_over_processes_and_checks_input():
+    """The draws split over processes give the per-draw results of one process, in order."""
+    draws = {"m": np.array([6.0, 5.5, 4.5]), "g": np.array([9.81, 9.0, 8.5]), "cd": np.array([0.47, 0.6, 0.7])}
+    kw = dict(t1=0.01, dt=1e-4)
+    one = c_peer.simulate("spherical-pendulum", "diag-smc", c_peer.PAPER_GAINS["W1"], draws, processes=1, **kw)
+    three = c_peer.simulate("spherical-pendulum", "diag-smc", c_peer.PAPER_GAINS["W1"], draws, processes=3, **kw)
+    assert three.processes == 3 and one.processes == 1
+    for q in _CPEER_METRICS:
+        np.testing.assert_array_equal(one.metrics[q], three.metrics[q])
+    assert one.metrics["control_cost"][0, 0] != one.metrics["control_cost"][1, 0]  # draws differ
+    with pytest.raises(ValueError, match="lambda_max"):
+        c_peer.simulate("triple-pendulum", "matrix-smc", {"b": 10.0, "k": 10.0, "gamma": 40.0, "eps": 1e-2},
+                        {"m1": [1.0], "m2": [2.0], "m3": [3.0], "g": [9.81]}, **kw)
+    adaptive = dict(t1=0.05, rtol=1e-6, atol=1e-9)
+    first = {k: v[:1] for k, v in draws.items()}
+    hairer = c_peer.simulate("spherical-pendulum", "diag-smc", c_peer.PAPER_GAINS["W1"], first,
+                             initial_step="hairer", **adaptive)
+    fixed_first = c_peer.simulate("spherical-pendulum", "diag-smc", c_peer.PAPER_GAINS["W1"], first, **adaptive)
+    assert hairer.num_steps[0] != fixed_first.num_steps[0]  # another first step, another sequence
+    assert bench.rel_diff(hairer.metrics["control_cost"], fixed_first.metrics["control_cost"]) < 1e-4
+    with pytest.raises(ValueError, match="rtol and atol"):
+        c_peer.simulate("spherical-pendulum", "diag-smc", c_peer.PAPER_GAINS["W1"], draws, t1=0.01, rtol=1e-6)
+
+
+def test_c_peer_fixed_grid_matches_smcjax():
+    from smcjax.closedloop.tableau import fixed_grid_steps
+
+    for t1, dt in ((10.0, 1e-4), (0.05, 1e-4), (0.10005, 1e-4), (1.0, 3e-5)):
+        assert c_peer.fixed_grid_steps(t1, dt) == fixed_grid_steps(0.0, t1, dt)
+
+
+def test_engine_benchmark_helpers():
+    spec = importlib.util.spec_from_file_location(
+        "smcjax_benchmark_engine", os.path.join(os.path.dirname(_PATH), "engine.py"))
+    engine = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(engine)
+    assert engine.rel_diff([1.0, 2.2], [1.0, 2.0]) == pytest.approx(0.1)
+    assert engine.rel_diff([np.nan], [1.0]) == np.inf
+    assert engine.worst_dev({"a": [1.0], "b": [3.0]}, {"a": [1.0], "b": [2.0]}, ("a", "b")) == (0.5, "b")
+    rtol, atol, _ = engine.contract_tolerances()
+    assert 0 < atol < rtol < 1e-3
+    assert engine.row_gains("W1-fixed", 20.0)["gamma"] == 20.0
+    assert engine.row_gains("W3", 20.0)["gamma"] == 400.0
+    a = engine.parse_args(["--rows", "W1-fixed", "--max-n", "diffrax=64", "--fine-dt", "W2=1e-6"])
+    assert a.max_n == {"diffrax": 64} and a.fine_dt["W2"] == 1e-6 and a.fine_dt["W1-fixed"] == 2.5e-5
