@@ -25,7 +25,14 @@ from smcjax._version import __version__
 from smcjax.closedloop.metrics import METRIC_INFO
 from smcjax.closedloop.simulate import STATUS_NAMES
 from smcjax.control.controllers import controller_gain_keys
-from smcjax.studies.stats import summarize
+from smcjax.studies.stats import (
+    BOOTSTRAP_RESAMPLES,
+    BOOTSTRAP_SEED,
+    CONFIDENCE,
+    clopper_pearson,
+    fraction_with_interval,
+    summarize,
+)
 from smcjax.studies.sweep_config import FORMAT, SweepSetup
 
 #: relative size of the off-diagonal entries of M_a below which M_a counts as diagonal (Eq. (27))
@@ -45,6 +52,16 @@ EXTRA_INFO: dict[str, tuple[str, str]] = {
     "assume_mass": ("bool", "Eq. (29) and M_a diagonal (diagonal SMCs) or Eq. (41) (matrix SMC), "
                             "at t0 and t1"),
     "assumptions_held": ("bool", "assume_gamma and assume_mass and not diverged"),
+}
+#: how the intervals of ``summary.json`` are computed (:mod:`smcjax.studies.stats`)
+CONFIDENCE_NOTE = {
+    "level": CONFIDENCE,
+    "fractions": "exact two-sided Clopper-Pearson interval ('ci95': [lower, upper]) of count/draws, "
+                 "for fraction_diverged (fraction_diverged_ci95), every assumption fraction and every --tol fraction",
+    "quantiles": f"percentile bootstrap of q99 and cvar95 ('q99_ci95', 'cvar95_ci95') over the valid "
+                 f"draws: B = {BOOTSTRAP_RESAMPLES} resamples with replacement, numpy PCG64 seeded "
+                 f"{BOOTSTRAP_SEED} (deterministic), the 2.5 % and 97.5 % quantiles of the B values",
+    "std": "std: population (ddof=0); std_ddof1: sample (ddof=1)",
 }
 PARAM_UNITS = {"m": "kg", "m1": "kg", "m2": "kg", "m3": "kg", "g": "m/s^2", "cd": "-"}
 
@@ -148,18 +165,19 @@ def summarize_sweep(arrays: Mapping[str, np.ndarray], metadata: Mapping,
     assumptions = {}
     for k in ("assume_gamma", "assume_mass", "assumptions_held"):
         if k in arrays:
-            assumptions[k] = {"fraction": float(np.mean(arrays[k])) if n else float("nan"),
-                              "statement": EXTRA_INFO[k][1]}
+            assumptions[k] = {**fraction_with_interval(arrays[k]), "statement": EXTRA_INFO[k][1]}
     cfg = metadata["config"]
     return {
         "system": cfg["system"], "controller": cfg["controller"], "gains": cfg["gains"],
         "uncertainty": cfg["uncertainty"], "seed": cfg["seed"], "draws": n,
         "valid_draws": int(valid.sum()), "diverged_draws": int(diverged.sum()),
         "fraction_diverged": float(diverged.mean()) if n else float("nan"),
+        "fraction_diverged_ci95": list(clopper_pearson(int(diverged.sum()), n)),
         "nonfinite_draws": int(np.sum(arrays["nonfinite"])),
         "status_counts": {status_names[i]: int(c) for i, c in enumerate(counts) if c},
-        "statistics_over": "valid (non-diverged) draws; std is the population std (ddof=0); "
-                           "cvar95 = mean of the values >= q95",
+        "statistics_over": "valid (non-diverged) draws; std is the population std (ddof=0), std_ddof1 "
+                           "the sample std (ddof=1); cvar95 = mean of the values >= q95",
+        "confidence": CONFIDENCE_NOTE,
         "assumptions": assumptions or None,
         "assumptions_note": None if assumptions else
         f"controller {cfg['controller']!r} makes no assumption of the paper's form",
@@ -170,8 +188,15 @@ def summarize_sweep(arrays: Mapping[str, np.ndarray], metadata: Mapping,
     }
 
 
+def _ci(v) -> str:
+    """`` [lower, upper]`` of a ``ci95`` entry ('' when absent, e.g. a summary written before it existed)."""
+    ci = v.get("ci95") if isinstance(v, Mapping) else None
+    return "" if not ci or ci[0] is None else f"  95 % CI [{ci[0]:.4f}, {ci[1]:.4f}]"
+
+
 def print_summary(summary: dict, wall: float | None = None) -> None:
-    """Print a sweep's summary: draws, divergences, timing, metric quantiles, assumption fractions."""
+    """Print a sweep's summary: draws, divergences, timing, metric quantiles with their bootstrap
+    intervals, assumption and tolerance fractions with their Clopper–Pearson intervals."""
     t = summary.get("timing") or {}
     print(f"{summary['system']} / {summary['controller']}: {summary['draws']} draws, "
           f"{summary['diverged_draws']} diverged, status {summary['status_counts']}")
@@ -179,17 +204,27 @@ def print_summary(summary: dict, wall: float | None = None) -> None:
         print(f"  compile {t['compile_s']:.1f} s, run {t['run_s']:.1f} s "
               f"({t['draws_per_s']:.2f} draws/s on {len(t['devices'])} device(s))"
               + (f", wall {wall:.1f} s" if wall else ""))
-    print(f"  {'metric (max over coords)':<28}{'q50':>11}{'q95':>11}{'q99':>11}{'max':>11}{'cvar95':>11}")
+    print(f"  {'metric (max over coords)':<28}{'q50':>11}{'q95':>11}{'q99':>11}{'max':>11}{'cvar95':>11}"
+          f"   95 % bootstrap CI of q99 | cvar95")
     for k in ("max_abs_error", "final_abs_error", "control_cost", "max_abs_control",
               "total_variation", "max_uncertainty_inf_norm"):
         m = summary["metrics"][k]
         d = m.get("max_over_components") or {s: v[0] for s, v in m["per_component"].items()}
-        print(f"  {k:<28}" + "".join(f"{d[s]:>11.3g}" for s in ("q50", "q95", "q99", "max", "cvar95")))
+        cis = [d.get(f"{s}_ci95") for s in ("q99", "cvar95")]
+        ci_text = "" if None in cis or None in cis[0] + cis[1] else \
+            f"   [{cis[0][0]:.3g}, {cis[0][1]:.3g}] | [{cis[1][0]:.3g}, {cis[1][1]:.3g}]"
+        print(f"  {k:<28}" + "".join(f"{d[s]:>11.3g}" for s in ("q50", "q95", "q99", "max", "cvar95"))
+              + ci_text)
+    print(f"  fraction diverged {summary['fraction_diverged']:.4f}"
+          + _ci({"ci95": summary.get("fraction_diverged_ci95")}))
     for k, v in (summary.get("assumptions") or {}).items():
-        print(f"  fraction {k:<20} {v['fraction']:.4f}   ({v['statement']})")
+        print(f"  fraction {k:<20} {v['fraction']:.4f}{_ci(v)}   ({v['statement']})")
     for k, v in summary["within_tolerance"].items():
-        print(f"  fraction {k} <= {v['tol']:g}: {v['fraction']:.4f}")
+        print(f"  fraction {k} <= {v['tol']:g}: {v['fraction']:.4f}{_ci(v)}")
+    if summary.get("confidence"):
+        print("  (fractions: exact Clopper-Pearson; q99/cvar95: percentile bootstrap, "
+              f"B = {BOOTSTRAP_RESAMPLES}, seed {BOOTSTRAP_SEED}; std: ddof=0, std_ddof1: ddof=1)")
 
 
-__all__ = ["DIAGONAL_TOL", "EXTRA_INFO", "array_info", "assumption_flags", "component_labels",
+__all__ = ["CONFIDENCE_NOTE", "DIAGONAL_TOL", "EXTRA_INFO", "array_info", "assumption_flags", "component_labels",
            "package_versions", "print_summary", "summarize_sweep", "sweep_metadata"]

@@ -1,0 +1,802 @@
+"""Worst case over the uncertainty set: multi-start projected gradient ascent in the actual parameters.
+
+A Monte-Carlo sweep samples the box P = {p : lo ≤ p ≤ hi} of the actual system's parameters
+(:meth:`~smcjax.studies.uncertainty.UncertaintySet.bounds`: ±spread for ``dist="uniform"``, the
+±3σ support for ``"normal"``); :func:`worst_case` *searches* it for
+
+    p* = argmax_{p ∈ P} J(p)
+
+with J one scalar per closed-loop run (:data:`WORST_CASE_METRICS`): max_t ‖e(t)‖∞
+(``max_abs_error``, e of Eq. (17)), ΔE = Σ_i ∫|u_i| dt (``control_cost``, Eq. (58), *summed* over
+the coordinates), max_t ‖u(t)‖∞ (``max_abs_control``) or max_t ‖δq̈(t)‖∞ (``max_uncertainty_inf_norm``,
+Eq. (20), to be compared with Γ of Eq. (21)).
+
+**Coordinates.**  Only the d parameters with a spread are searched, in normalised coordinates
+z ∈ [−1, 1]^d: p_j = mid_j + half_j z_j (:class:`ParameterBox`); the others stay at their centre.
+
+**Algorithm** (:func:`worst_case`):
+
+1. a small sweep: draws 0..N₀−1 of the uncertainty set with ``seed`` (the same draws as
+   ``smcjax sweep --draws N₀ --seed seed``), simulated forward;
+2. K starts: the K_s worst sweep draws plus K − K_s random points uniform in the box (draws
+   N₀, N₀+1, … of the same random stream, mapped to the box);
+3. S steps of Adam (optax, learning rate ``lr`` in z units with a cosine decay to lr/10) on
+   −J(z)/J_ref, each followed by the projection z ← clip(z, −1, 1) onto the box.  All K starts are
+   *one batch*: a step is one compiled ``value_and_grad`` of Σ_k J(z_k)/J_ref through
+   :func:`smcjax.batch.simulate_batch`; the draws are independent lanes and Adam acts elementwise,
+   so each start follows its own projected ascent.  J_ref is the largest |J| of the sweep (Adam
+   then sees O(1) gradients whatever the metric's unit).  A start whose run diverges or whose
+   value/gradient is not finite stops there (a diverging point inside the box is reported);
+4. the 2^d corners of the box (when 2^d ≤ :data:`MAX_CORNERS`), simulated forward;
+5. the worst point of all simulated ones (sweep, ascent iterates, corners) is re-simulated with the
+   reference solver (:func:`reference_settings`: :func:`~smcjax.closedloop.simulate.simulate` with
+   a 4× finer fixed step, or 100× tighter tolerances) and both values are reported; the report
+   says whether it sits on a corner, on a face or inside the box, and compares it with the corners.
+
+**What the gradient is.**  The run is a fixed-step (or adaptive) map z ↦ trajectory; reverse-mode
+AD differentiates the computation that was executed.  For max_t metrics the monitor is
+m_{k+1} = max(m_k, |x(t_{k+1})|) over the solver's steps, so the derivative is that of |x_i(t*)| at
+the step t* and component i attaining the maximum (``jnp.maximum`` splits a tie evenly): a
+subgradient of the piecewise-smooth J, exact wherever the argmax does not jump.  The controller's
+switches (D_i of Eq. (35), sign, ‖·‖∞) are differentiated on their active branch; a change of the
+switching pattern with p is not seen (the derivative of a branch selection is 0).  ΔE = ∫|u| dt is
+smooth except where some u_i crosses 0.  Because of these kinks the found point is checked by the
+reference re-simulation, and the corners and the sweep are kept as candidates.
+
+**Cost** (``simulations`` of ``worst_case.json``): one simulation = one forward integration of
+one draw over [t₀, t₁].  One ``value_and_grad`` of one draw counts :data:`GRADIENT_COST`
+simulations (its measured time ratio to a forward run on this project's kernels, see the constant;
+each run also reports its own measured ratio in ``timing``).  Forward batches are computed K
+lanes at a time and padded lanes are counted.  The reference re-simulation is a check and is
+reported separately (``verification_simulations``), not counted.  With ``budget`` the number of
+ascent steps is cut so that the total stays within it.
+
+**Robust tuning** (min over gains of this max): :class:`WorstCaseObjective` takes the controller
+(its gains are traced arrays) as an argument, so an outer loop over gains can call :func:`ascend`
+for the inner search with new gains without recompiling, and differentiate
+``objective.values(z_worst, controller(θ))`` with respect to θ at the found points (Danskin: the
+gradient of max_z J(z, θ) is ∂J/∂θ at the maximiser).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import itertools
+import math
+import time
+from collections.abc import Callable, Mapping
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import optax
+
+from smcjax._io import write_json
+from smcjax.batch import METHODS, example_builder, fixed_step_eligible, simulate_batch
+from smcjax.closedloop.settings import SolverSettings
+from smcjax.closedloop.simulate import STATUS_NAMES, simulate
+from smcjax.control.controllers import make_controller
+from smcjax.errors import ConfigError
+from smcjax.studies.sweep_config import resolve_draws, resolve_settings
+from smcjax.studies.sweep_summary import PARAM_UNITS, package_versions
+from smcjax.studies.uncertainty import UncertaintySet, check_seed, standard_draws
+from smcjax.systems import PaperExample, get_example
+
+FORMAT = "smcjax-worst-case/1"
+#: metric name -> (definition, what its gradient is)
+WORST_CASE_METRICS: dict[str, tuple[str, str]] = {
+    "max_abs_error": ("max_t ||e(t)||_inf = max_i max_t |e_i(t)| over the solver steps (coordinate units)",
+                      "d|e_i(t*)|/dp at the step t* and coordinate i of the maximum (a subgradient)"),
+    "control_cost": ("Delta E = sum_i int |u_i| dt (Eq. (58)), summed over the coordinates",
+                     "the derivative of the quadrature (kinks where some u_i crosses 0)"),
+    "max_abs_control": ("max_t ||u(t)||_inf = max_i max_t |u_i(t)| over the solver steps",
+                        "d|u_i(t*)|/dp at the step and coordinate of the maximum (a subgradient)"),
+    "max_uncertainty_inf_norm": ("max_t ||delta qdd(t)||_inf (Eq. (20)); the paper assumes it < Gamma (Eq. (21))",
+                                 "d|delta qdd_i(t*)|/dp at the step and coordinate of the maximum"),
+}
+#: simulations counted for one value_and_grad of one draw (forward + reverse sweep): the wall time
+#: of a gradient batch over that of a forward batch of the same K lanes, measured on a 2-core CPU
+#: shared with other jobs (medians of interleaved calls): spherical pendulum (diag-smc, DP5
+#: h = 1e-4, t1 = 0.5 s) 6.2 at K = 8 and 8.3 at K = 16; triple pendulum (matrix-smc, h = 1e-5,
+#: t1 = 0.1 s) 11.3 at K = 8.  Every run also reports its own ratio (timing.measured_gradient_cost)
+#: and the count with it (simulations.measured_equivalent).
+GRADIENT_COST = 10
+#: the corners are simulated when 2^d is at most this
+MAX_CORNERS = 64
+#: reference re-simulation: fixed step divided by this, or tolerances divided by REFERENCE_TOL_FACTOR
+REFERENCE_STEP_FACTOR = 4
+REFERENCE_TOL_FACTOR = 100.0
+#: |z_j| ≥ 1 − this counts as "on the bound"
+BOUND_TOL = 1e-9
+
+
+def check_metric(name: str) -> str:
+    """``name`` if it is a worst-case metric, else a :class:`ConfigError` naming the allowed ones."""
+    if name not in WORST_CASE_METRICS:
+        raise ConfigError(f"--metric: unknown metric {name!r}; choose one of: {', '.join(WORST_CASE_METRICS)}")
+    return name
+
+
+def metric_value(metrics, name: str):
+    """The scalar J of (batched) :class:`~smcjax.closedloop.metrics.Metrics` (see :data:`WORST_CASE_METRICS`)."""
+    if name == "max_abs_error":
+        return jnp.max(metrics.max_abs_error, axis=-1)
+    if name == "control_cost":
+        return jnp.sum(metrics.control_cost, axis=-1)
+    if name == "max_abs_control":
+        return jnp.max(metrics.max_abs_control, axis=-1)
+    if name == "max_uncertainty_inf_norm":
+        return metrics.max_uncertainty_inf_norm
+    raise ConfigError(f"--metric: unknown metric {name!r}; choose one of: {', '.join(WORST_CASE_METRICS)}")
+
+
+@dataclasses.dataclass(frozen=True)
+class ParameterBox:
+    """The searched box: ``drawn`` parameters in [lo, hi], the other ``names`` fixed at ``fixed``.
+
+    Normalised coordinates z ∈ [−1, 1]^d: p_j = mid_j + half_j z_j.
+    """
+
+    names: tuple[str, ...]
+    drawn: tuple[str, ...]
+    lo: tuple[float, ...]
+    hi: tuple[float, ...]
+    fixed: Mapping[str, float]
+
+    @classmethod
+    def from_uncertainty(cls, uset: UncertaintySet) -> ParameterBox:
+        drawn = uset.drawn
+        if not drawn:
+            raise ConfigError("worst case: no parameter has a spread > 0; give --spread NAME=FRACTION "
+                              f"for some of {', '.join(uset.names)}")
+        b = uset.bounds()
+        return cls(uset.names, drawn, tuple(b[k][0] for k in drawn), tuple(b[k][1] for k in drawn),
+                   {k: uset.center[k] for k in uset.names if k not in drawn})
+
+    @property
+    def d(self) -> int:
+        return len(self.drawn)
+
+    @property
+    def mid(self) -> np.ndarray:
+        return 0.5 * (np.asarray(self.lo) + np.asarray(self.hi))
+
+    @property
+    def half(self) -> np.ndarray:
+        return 0.5 * (np.asarray(self.hi) - np.asarray(self.lo))
+
+    def params(self, z) -> dict:
+        """Actual parameters of the K points z (K, d): JAX arrays (traced or not), shape (K,) each."""
+        z = jnp.asarray(z)
+        p = jnp.asarray(self.mid, z.dtype) + jnp.asarray(self.half, z.dtype) * z
+        cols = {k: p[:, j] for j, k in enumerate(self.drawn)}
+        return {k: cols[k] if k in cols else jnp.full(z.shape[:1], self.fixed[k], z.dtype) for k in self.names}
+
+    def params_np(self, z) -> dict[str, np.ndarray]:
+        """As :meth:`params`, float64 NumPy."""
+        z = np.asarray(z, dtype=float)
+        p = self.mid + self.half * z
+        return {k: (p[..., self.drawn.index(k)] if k in self.drawn else np.full(z.shape[:-1], self.fixed[k]))
+                for k in self.names}
+
+    def z_of(self, params: Mapping[str, np.ndarray]) -> np.ndarray:
+        """z (K, d) of parameter arrays (the inverse of :meth:`params_np`)."""
+        p = np.stack([np.asarray(params[k], dtype=float) for k in self.drawn], axis=-1)
+        return (p - self.mid) / self.half
+
+    def corners(self) -> np.ndarray:
+        """The 2^d vertices, (2^d, d) of ±1 (lexicographic: the first parameter varies slowest)."""
+        return np.array(list(itertools.product((-1.0, 1.0), repeat=self.d)))
+
+    def location(self, z) -> tuple[str, dict[str, str | None]]:
+        """``("corner" | "face" | "interior", {name: "lo" | "hi" | None})`` of one point z (d,)."""
+        z = np.asarray(z, dtype=float)
+        at = {k: ("hi" if z[j] >= 1 - BOUND_TOL else "lo" if z[j] <= -1 + BOUND_TOL else None)
+              for j, k in enumerate(self.drawn)}
+        n_at = sum(v is not None for v in at.values())
+        return ("corner" if n_at == self.d else "face" if n_at else "interior"), at
+
+    def to_dict(self) -> dict:
+        return {"searched": list(self.drawn), "lo": dict(zip(self.drawn, self.lo, strict=True)),
+                "hi": dict(zip(self.drawn, self.hi, strict=True)), "fixed": dict(self.fixed),
+                "coordinates": "z in [-1, 1]^d, p = (lo + hi)/2 + (hi - lo)/2 z"}
+
+
+def search_kwargs(settings: SolverSettings, method: str = "auto", checkpoint_every: int | None = None) -> dict:
+    """``simulate_batch`` keyword arguments of the search (the settings, ``method``, ``checkpoint_every``)."""
+    kw = {**settings.simulate_kwargs(), "method": method}
+    if checkpoint_every is not None:
+        kw["checkpoint_every"] = int(checkpoint_every)
+    return kw
+
+
+def gradient_kwargs(sim_kwargs: Mapping) -> dict:
+    """``sim_kwargs`` for reverse mode: on the fixed-step kernel its vmapped loop (``lower_linalg=False``)."""
+    kw = dict(sim_kwargs)
+    method = kw.get("method", "auto")
+    rest = {k: v for k, v in kw.items() if k != "method"}
+    if "lower_linalg" not in kw and (method == "fixed-step" or (method == "auto" and fixed_step_eligible(rest)[0])):
+        kw["lower_linalg"] = False
+    return kw
+
+
+def _strongly_typed(controller):
+    """The controller with every float array leaf at the default float dtype, not weakly typed
+    (``jnp.asarray(4.0)`` is weak: it would make a new signature and recompile)."""
+    dtype = jnp.result_type(float)
+    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype) if eqx.is_inexact_array(x) else x, controller)
+
+
+class WorstCaseObjective:
+    """J(z_k) of K points z (K, d) of a :class:`ParameterBox` for one controller, and its gradient.
+
+    ``values(z, controller)`` is the traced per-point metric (for use inside another ``jax.grad``,
+    e.g. over the gains); :meth:`forward` and :meth:`value_and_grad` are compiled once per batch
+    size K and take the controller as an argument (its gains are traced: new gains do not recompile).
+    ``sim_kwargs``: :func:`search_kwargs`.  On the fixed-step kernel the forward runs use its
+    scalarised loop (the sweep's) and the gradients its vmapped loop (``lower_linalg=False``: the
+    same numbers to round-off; measured as fast in reverse mode, 1.03 vs 1.09 s for 8 lanes x 5,000
+    steps, and quicker to compile, 23 vs 31-35 s, on the shared 2-core machine).
+    """
+
+    def __init__(self, example: PaperExample, box: ParameterBox, metric: str, sim_kwargs: Mapping):
+        self.example, self.box, self.metric = example, box, check_metric(metric)
+        self.sim_kwargs = dict(sim_kwargs)
+        self.grad_kwargs = gradient_kwargs(self.sim_kwargs)
+        self.build = example_builder(example)
+        self._forward = eqx.filter_jit(functools.partial(self._values, kwargs=self.sim_kwargs))
+        self._vg = eqx.filter_jit(jax.value_and_grad(self._scaled_total, has_aux=True))
+        self.forward_s: list[float] = []
+        self.gradient_s: list[float] = []
+
+    def _values(self, z, controller, kwargs):
+        res = simulate_batch(self.build, self.box.params(z), controller, **kwargs)
+        return metric_value(res.metrics, self.metric), res.diverged
+
+    def values(self, z, controller):
+        """(J (K,), diverged (K,)) of the points z — traced; differentiable in z and the gains."""
+        return self._values(z, controller, self.grad_kwargs)
+
+    def _scaled_total(self, z, controller, scale):
+        v, diverged = self.values(z, controller)
+        return jnp.sum(v) / scale, (v, diverged)
+
+    def forward(self, z, controller) -> tuple[np.ndarray, np.ndarray]:
+        """(J, diverged) of a batch z (K, d), as NumPy; records the wall time."""
+        t = time.perf_counter()
+        v, div = jax.block_until_ready(self._forward(jnp.asarray(z), _strongly_typed(controller)))
+        self.forward_s.append(time.perf_counter() - t)
+        return np.asarray(v, dtype=float), np.asarray(div, dtype=bool)
+
+    def value_and_grad(self, z, controller, scale: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(J (K,), ∂J/∂z (K, d), diverged (K,)): one compiled forward + reverse sweep of the batch."""
+        t = time.perf_counter()
+        (_, (v, div)), g = jax.block_until_ready(
+            self._vg(jnp.asarray(z), _strongly_typed(controller), jnp.asarray(scale, jnp.result_type(float))))
+        self.gradient_s.append(time.perf_counter() - t)
+        return np.asarray(v, dtype=float), np.asarray(g, dtype=float) * scale, np.asarray(div, dtype=bool)
+
+    def evaluate(self, z, controller, lanes: int) -> tuple[np.ndarray, np.ndarray, int]:
+        """(J, diverged, lanes computed) of any number of points, ``lanes`` at a time (last batch padded)."""
+        z = np.asarray(z, dtype=float)
+        m = z.shape[0]
+        n_batches = math.ceil(m / lanes)
+        zp = np.concatenate([z, np.repeat(z[-1:], n_batches * lanes - m, axis=0)])
+        parts = [self.forward(zp[i * lanes:(i + 1) * lanes], controller) for i in range(n_batches)]
+        v = np.concatenate([p[0] for p in parts])[:m]
+        div = np.concatenate([p[1] for p in parts])[:m]
+        return v, div, n_batches * lanes
+
+
+_OBJECTIVES: dict[str, WorstCaseObjective] = {}
+_MAX_OBJECTIVES = 8
+
+
+def objective_for(example: PaperExample, box: ParameterBox, metric: str, sim_kwargs: Mapping) -> WorstCaseObjective:
+    """A :class:`WorstCaseObjective`, reused (with its compiled programs) while the set-up is unchanged."""
+    key = repr((example.name, box, metric, sorted((k, repr(v)) for k, v in sim_kwargs.items()),
+                str(jnp.zeros(()).astype(float).dtype)))
+    obj = _OBJECTIVES.get(key)
+    if obj is None:
+        obj = WorstCaseObjective(example, box, metric, sim_kwargs)
+        if len(_OBJECTIVES) >= _MAX_OBJECTIVES:
+            _OBJECTIVES.pop(next(iter(_OBJECTIVES)))
+        _OBJECTIVES[key] = obj
+    return obj
+
+
+@dataclasses.dataclass
+class AscentPath:
+    """Iterates of :func:`ascend`: z (T+1, K, d), J (T+1, K), diverged (T+1, K); row T is the final point."""
+
+    z: np.ndarray
+    values: np.ndarray
+    diverged: np.ndarray
+    gradient_evaluations: int  # value_and_grad calls (each of K lanes)
+    final_forward: bool  # whether row T needed its own forward batch (False: stopped, row T = row T−1)
+    stopped_early: bool
+
+
+def _adam(lr: float, steps: int):
+    if not (lr > 0 and math.isfinite(lr)):
+        raise ConfigError(f"worst case: lr must be finite and > 0, got {lr}")
+    return optax.adam(optax.cosine_decay_schedule(lr, max(int(steps), 1), alpha=0.1))
+
+
+def ascend(objective: WorstCaseObjective, controller, z0, *, steps: int, lr: float, scale: float,
+           callback: Callable[[int, np.ndarray], None] | None = None) -> AscentPath:
+    """Projected Adam ascent of all K starts at once: z ← Π_[−1,1](z + Adam(∂J/∂z / J_ref)).
+
+    A start whose value or gradient is not finite (or whose run diverged) stays where it is from
+    then on.  Stops early when no start moves any more (all held at the box's bounds by the
+    projection).  ``scale`` = J_ref > 0.
+    """
+    z = np.clip(np.asarray(z0, dtype=float), -1.0, 1.0)
+    opt = _adam(lr, steps)
+    state = opt.init(jnp.asarray(z))
+    active = np.ones(z.shape[0], dtype=bool)
+    zs, vals, divs = [z], [], []
+    stopped = False
+    for t in range(int(steps)):
+        v, g, div = objective.value_and_grad(z, controller, scale)
+        vals.append(v)
+        divs.append(div)
+        if callback is not None:
+            callback(t, v)
+        active &= np.isfinite(v) & ~div & np.all(np.isfinite(g), axis=1)
+        g = np.where(active[:, None], g, 0.0) / scale
+        updates, state = opt.update(jnp.asarray(-g), state, jnp.asarray(z))
+        z_new = np.where(active[:, None], np.clip(z + np.asarray(updates), -1.0, 1.0), z)
+        moved = float(np.max(np.abs(z_new - z))) if z.size else 0.0
+        z = z_new
+        zs.append(z)
+        if moved == 0.0:
+            stopped = True
+            break
+    if stopped:
+        vals.append(vals[-1])
+        divs.append(divs[-1])
+    else:
+        v, div = objective.forward(z, controller)
+        vals.append(v)
+        divs.append(div)
+    return AscentPath(np.stack(zs), np.stack(vals), np.stack(divs), len(vals) - 1, not stopped, stopped)
+
+
+def reference_settings(settings: SolverSettings) -> SolverSettings:
+    """The re-simulation check: the same solver with a :data:`REFERENCE_STEP_FACTOR`× finer fixed step,
+    or (adaptive) rtol, atol divided by :data:`REFERENCE_TOL_FACTOR` (floored at 1e-14, 1e-16)."""
+    if settings.adaptive:
+        return SolverSettings(t1=settings.t1, dt=settings.dt, solver=settings.solver,
+                              rtol=max(settings.rtol / REFERENCE_TOL_FACTOR, 1e-14),
+                              atol=max(settings.atol / REFERENCE_TOL_FACTOR, 1e-16), max_steps=settings.max_steps)
+    return SolverSettings(t1=settings.t1, dt=settings.dt / REFERENCE_STEP_FACTOR, solver=settings.solver)
+
+
+@dataclasses.dataclass(frozen=True)
+class SearchPlan:
+    """Sizes of a search and its cost in simulations before it runs (see the module docstring)."""
+
+    starts: int
+    sweep_draws: int
+    sweep_starts: int
+    steps: int
+    steps_asked: int
+    corners: bool
+    n_corners: int
+    budget: int | None
+
+    def lanes(self, m: int) -> int:
+        return math.ceil(m / self.starts) * self.starts if m else 0
+
+    def fixed_cost(self) -> int:
+        return self.lanes(self.sweep_draws) + (self.lanes(self.n_corners) if self.corners else 0) + self.starts
+
+    def step_cost(self) -> int:
+        return GRADIENT_COST * self.starts
+
+    def planned(self) -> int:
+        return self.fixed_cost() + self.steps * self.step_cost()
+
+
+def _positive_int(option: str, v, minimum: int = 1) -> int:
+    if isinstance(v, bool) or v is None or int(v) != v or v < minimum:
+        raise ConfigError(f"{option} must be an integer >= {minimum}, got {v!r}")
+    return int(v)
+
+
+def plan_search(d: int, *, starts: int, sweep_draws: int, sweep_starts: int | None, steps: int,
+                corners, budget: int | None) -> SearchPlan:
+    """Validate the sizes and cut ``steps`` to the ``budget`` (a :class:`ConfigError` if even one step does not fit)."""
+    starts = _positive_int("--starts", starts)
+    sweep_draws = _positive_int("--draws (the initial sweep)", sweep_draws)
+    steps = _positive_int("--steps", steps, 0)
+    ks = min(starts // 2 if sweep_starts is None else _positive_int("sweep_starts", sweep_starts, 0),
+             starts, sweep_draws)
+    if corners not in (True, False, "auto"):
+        raise ConfigError(f"corners must be True, False or 'auto', got {corners!r}")
+    n_corners = 2 ** d
+    use_corners = bool(corners) if corners != "auto" else n_corners <= MAX_CORNERS
+    plan = SearchPlan(starts, sweep_draws, ks, steps, steps, use_corners, n_corners, None)
+    if budget is None:
+        return plan
+    budget = _positive_int("--budget", budget)
+    fit = (budget - plan.fixed_cost()) // plan.step_cost()
+    if fit < 1:
+        raise ConfigError(
+            f"--budget {budget}: too small; the sweep ({plan.lanes(sweep_draws)}), the corners "
+            f"({plan.lanes(n_corners) if use_corners else 0}), the final evaluation ({starts}) and one ascent "
+            f"step of {starts} starts ({plan.step_cost()}) need at least {plan.fixed_cost() + plan.step_cost()} "
+            "simulations")
+    return dataclasses.replace(plan, steps=min(steps, int(fit)), budget=budget)
+
+
+@dataclasses.dataclass(frozen=True)
+class WorstCaseSetup:
+    """Validated inputs of :func:`worst_case`."""
+
+    example: PaperExample
+    controller_name: str
+    gains: dict
+    metric: str
+    uncertainty: UncertaintySet
+    box: ParameterBox
+    settings: SolverSettings
+    reference: SolverSettings | None
+    sim_kwargs: dict
+    plan: SearchPlan
+    seed: int
+    lr: float
+
+    def controller(self):
+        """The controller with its gains as float arrays (traced inside the compiled programs)."""
+        dtype = jnp.result_type(float)
+        return make_controller(self.controller_name, {k: jnp.asarray(v, dtype) for k, v in self.gains.items()})
+
+
+def make_worst_case_setup(example, controller=None, gains=None, *, metric, spread=None, dist="uniform",
+                          fixed=None, seed=0, starts=8, sweep_starts=None, steps=10, budget=None,
+                          sweep_draws=64, lr=0.3, corners="auto", verify=True, reference=None,
+                          settings=None, method="auto", checkpoint_every=None, **solver_options) -> WorstCaseSetup:
+    """Validate :func:`worst_case`'s arguments (everything is checked before any simulation)."""
+    ex = get_example(example) if isinstance(example, str) else example
+    metric = check_metric(metric)
+    name = controller or ex.default_controller
+    all_gains = {**ex.gains.get(name, {}), **dict(gains or {})}
+    make_controller(name, all_gains).check_dimension(len(ex.coordinates))
+    settings = resolve_settings(ex, settings, **solver_options)
+    uset, _, _ = resolve_draws(ex, draws=sweep_draws, spread=spread, dist=dist, fixed=fixed, params=None)
+    box = ParameterBox.from_uncertainty(uset)
+    plan = plan_search(box.d, starts=starts, sweep_draws=sweep_draws, sweep_starts=sweep_starts, steps=steps,
+                       corners=corners, budget=budget)
+    if not (isinstance(lr, (int, float)) and math.isfinite(lr) and lr > 0):
+        raise ConfigError(f"--lr must be finite and > 0, got {lr!r}")
+    if reference is not None and not isinstance(reference, SolverSettings):
+        raise ConfigError(f"reference must be a SolverSettings, got {type(reference).__name__}")
+    if method not in METHODS:
+        raise ConfigError(f"--method must be one of {', '.join(METHODS)}, got {method!r}")
+    if checkpoint_every is not None:
+        checkpoint_every = _positive_int("--checkpoint-every", checkpoint_every)
+    ref = (reference or reference_settings(settings)) if verify else None
+    kw = search_kwargs(settings, method, checkpoint_every)
+    return WorstCaseSetup(ex, name, all_gains, metric, uset, box, settings, ref, kw, plan, check_seed(seed),
+                          float(lr))
+
+
+def _point(setup: WorstCaseSetup, z, value, diverged, source, where) -> dict:
+    kind, at = setup.box.location(z)
+    p = setup.box.params_np(np.asarray(z)[None])
+    return {"value": float(value), "diverged": bool(diverged or not np.isfinite(value)), "source": source, **where,
+            "params": {k: float(v[0]) for k, v in p.items()}, "z": np.asarray(z, dtype=float).tolist(),
+            "location": kind, "at_bounds": at}
+
+
+def _reference_run(setup: WorstCaseSetup, params: Mapping[str, float], traj_points: int) -> dict:
+    """Re-simulate one point with :func:`simulate` and the reference settings; the metric and e(t)."""
+    ex = setup.example
+    problem = ex.problem(actual=dict(params))
+    ts = np.linspace(problem.t0, setup.reference.t1, int(traj_points))
+    t = time.perf_counter()
+    res = simulate(problem, make_controller(setup.controller_name, setup.gains), save_ts=jnp.asarray(ts),
+                   **setup.reference.simulate_kwargs())
+    value = float(metric_value(res.metrics, setup.metric))
+    status = int(res.status)
+    return {"value": value, "status": STATUS_NAMES[status] if 0 <= status < len(STATUS_NAMES) else str(status),
+            "diverged": bool(res.diverged), "num_steps": int(res.num_steps), "wall_s": time.perf_counter() - t,
+            "settings": setup.reference.to_dict(), "describe": setup.reference.describe(),
+            "_trajectory": {"t": ts, "e": np.asarray(res.trajectory.e), "coordinates": list(ex.coordinates),
+                            "unit": ex.unit}}
+
+
+def _initial_sweep(setup: WorstCaseSetup, objective: WorstCaseObjective, controller):
+    """Draws 0..N₀−1 of the uncertainty set (as ``smcjax sweep --seed``): (z, J, diverged, lanes)."""
+    params = setup.uncertainty.sample(setup.seed, np.arange(setup.plan.sweep_draws))
+    z = setup.box.z_of(params)
+    v, div, lanes = objective.evaluate(z, controller, setup.plan.starts)
+    return z, v, div, lanes
+
+
+def _start_points(setup: WorstCaseSetup, sweep_z, sweep_v, sweep_div) -> tuple[np.ndarray, list[dict]]:
+    """The K starts: the worst finite sweep draws, then random points uniform in the box."""
+    plan, box = setup.plan, setup.box
+    ok = np.isfinite(sweep_v) & ~sweep_div
+    order = [int(i) for i in np.argsort(-np.where(ok, sweep_v, -np.inf), kind="stable") if ok[i]]
+    chosen = order[:plan.sweep_starts]
+    n_random = plan.starts - len(chosen)
+    xi = standard_draws(setup.seed, plan.sweep_draws + np.arange(n_random), len(box.names), "uniform")
+    z_random = xi[:, [box.names.index(k) for k in box.drawn]]
+    z = np.concatenate([sweep_z[chosen], z_random]) if chosen else z_random
+    origins = [{"origin": "sweep", "draw": i} for i in chosen]
+    origins += [{"origin": "random", "draw": plan.sweep_draws + j} for j in range(n_random)]
+    return z, origins
+
+
+def _timing(objective: WorstCaseObjective, n_fwd0: int, n_grad0: int, lanes: int, wall: float) -> dict:
+    """Compile (first call) and run times of this search's calls, and the measured gradient/forward ratio."""
+    fwd, grad = objective.forward_s[n_fwd0:], objective.gradient_s[n_grad0:]
+    f_run = float(np.median(fwd[1:])) if len(fwd) > 1 else None
+    g_run = float(np.median(grad[1:])) if len(grad) > 1 else None
+    return {"wall_s": wall, "forward_calls": len(fwd), "gradient_calls": len(grad), "lanes_per_call": lanes,
+            "forward_first_call_s": fwd[0] if fwd else None, "gradient_first_call_s": grad[0] if grad else None,
+            "forward_call_s": f_run, "gradient_call_s": g_run,
+            "measured_gradient_cost": (g_run / f_run) if f_run and g_run else None,
+            "note": "first calls include compilation unless this process compiled the same set-up before"}
+
+
+def _start_paths(setup: WorstCaseSetup, path: AscentPath, origins) -> list[dict]:
+    out = []
+    for k, origin in enumerate(origins):
+        v = path.values[:, k]
+        finite = np.where(np.isfinite(v) & ~path.diverged[:, k], v, -np.inf)
+        steps = [{"step": t, "z": path.z[t, k].tolist(),
+                  "params": {n: float(x) for n, x in setup.box.params_np(path.z[t, k]).items()},
+                  "value": float(v[t]), "diverged": bool(path.diverged[t, k])} for t in range(v.size)]
+        out.append({"start": k, **origin, "best_value": float(finite.max()), "best_step": int(np.argmax(finite)),
+                    "path": steps})
+    return out
+
+
+def _best(candidates) -> tuple | None:
+    finite = [c for c in candidates if np.isfinite(c[0]) and not c[1]]
+    return max(finite, key=lambda c: c[0]) if finite else None
+
+
+def _corner_report(setup: WorstCaseSetup, corners_z, corner_v, corner_div, worst: dict) -> dict | None:
+    if corners_z is None:
+        return None
+    ok = np.isfinite(corner_v) & ~corner_div
+    best = int(np.argmax(np.where(ok, corner_v, -np.inf))) if ok.any() else None
+    rep = {"count": int(corners_z.shape[0]), "values": [float(v) for v in corner_v],
+           "diverged": [bool(d) for d in corner_div], "z": corners_z.tolist()}
+    if best is not None:
+        rep.update(worst_corner=best, worst_value=float(corner_v[best]),
+                   worst_params={k: float(v[0]) for k, v in setup.box.params_np(corners_z[best][None]).items()},
+                   worst_is_on_a_corner=worst["location"] == "corner",
+                   found_over_best_corner=worst["value"] / float(corner_v[best]) if corner_v[best] else None)
+    return rep
+
+
+def _gamma_report(setup: WorstCaseSetup, worst: dict) -> dict | None:
+    if "gamma" not in setup.gains:
+        return None
+    gamma = float(np.min(np.asarray(setup.gains["gamma"], dtype=float)))
+    rep = {"gamma": gamma, "statement": "Eq. (21): max_t ||delta qdd||_inf < Gamma"}
+    if setup.metric == "max_uncertainty_inf_norm":
+        rep.update(worst_over_gamma=worst["value"] / gamma, eq21_holds_at_worst=worst["value"] < gamma)
+    return rep
+
+
+@dataclasses.dataclass
+class WorstCaseResult:
+    """What :func:`worst_case` returns: ``report`` (the content of ``worst_case.json``), the ascent
+    ``path``, the worst point's reference ``trajectory`` (``t``, ``e`` (T, n)) and the ``out`` folder."""
+
+    report: dict
+    path: AscentPath
+    trajectory: dict | None
+    out: str | None
+
+    @property
+    def worst(self) -> dict:
+        return self.report["worst"]
+
+
+@dataclasses.dataclass
+class _SearchRun:
+    """Everything :func:`_search` simulated: the sweep, the ascent path and the corners."""
+
+    objective: WorstCaseObjective
+    calls_before: tuple[int, int]  # forward / gradient calls of the (shared) objective before this search
+    sweep_z: np.ndarray
+    sweep_v: np.ndarray
+    sweep_div: np.ndarray
+    origins: list
+    scale: float
+    path: AscentPath
+    corners_z: np.ndarray | None
+    corner_v: np.ndarray
+    corner_div: np.ndarray
+    lanes: dict
+
+    def candidates(self, source: str | None = None) -> list[tuple]:
+        """Every simulated point as (value, diverged, source, where) (optionally of one source only)."""
+        out = [(self.sweep_v[i], bool(self.sweep_div[i]), "sweep", {"draw": i}) for i in range(self.sweep_v.size)]
+        out += [(self.path.values[t, k], bool(self.path.diverged[t, k]), "ascent", {"start": k, "step": t})
+                for t in range(self.path.values.shape[0]) for k in range(self.path.values.shape[1])]
+        out += [(self.corner_v[c], bool(self.corner_div[c]), "corner", {"corner": c})
+                for c in range(self.corner_v.size)]
+        return [c for c in out if source is None or c[2] == source]
+
+    def z_of(self, cand) -> np.ndarray:
+        src, where = cand[2], cand[3]
+        if src == "sweep":
+            return self.sweep_z[where["draw"]]
+        if src == "ascent":
+            return self.path.z[where["step"], where["start"]]
+        return self.corners_z[where["corner"]]
+
+
+def _search(setup: WorstCaseSetup, callback) -> _SearchRun:
+    """Run the sweep, the ascent from the K starts and the corners."""
+    objective = objective_for(setup.example, setup.box, setup.metric, setup.sim_kwargs)
+    before = (len(objective.forward_s), len(objective.gradient_s))
+    controller = setup.controller()
+    sweep_z, sweep_v, sweep_div, sweep_lanes = _initial_sweep(setup, objective, controller)
+    finite = np.abs(sweep_v[np.isfinite(sweep_v) & ~sweep_div])
+    scale = float(finite.max()) if finite.size and finite.max() > 0 else 1.0
+    z0, origins = _start_points(setup, sweep_z, sweep_v, sweep_div)
+    path = ascend(objective, controller, z0, steps=setup.plan.steps, lr=setup.lr, scale=scale, callback=callback)
+    corners_z, corner_v, corner_div, corner_lanes = None, np.zeros(0), np.zeros(0, bool), 0
+    if setup.plan.corners:
+        corners_z = setup.box.corners()
+        corner_v, corner_div, corner_lanes = objective.evaluate(corners_z, controller, setup.plan.starts)
+    return _SearchRun(objective, before, sweep_z, sweep_v, sweep_div, origins, scale, path, corners_z, corner_v,
+                      corner_div, {"sweep": sweep_lanes, "corners": corner_lanes})
+
+
+def _simulations(setup: WorstCaseSetup, path: AscentPath, lanes: dict, verified: bool, timing: dict) -> dict:
+    k = setup.plan.starts
+    ascent = GRADIENT_COST * path.gradient_evaluations * k
+    final = k if path.final_forward else 0
+    ratio = timing.get("measured_gradient_cost")
+    forward = lanes["sweep"] + final + lanes["corners"]
+    return {"measured_equivalent": None if ratio is None else forward + ratio * path.gradient_evaluations * k,
+            "sweep": lanes["sweep"], "ascent_gradient_evaluations": path.gradient_evaluations * k,
+            "ascent": ascent, "final_iterates": final, "corners": lanes["corners"],
+            "total": lanes["sweep"] + ascent + final + lanes["corners"], "budget": setup.plan.budget,
+            "planned": setup.plan.planned(), "gradient_cost": GRADIENT_COST,
+            "verification_simulations": 1 if verified else 0,
+            "rule": f"1 = one forward run of one draw; one value_and_grad of one draw = {GRADIENT_COST}; padded "
+                    "lanes counted; the reference re-simulation (verification) is not counted; "
+                    "measured_equivalent counts a gradient at this run's measured_gradient_cost instead"}
+
+
+def _setup_report(setup: WorstCaseSetup, scale: float) -> dict:
+    p = setup.plan
+    return {
+        "format": FORMAT, "system": setup.example.name, "section": setup.example.section,
+        "controller": setup.controller_name,
+        "gains": {k: np.asarray(v).tolist() for k, v in setup.gains.items()},
+        "metric": {"name": setup.metric, "definition": WORST_CASE_METRICS[setup.metric][0],
+                   "gradient": WORST_CASE_METRICS[setup.metric][1], "coordinate_unit": setup.example.unit},
+        "uncertainty": setup.uncertainty.to_dict(), "bounds": setup.uncertainty.bounds(), "box": setup.box.to_dict(),
+        "parameter_units": {k: PARAM_UNITS.get(k, "-") for k in setup.box.names},
+        "settings": {**setup.settings.to_dict(), "describe": setup.settings.describe(),
+                     "method": setup.sim_kwargs.get("method"),
+                     "checkpoint_every": setup.sim_kwargs.get("checkpoint_every")},
+        "search": {"starts": p.starts, "sweep_draws": p.sweep_draws, "sweep_starts": p.sweep_starts,
+                   "random_starts": p.starts - p.sweep_starts, "steps_asked": p.steps_asked, "steps": p.steps,
+                   "lr": setup.lr, "optimizer": "optax.adam, cosine decay lr -> lr/10, projection z <- clip(z, -1, 1)",
+                   "objective_scale": scale, "seed": setup.seed, "corners": p.corners},
+        "versions": package_versions(),
+    }
+
+
+def worst_case(example, controller: str | None = None, gains: Mapping | None = None, *,
+               metric: str = "max_abs_error", spread: Mapping[str, float] | None = None, dist: str = "uniform",
+               fixed: Mapping[str, float] | None = None, seed: int = 0, starts: int = 8,
+               sweep_starts: int | None = None, steps: int = 10, budget: int | None = None,
+               sweep_draws: int = 64, lr: float = 0.3, corners="auto", verify: bool = True,
+               reference: SolverSettings | None = None, t1=None, dt=None, rtol=None, atol=None, solver=None,
+               max_steps=None, settings: SolverSettings | None = None, method: str = "auto",
+               checkpoint_every: int | None = None, traj_points: int = 401, out: str | None = None,
+               callback: Callable[[int, np.ndarray], None] | None = None) -> WorstCaseResult:
+    """Search the actual-parameter box of ``spread`` for the worst ``metric`` (see the module docstring).
+
+    * ``controller``/``gains``/``spread``/``dist``/``fixed``/``seed`` and the solver options (or one
+      ``settings``): as :func:`~smcjax.studies.sweep.run_sweep`; the default spread is the sweep's.
+    * ``starts`` K (one batch), ``sweep_starts`` K_s of them from the worst of a ``sweep_draws``
+      N₀-draw sweep (default K // 2), ``steps`` S ascent steps of Adam (``lr`` in z units),
+      ``budget``: at most that many simulations (cuts S); ``corners``: simulate the 2^d corners
+      (``"auto"``: when 2^d ≤ :data:`MAX_CORNERS`).
+    * ``verify``: re-simulate the worst point with ``reference`` (default :func:`reference_settings`).
+    * ``method``/``checkpoint_every``: :func:`~smcjax.batch.simulate_batch`'s integration path
+      (``"auto"``: the fixed-step kernel for a fixed explicit step) and gradient checkpointing.
+    * ``out``: write ``out/worst_case.json``; ``callback(step, values)`` after each ascent step.
+    """
+    setup = make_worst_case_setup(
+        example, controller, gains, metric=metric, spread=spread, dist=dist, fixed=fixed, seed=seed,
+        starts=starts, sweep_starts=sweep_starts, steps=steps, budget=budget, sweep_draws=sweep_draws, lr=lr,
+        corners=corners, verify=verify, reference=reference, settings=settings, method=method,
+        checkpoint_every=checkpoint_every, t1=t1, dt=dt, rtol=rtol, atol=atol, solver=solver, max_steps=max_steps)
+    t0 = time.perf_counter()
+    run = _search(setup, callback)
+    best = _best(run.candidates())
+    if best is None:
+        raise ConfigError("worst case: every simulated point diverged or is not finite; check the step and gains")
+    worst = _point(setup, run.z_of(best), *best)
+    asc, swp = _best(run.candidates("ascent")), _best(run.candidates("sweep"))
+    report = _setup_report(setup, run.scale)
+    report["worst"] = worst
+    report["ascent_best"] = None if asc is None else _point(setup, run.z_of(asc), *asc)
+    report["sweep"] = {"draws": setup.plan.sweep_draws, "seed": setup.seed,
+                       "worst": None if swp is None else _point(setup, run.z_of(swp), *swp),
+                       "diverged_draws": int(np.sum(run.sweep_div | ~np.isfinite(run.sweep_v)))}
+    report["corners"] = _corner_report(setup, run.corners_z, run.corner_v, run.corner_div, worst)
+    report["gamma"] = _gamma_report(setup, worst)
+    report["diverged_points"] = [_point(setup, run.z_of(c), *c) for c in run.candidates()
+                                 if c[1] or not np.isfinite(c[0])]
+    trajectory = None
+    if setup.reference is not None:
+        ref = _reference_run(setup, worst["params"], traj_points)
+        trajectory = ref.pop("_trajectory")
+        ref["search_value"] = worst["value"]
+        ref["relative_difference"] = (ref["value"] - worst["value"]) / abs(worst["value"]) if worst["value"] else None
+        report["reference"] = ref
+    else:
+        report["reference"] = None
+    report["starts"] = _start_paths(setup, run.path, run.origins)
+    report["stopped_early"] = run.path.stopped_early
+    report["timing"] = _timing(run.objective, *run.calls_before, setup.plan.starts, time.perf_counter() - t0)
+    report["simulations"] = _simulations(setup, run.path, run.lanes, setup.reference is not None, report["timing"])
+    if trajectory is not None:
+        report["worst_trajectory"] = {"t": trajectory["t"].tolist(), "e": trajectory["e"].tolist(),
+                                      "coordinates": trajectory["coordinates"], "unit": trajectory["unit"]}
+    result = WorstCaseResult(report, run.path, trajectory, out)
+    if out is not None:
+        write_json(f"{out}/worst_case.json", report)
+    return result
+
+
+def print_worst_case(report: Mapping) -> None:
+    """Print the worst point, its reference check, the sweep's and the corners' worst, and the cost."""
+    w, m = report["worst"], report["metric"]["name"]
+    sims = report["simulations"]
+    params = ", ".join(f"{k}={v:.6g}" for k, v in w["params"].items())
+    print(f"{report['system']} / {report['controller']}: worst {m} = {w['value']:.6g} at {params} "
+          f"({w['location']}; found by the {w['source']})")
+    ref = report.get("reference")
+    if ref:
+        print(f"  reference re-simulation ({ref['describe']}): {ref['value']:.6g} "
+              f"(relative difference {ref['relative_difference']:+.2e}, status {ref['status']})")
+    if report.get("ascent_best"):
+        print(f"  best ascent iterate {report['ascent_best']['value']:.6g}")
+    sw = report["sweep"].get("worst")
+    if sw:
+        print(f"  worst of the {report['sweep']['draws']}-draw sweep {sw['value']:.6g}")
+    c = report.get("corners")
+    if c and "worst_value" in c:
+        print(f"  worst of the {c['count']} corners {c['worst_value']:.6g}; the worst point is "
+              f"{'on a corner' if c['worst_is_on_a_corner'] else 'not on a corner'}")
+    g = report.get("gamma")
+    if g and "worst_over_gamma" in g:
+        print(f"  Gamma = {g['gamma']:g}: worst / Gamma = {g['worst_over_gamma']:.4f} "
+              f"(Eq. (21) {'holds' if g['eq21_holds_at_worst'] else 'VIOLATED'} at the worst point)")
+    if report["diverged_points"]:
+        print(f"  the closed loop DIVERGED at {len(report['diverged_points'])} simulated point(s), first at "
+              f"{report['diverged_points'][0]['params']}")
+    print(f"  simulations: {sims['total']} (sweep {sims['sweep']}, ascent {sims['ascent']} = "
+          f"{sims['ascent_gradient_evaluations']} gradient evaluations x {sims['gradient_cost']}, final "
+          f"{sims['final_iterates']}, corners {sims['corners']})"
+          + (f" of a budget of {sims['budget']}" if sims["budget"] else ""))
+    if sims.get("measured_equivalent") is not None:
+        print(f"  with this run's measured gradient/forward time ratio "
+              f"{report['timing']['measured_gradient_cost']:.1f}: {sims['measured_equivalent']:.0f} simulations")
+
+
+__all__ = ["BOUND_TOL", "FORMAT", "GRADIENT_COST", "MAX_CORNERS", "REFERENCE_STEP_FACTOR", "REFERENCE_TOL_FACTOR",
+           "WORST_CASE_METRICS", "AscentPath", "ParameterBox", "SearchPlan", "WorstCaseObjective", "WorstCaseResult",
+           "WorstCaseSetup", "ascend", "check_metric", "make_worst_case_setup", "metric_value", "objective_for",
+           "plan_search", "print_worst_case", "reference_settings", "search_kwargs", "worst_case"]
