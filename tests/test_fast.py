@@ -187,3 +187,20 @@ def test_lane_rhs_is_the_closed_loop_vector_field():
         np.testing.assert_array_equal(x, getattr(ref, f), err_msg=f)
     for a, b in zip(sig, closed_loop_signals(problem, ctrl, t, y), strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def test_checkpointed_reverse_mode_equals_plain():
+    """checkpoint_every (blocks of B steps, remainder outside) gives the same gradient as no checkpoints."""
+    ex = get_example("spherical-pendulum")
+    p = {"m": jnp.array([6.0, 6.2]), "g": jnp.array([9.81, 9.8]), "cd": jnp.array([0.47, 0.5])}
+
+    def loss(gamma, every):
+        c = make_controller("diag-smc", {**ex.gains["diag-smc"], "gamma": gamma})
+        r = simulate_batch(example_builder(ex), p, c, t1=0.01, dt=1e-4, method="fixed-step",
+                           checkpoint_every=every, lower_linalg=False)
+        return r.metrics.control_cost.sum()
+
+    g_plain = jax.grad(loss)(2.0, None)
+    g_ckpt = jax.grad(loss)(2.0, 7)  # 100 steps = 14 blocks of 7 + 2
+    assert np.isfinite(g_plain) and g_plain != 0
+    np.testing.assert_allclose(g_ckpt, g_plain, rtol=1e-12)

@@ -283,10 +283,11 @@ def _run_steps(step, carry, n, unroll, checkpoint_every):
     nblocks, rest = divmod(n, B)
 
     @jax.checkpoint
-    def block(j, c):
-        return jax.lax.fori_loop(j * B, (j + 1) * B, step, c, unroll=unroll)
+    def block(c, j):
+        # static trip count (a scan), so reverse mode works; k = j B + i is the global step index
+        return jax.lax.fori_loop(0, B, lambda i, ci: step(j * B + i, ci), c, unroll=unroll), None
 
-    carry = jax.lax.fori_loop(0, nblocks, block, carry)
+    carry, _ = jax.lax.scan(block, carry, jnp.arange(nblocks))
     if rest:
         carry = jax.lax.fori_loop(nblocks * B, n, step, carry, unroll=unroll)
     return carry
