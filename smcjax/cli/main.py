@@ -15,11 +15,11 @@ from collections.abc import Sequence
 
 import jax
 
-from smcjax.cli import reproduce, run, sweep, tune
+from smcjax.cli import merge, reproduce, run, sweep, tune, worst_case
 from smcjax.errors import SmcjaxError
 
 #: the subcommand modules, in the order of ``smcjax --help``
-SUBCOMMANDS = (run, sweep, reproduce, tune)
+SUBCOMMANDS = (run, sweep, merge, reproduce, tune, worst_case)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -2,12 +2,17 @@
 
 from __future__ import annotations
 
+import contextlib
 import os
 import time
 
 from smcjax.cli.options import add_problem_options, check_output_dir, parse_key_values, resolve_run_settings
+from smcjax.errors import ConfigError
 from smcjax.plots.sweep import save_sweep_figures
 from smcjax.studies.sweep import print_summary, run_sweep, use_cpu_devices
+from smcjax.studies.sweep_config import check_shard
+from smcjax.studies.sweep_dask import check_workers, dask_client, import_distributed
+from smcjax.studies.sweep_store import chunk_ranges
 from smcjax.studies.uncertainty import DISTRIBUTIONS
 
 
@@ -44,7 +49,44 @@ def add_cli(subparsers) -> None:
                    help="on a CPU-only machine, split the host into N JAX devices so the draws are "
                         "sharded over N cores ('auto' = all cores, the default; 1 = one device). "
                         "Results do not depend on N.  GPUs/TPUs are always all used.")
+    c = p.add_argument_group("beyond one machine (README: Sweeps on a cluster)")
+    c.add_argument("--shard", default=None, metavar="K/N",
+                   help="compute only the chunks c = K (mod N) into the shared --out, on this process's "
+                        "devices (one SLURM array task each); writes chunk files only: run "
+                        "'smcjax merge DIR' when every shard has finished")
+    c.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run every chunk as a task on the Dask cluster at ADDRESS (tcp://host:8786); "
+                        "needs the dask extra: pip install 'smcjax[dask]'")
+    c.add_argument("--dask-workers", type=int, default=None, metavar="N",
+                   help="run the chunks on a local Dask cluster of N single-threaded worker processes")
     p.set_defaults(func=sweep_command)
+
+
+def check_engine_options(args) -> None:
+    """Refuse combinations of --shard / --scheduler / --dask-workers / --plot / --tol before any compute."""
+    shard = check_shard(args.shard)
+    dask = args.scheduler is not None or args.dask_workers is not None
+    if args.scheduler is not None and args.dask_workers is not None:
+        raise ConfigError("give either --scheduler ADDRESS or --dask-workers N, not both")
+    if shard is not None and dask:
+        raise ConfigError("give either --shard K/N or a Dask cluster (--scheduler / --dask-workers), not both")
+    if shard is not None and (args.plot or args.tol):
+        raise ConfigError("a --shard writes chunk files only: give --plot / --tol to 'smcjax merge DIR'")
+    if args.dask_workers is not None:
+        check_workers(args.dask_workers)
+    if dask:
+        import_distributed()
+
+
+def print_shard(r, out: str) -> None:
+    info = r.metadata["shard"]
+    t = r.metadata["timing"]
+    print(f"shard {info['index']}/{info['count']} of {out}: chunk(s) {chunk_ranges(info['chunks']) or 'none'} "
+          f"({t['chunks_computed']} computed, {r.metadata['resume']['chunks_reused']} reused, "
+          f"compile {t['compile_s']:.1f} s, run {t['run_s']:.1f} s)"
+          + ("" if info["complete"] else "; this shard is not finished"))
+    print(f"a shard writes no results.npz / summary.json: when every shard has finished, run "
+          f"'smcjax merge {out}'")
 
 
 def sweep_command(args) -> int:
@@ -59,14 +101,20 @@ def sweep_command(args) -> int:
     out = args.out or f"sweep-{ex.name}-{name}"
     check_output_dir(out, "--out")
     n_traj = args.trajectories if args.trajectories is not None else (64 if args.plot else 0)
+    check_engine_options(args)
+    dask = args.scheduler is not None or args.dask_workers is not None
     t0 = time.perf_counter()
-    r = run_sweep(
-        ex, name, s["gains"], draws=args.draws, spread=spread, dist=args.dist, seed=args.seed,
-        fixed=fixed, chunk=args.chunk, settings=s["settings"], method=args.method,
-        trajectories=n_traj, traj_points=args.traj_points, tolerances=tol, out=out,
-        resume=args.resume, progress=not args.no_progress,
-    )
+    with dask_client(args.scheduler, args.dask_workers) if dask else contextlib.nullcontext() as client:
+        r = run_sweep(
+            ex, name, s["gains"], draws=args.draws, spread=spread, dist=args.dist, seed=args.seed,
+            fixed=fixed, chunk=args.chunk, settings=s["settings"], method=args.method,
+            trajectories=n_traj, traj_points=args.traj_points, tolerances=tol, out=out,
+            resume=args.resume, progress=not args.no_progress, shard=args.shard, client=client,
+        )
     wall = time.perf_counter() - t0
+    if args.shard is not None:
+        print_shard(r, out)
+        return 0
     print_summary(r.summary, wall)
     if args.plot:
         for path in save_sweep_figures(r, os.path.join(out, "figures")):

@@ -236,5 +236,56 @@ def make_setup(example, controller=None, gains=None, *, draws=None, spread=None,
                       trajectories, int(traj_points), config, config_digest(config))
 
 
-__all__ = ["FORMAT", "LANES", "ChunkLayout", "SweepSetup", "check_tolerances", "config_digest",
-           "make_setup", "params_digest", "resolve_draws", "resolve_settings", "sweep_config"]
+def check_shard(shard) -> tuple[int, int] | None:
+    """``--shard K/N`` (a ``"K/N"`` string or a ``(K, N)`` pair) as ``(K, N)`` with 0 <= K < N; None stays None."""
+    if shard is None:
+        return None
+    text = shard if isinstance(shard, str) else None
+    if text is not None:
+        parts = text.split("/")
+        try:
+            shard = tuple(int(p) for p in parts) if len(parts) == 2 else None
+        except ValueError:
+            shard = None
+    ok = (isinstance(shard, (tuple, list)) and len(shard) == 2
+          and all(isinstance(v, (int, np.integer)) and not isinstance(v, bool) for v in shard))
+    if not ok or not (shard[1] >= 1 and 0 <= shard[0] < shard[1]):
+        raise ConfigError(f"--shard must be K/N with integers 0 <= K < N (e.g. 0/4), got {text or shard!r}")
+    return int(shard[0]), int(shard[1])
+
+
+def config_differences(old: Mapping, new: Mapping) -> list[str]:
+    """The top-level keys in which two ``sweep.json`` configurations differ, sorted."""
+    return sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
+
+
+def setup_from_config(config: Mapping, params: Mapping[str, np.ndarray] | None = None) -> SweepSetup:
+    """The :class:`SweepSetup` that a ``sweep.json`` configuration describes (for merges and Dask workers).
+
+    Rebuilt with :func:`make_setup` from the recorded system, controller, gains, uncertainty set
+    (its centre as ``fixed``), seed, chunk layout and solver settings, and checked: the rebuilt
+    configuration must equal ``config`` (a different smcjax version, or an edited file, is
+    refused naming the differing keys).  A sweep of explicit ``params`` needs them again.
+    """
+    if config.get("format") != FORMAT:
+        raise ConfigError(f"sweep.json is format {config.get('format')!r}, this smcjax reads {FORMAT!r}")
+    if config.get("explicit_params_sha256") is not None and params is None:
+        raise ConfigError("this sweep was run on explicit params: give the same params again")
+    unc, sim = config["uncertainty"], dict(config["simulation"])
+    method = sim.pop("method", None)
+    setup = make_setup(
+        config["system"], config["controller"], config["gains"], draws=config["draws"],
+        spread=None if params is not None else unc["spread"], dist=unc["dist"], seed=config["seed"],
+        fixed=unc["center"], params=params, chunk=config["chunk"], settings=SolverSettings(**sim),
+        method=method, trajectories=config["trajectories"]["count"],
+        traj_points=config["trajectories"]["points"])
+    diff = config_differences(config, setup.config)
+    if diff:
+        raise ConfigError(f"sweep.json does not describe a sweep this smcjax can rebuild (differs in: "
+                          f"{', '.join(diff)}); merge it with the smcjax version that ran it")
+    return setup
+
+
+__all__ = ["FORMAT", "LANES", "ChunkLayout", "SweepSetup", "check_shard", "check_tolerances", "config_differences",
+           "config_digest", "make_setup", "params_digest", "resolve_draws", "resolve_settings",
+           "setup_from_config", "sweep_config"]

@@ -2,19 +2,38 @@
 
 :class:`ChunkEvaluator` integrates a chunk of draws (nominal Eq. (13) + actual Eq. (16) closed
 loops, :func:`smcjax.batch.simulate_batch`) ``jax.shard_map``-ped over a 1-D
-:class:`jax.sharding.Mesh` of all ``jax.devices()``: each device integrates its own slice and
-nothing is reduced across draws, so a diverging draw cannot touch the others and the result does
-not depend on the device count.  :func:`evaluate_chunks` runs the chunks of a
-:class:`~smcjax.studies.sweep_config.ChunkLayout` that a resume did not find, with a progress bar,
-saving each one through the :class:`~smcjax.studies.sweep_store.SweepStore` as it finishes.
+:class:`jax.sharding.Mesh` of this process's ``jax.local_devices()``: each device integrates its
+own slice and nothing is reduced across draws, so a diverging draw cannot touch the others and
+the result does not depend on the device count.  :func:`evaluate_chunks` runs the chunks of a
+:class:`~smcjax.studies.sweep_config.ChunkLayout` (or of one shard of them) that a resume did not
+find, with a progress bar, saving each one through the
+:class:`~smcjax.studies.sweep_store.SweepStore` as it finishes.
+
+**Program cache.**  JAX's persistent compilation cache keys on the lowered program, so even a
+cache hit pays the trace of the closed loop (~15 s here, most of a small sweep's start-up).
+:func:`chunk_evaluator` therefore also keeps the traced program, as a serialized
+:func:`jax.export` artefact, in ``<jax_compilation_cache_dir>/smcjax-programs/`` keyed by
+everything the trace depends on (:func:`program_key`: the evaluator key, the example's
+parameters, a digest of the smcjax sources the program is traced from, the package versions,
+``EQX_ON_ERROR``).  A
+second run with the same set-up deserializes it (milliseconds) and compiles it, which the
+persistent cache then serves.  The chunk program contains no host callbacks, so nothing in it
+escapes either cache.  The trajectory program (``save_ts``) does: diffrax checks the save times
+inside ``simulate``'s jit with Equinox runtime errors (host callbacks, ``EQX_ON_ERROR=nan``
+avoids them), which neither ``jax.export`` nor the persistent cache can keep; it is traced and
+compiled every run (program cache status ``unavailable``).
 """
 
 from __future__ import annotations
 
 import dataclasses
+import hashlib
+import importlib.metadata as md
+import importlib.util
 import json
 import math
 import os
+import pathlib
 import sys
 import time
 import warnings
@@ -23,7 +42,6 @@ from collections.abc import Mapping
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.experimental import multihost_utils
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from smcjax.batch import example_builder, simulate_batch
@@ -31,12 +49,21 @@ from smcjax.closedloop.metrics import METRIC_INFO
 from smcjax.closedloop.settings import SolverSettings
 from smcjax.errors import ConfigError
 from smcjax.studies.sweep_config import LANES, SweepSetup
-from smcjax.studies.sweep_store import SweepStore
+from smcjax.studies.sweep_store import SweepStore, tmp_name
+from smcjax.systems import get_example
 
 #: draws per CPU device above which a multi-device sweep warns (a stall was seen at 8192)
 CPU_SHARD_WARN = 4096
 CHUNK_KEYS = ("draw_index", "diverged", "nonfinite", "status", "num_steps", "mass_inv_diag_min",
               "mass_inv_diag_max", "mass_norm2", "mass_offdiag_rel", *METRIC_INFO)
+#: sub-folder of JAX's compilation cache folder that holds the traced chunk programs
+PROGRAM_CACHE = "smcjax-programs"
+#: smcjax sub-packages and files (relative to the package) whose source the chunk program is traced from
+TRACED_PACKAGES = ("model", "control", "closedloop", "batch", "systems")
+TRACED_FILES = ("errors.py", "_validation.py", "_io.py", "_version.py", "studies/sweep_config.py",
+                "studies/sweep_eval.py")
+#: packages whose version changes what a trace produces
+TRACE_PACKAGES = ("jax", "jaxlib", "diffrax", "equinox", "lineax", "optimistix", "numpy")
 
 
 def _mass_bounds(example, params, qc1, t1):
@@ -54,19 +81,98 @@ def _mass_bounds(example, params, qc1, t1):
             "mass_offdiag_rel": off, "_mass_matrices": Ms}
 
 
+def program_cache_dir() -> str | None:
+    """``<jax_compilation_cache_dir>/smcjax-programs``, or None while JAX's persistent cache is off."""
+    base = jax.config.jax_compilation_cache_dir
+    return os.path.join(base, PROGRAM_CACHE) if base else None
+
+
+def traced_sources() -> list[pathlib.Path]:
+    """The smcjax files a chunk program is traced from: every layer below ``studies`` and this module.
+
+    Imports point down only (tests/test_architecture.py), so the chunk program (built here from
+    :func:`smcjax.batch.simulate_batch` and the systems) can use nothing else; studies, plots and
+    the command line above are left out so that editing them keeps the cached programs.
+    """
+    root = pathlib.Path(__file__).resolve().parents[1]
+    files = [p for name in TRACED_PACKAGES for p in (root / name).rglob("*.py")]
+    files += [root / name for name in TRACED_FILES]
+    return sorted(p for p in files if p.is_file())
+
+
+def source_digest() -> str:
+    """SHA-256 over :func:`traced_sources` (relative path and bytes) as they are now."""
+    root = pathlib.Path(__file__).resolve().parents[1]
+    h = hashlib.sha256()
+    for path in traced_sources():
+        h.update(str(path.relative_to(root)).encode())
+        h.update(path.read_bytes())
+    return h.hexdigest()
+
+
+#: the digest when this module was imported (after the modules it traces): the code this process runs
+IMPORT_SOURCE_DIGEST = source_digest()
+
+
+def _versions() -> dict[str, str | None]:
+    out = {}
+    for pkg in TRACE_PACKAGES:
+        try:
+            out[pkg] = md.version(pkg)
+        except md.PackageNotFoundError:
+            out[pkg] = None
+    return out
+
+
+def program_key(setup: SweepSetup, evaluator_key: str) -> str | None:
+    """The program cache's key for a chunk program, or None when it must not be cached on disk.
+
+    Only examples of the registry qualify (a hand-made example of the same name could differ).
+    """
+    ex = setup.example
+    try:
+        if get_example(ex.name) is not ex:
+            return None
+    except ConfigError:
+        return None
+    text = json.dumps(["smcjax-program/1", evaluator_key, dict(ex.nominal_params), dict(ex.actual_params),
+                       IMPORT_SOURCE_DIGEST, _versions(), os.environ.get("EQX_ON_ERROR"),
+                       [d.device_kind for d in jax.local_devices()],
+                       str(jax.config.jax_default_matmul_precision)], sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()
+
+
+def _store_program(path: str, exported) -> str:
+    """Write the serialized program atomically; the program-cache status."""
+    if source_digest() != IMPORT_SOURCE_DIGEST:  # the key would name code this process does not run
+        return "not stored (smcjax sources changed since import)"
+    tmp = tmp_name(path)
+    try:
+        os.makedirs(os.path.dirname(path), exist_ok=True)
+        with open(tmp, "wb") as f:
+            f.write(exported.serialize())
+        os.replace(tmp, path)
+    except OSError as err:  # an unwritable cache folder costs the next run a trace, nothing else
+        if os.path.exists(tmp):
+            os.remove(tmp)
+        return f"not stored ({err})"
+    return "stored"
+
+
 class ChunkEvaluator:
-    """One compiled computation for a chunk of up to ``chunk`` draws, sharded over ``jax.devices()``.
+    """One compiled computation for a chunk of up to ``chunk`` draws, sharded over ``jax.local_devices()``.
 
     Every chunk is padded (with copies of its last draw) to ``size`` = n_devices × a multiple of
     :data:`LANES` ≥ ``chunk``, so all chunks of a sweep compile once and a draw's result does not
     depend on the chunk size or on the device count.  ``sim``: a
     :class:`~smcjax.closedloop.settings.SolverSettings` or ``simulate_batch`` keyword arguments;
-    ``save_ts`` adds e(t) and u(t) at those times.
+    ``save_ts`` adds e(t) and u(t) at those times.  ``program_key``: keep the traced program in
+    the program cache under this key (:func:`program_key`; None: trace every time).
     """
 
     def __init__(self, example, controller, sim, chunk: int, names, *, save_ts=None,
-                 method: str | None = None):
-        self.devices = jax.devices()
+                 method: str | None = None, program_key: str | None = None):
+        self.devices = jax.local_devices()
         self.n_devices = len(self.devices)
         per_device = int(math.ceil(chunk / self.n_devices / LANES)) * LANES
         if self.n_devices > 1 and self.devices[0].platform == "cpu" and per_device > CPU_SHARD_WARN:
@@ -107,10 +213,44 @@ class ChunkEvaluator:
         self._compiled = None
         self.compile_s = 0.0
         self.last_run_s = 0.0
+        self.program_key = program_key
+        self.program_cache = "off"
 
     @property
     def compiled(self) -> bool:
         return self._compiled is not None
+
+    def _program_path(self) -> str | None:
+        folder = program_cache_dir()
+        if folder is None or self.program_key is None:
+            return None
+        if importlib.util.find_spec("flatbuffers") is None:
+            self.program_cache = "unavailable (jax.export serialization needs the flatbuffers package)"
+            return None
+        return os.path.join(folder, f"{self.program_key}.jaxexport")
+
+    def _compile(self, arrays):
+        """Trace (or load the traced program from the program cache) and compile."""
+        path = self._program_path()
+        if path is None:
+            return self._fn.lower(arrays).compile()
+        exported = None
+        if os.path.exists(path):
+            try:
+                with open(path, "rb") as f:
+                    exported = jax.export.deserialize(bytearray(f.read()))
+                self.program_cache = "hit"
+            except Exception as err:  # a damaged or foreign file: trace again
+                warnings.warn(f"program cache: ignoring {path} ({type(err).__name__}: {err})", RuntimeWarning,
+                              stacklevel=3)
+        if exported is None:
+            try:
+                exported = jax.export.export(self._fn)(arrays)
+            except (ValueError, NotImplementedError) as err:  # e.g. a custom call jax.export refuses
+                self.program_cache = f"unavailable ({type(err).__name__}: {str(err)[:200]})"
+                return self._fn.lower(arrays).compile()
+            self.program_cache = _store_program(path, exported)
+        return jax.jit(exported.call).lower(arrays).compile()
 
     def __call__(self, params: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
         k = len(params[self.names[0]])
@@ -125,12 +265,10 @@ class ChunkEvaluator:
                                                         lambda idx, v=v: v[idx])
         if self._compiled is None:
             t = time.perf_counter()
-            self._compiled = self._fn.lower(arrays).compile()
+            self._compiled = self._compile(arrays)
             self.compile_s = time.perf_counter() - t
         t = time.perf_counter()
         out = self._compiled(arrays)
-        if jax.process_count() > 1:
-            out = multihost_utils.process_allgather(out, tiled=True)
         out = {name: np.asarray(v)[:k] for name, v in out.items()}
         ms = out.pop("_mass_matrices")  # (k, 2, n, n): M_a at t0 and t1
         out["mass_norm2"] = np.max(np.linalg.norm(ms, ord=2, axis=(2, 3)), axis=1)
@@ -145,19 +283,21 @@ _MAX_EVALUATORS = 8
 def chunk_evaluator(setup: SweepSetup, chunk: int, ts=None) -> ChunkEvaluator:
     """A compiled evaluator for chunks of ``chunk`` draws, reused while the set-up is unchanged (same process).
 
-    The key holds what the compiled program depends on (not the seed or the number of draws).
+    The key holds what the compiled program depends on (not the seed or the number of draws); a
+    Dask worker process keeps its evaluators here between chunks.  The traced program goes to the
+    program cache (:func:`program_key`) when JAX's persistent cache is on.
     """
     sim = setup.settings.simulate_kwargs()
     key = json.dumps([setup.example.name, setup.controller_name,
                       {k: np.asarray(v).tolist() for k, v in setup.gains.items()},
                       {k: repr(v) for k, v in sorted(sim.items())}, int(chunk), list(setup.names),
                       setup.method, None if ts is None else np.asarray(ts).tolist(),
-                      [str(d) for d in jax.devices()], str(jnp.zeros(()).astype(float).dtype)])
+                      [str(d) for d in jax.local_devices()], str(jnp.zeros(()).astype(float).dtype)])
     ev = _EVALUATORS.get(key)
     if ev is None:
         save_ts = None if ts is None else jnp.asarray(ts)
         ev = ChunkEvaluator(setup.example, setup.controller, sim, chunk, setup.names, save_ts=save_ts,
-                            method=setup.method)
+                            method=setup.method, program_key=program_key(setup, key))
         if len(_EVALUATORS) >= _MAX_EVALUATORS:
             _EVALUATORS.pop(next(iter(_EVALUATORS)))
         _EVALUATORS[key] = ev
@@ -187,10 +327,12 @@ class _Timer:
     draws: int = 0
     chunk_run_s: list = dataclasses.field(default_factory=list)
     devices: list = dataclasses.field(default_factory=list)
+    program_cache: str | None = None
 
     def add(self, ev: ChunkEvaluator, compiled_now: bool, draws: int) -> None:
         if compiled_now:
             self.compile_s = ev.compile_s
+            self.program_cache = ev.program_cache
         self.chunk_run_s.append(ev.last_run_s)
         self.run_s += ev.last_run_s
         self.chunks += 1
@@ -203,17 +345,18 @@ class _Timer:
             "draws_computed": self.draws,
             "draws_per_s": (self.draws / self.run_s) if self.draws and self.run_s > 0 else None,
             "chunk_run_s": self.chunk_run_s, "devices": self.devices, "padded_chunk": self.padded,
-            "lanes_computed": self.chunks * self.padded,
+            "lanes_computed": self.chunks * self.padded, "program_cache": self.program_cache,
         }
 
 
-def _progress_bar(setup: SweepSetup, done: int, progress: bool):
+def progress_bar(setup: SweepSetup, done: int, progress: bool, total: int | None = None):
     if progress:
         from tqdm.auto import tqdm  # progress bar only: tqdm is not needed by the numerics
     else:
         # plain tqdm: tqdm.auto warns in kernels without ipywidgets even when disabled
         from tqdm import tqdm
-    return tqdm(total=setup.layout.draws, initial=done, unit="draw", disable=not progress,
+    return tqdm(total=setup.layout.draws if total is None else total, initial=done, unit="draw",
+                disable=not progress,
                 desc=f"sweep {setup.example.name}/{setup.controller_name}", file=sys.stderr,
                 dynamic_ncols=True)
 
@@ -225,17 +368,35 @@ def compute_chunk(setup: SweepSetup, ev: ChunkEvaluator, idx: np.ndarray) -> dic
     return {"draw_index": idx, **{f"param_{k}": np.asarray(p[k], np.float64) for k in setup.names}, **res}
 
 
+def shard_chunks(n_chunks: int, shard: tuple[int, int] | None) -> list[int]:
+    """The chunks c ≡ K (mod N) of shard ``(K, N)``; every chunk for ``None``."""
+    return list(range(n_chunks)) if shard is None else list(range(shard[0], n_chunks, shard[1]))
+
+
+def chunk_keys(setup: SweepSetup) -> tuple[str, ...]:
+    """The arrays every chunk file of this sweep holds."""
+    return (*CHUNK_KEYS, *(f"param_{k}" for k in setup.names))
+
+
 def evaluate_chunks(setup: SweepSetup, store: SweepStore, *, max_chunks: int | None = None,
-                    progress: bool = True) -> ChunkRun:
-    """Reuse the chunks ``store`` verifies, compute (and save) the others, at most ``max_chunks`` new ones."""
+                    progress: bool = True, shard: tuple[int, int] | None = None) -> ChunkRun:
+    """Reuse the chunks ``store`` verifies, compute (and save) the others, at most ``max_chunks`` new ones.
+
+    ``shard=(K, N)``: only the chunks c ≡ K (mod N) (the others stay None); ``complete`` then
+    means this shard's chunks are all there.
+    """
     layout = setup.layout
-    keys = (*CHUNK_KEYS, *(f"param_{k}" for k in setup.names))
-    chunks = [store.load_chunk(c, layout.indices(c), keys) for c in range(layout.n_chunks)]
-    timer = _Timer(padded=layout.padded(len(jax.devices())))
-    bar = _progress_bar(setup, sum(len(a["draw_index"]) for a in chunks if a is not None), progress)
+    keys = chunk_keys(setup)
+    mine = shard_chunks(layout.n_chunks, shard)
+    chunks: list[dict | None] = [None] * layout.n_chunks
+    for c in mine:
+        chunks[c] = store.load_chunk(c, layout.indices(c), keys)
+    timer = _Timer(padded=layout.padded(len(jax.local_devices())))
+    bar = progress_bar(setup, sum(len(a["draw_index"]) for a in chunks if a is not None), progress,
+                        total=sum(len(layout.indices(c)) for c in mine))
     complete, ev = True, None
     try:
-        for c in range(layout.n_chunks):
+        for c in mine:
             if chunks[c] is not None:
                 continue
             if max_chunks is not None and timer.chunks >= max_chunks:
@@ -256,10 +417,15 @@ def evaluate_chunks(setup: SweepSetup, store: SweepStore, *, max_chunks: int | N
     return ChunkRun(chunks, complete, timer.timing())
 
 
+def trajectory_draws(setup: SweepSetup) -> tuple[np.ndarray, np.ndarray]:
+    """``(draw indices 0..count−1, the traj_points equally spaced save times)`` of the saved trajectories."""
+    idx = np.arange(setup.trajectories, dtype=np.int64)
+    return idx, np.linspace(setup.example.problem().t0, setup.settings.t1, setup.traj_points)
+
+
 def compute_trajectories(setup: SweepSetup, store: SweepStore) -> dict[str, np.ndarray]:
     """e(t), u(t) of draws 0..count−1 at ``traj_points`` equally spaced times (for the figures)."""
-    idx = np.arange(setup.trajectories, dtype=np.int64)
-    ts = np.linspace(setup.example.problem().t0, setup.settings.t1, setup.traj_points)
+    idx, ts = trajectory_draws(setup)
     old = store.load_trajectories(idx, ts)
     if old is not None:
         return old
@@ -294,5 +460,7 @@ def use_cpu_devices(n: int | str = "auto") -> int:
     return n
 
 
-__all__ = ["CHUNK_KEYS", "CPU_SHARD_WARN", "ChunkEvaluator", "ChunkRun", "chunk_evaluator", "compute_chunk",
-           "compute_trajectories", "evaluate_chunks", "use_cpu_devices"]
+__all__ = ["CHUNK_KEYS", "CPU_SHARD_WARN", "PROGRAM_CACHE", "ChunkEvaluator", "ChunkRun", "chunk_evaluator",
+           "chunk_keys", "compute_chunk", "compute_trajectories", "evaluate_chunks", "program_cache_dir",
+           "program_key", "progress_bar", "shard_chunks", "source_digest", "traced_sources", "trajectory_draws",
+           "use_cpu_devices"]

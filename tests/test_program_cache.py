@@ -1,0 +1,87 @@
+"""The sweep's program cache (issue 15): a second process loads the traced chunk program instead of tracing.
+
+JAX's persistent compilation cache is keyed by the lowered program, so a hit still pays the
+trace; :class:`~smcjax.studies.sweep_eval.ChunkEvaluator` keeps the traced program as a
+``jax.export`` artefact.  Loaded or traced, it must compute bitwise what the plain ``jax.jit``
+path computes.
+"""
+
+import dataclasses
+import os
+
+import jax
+import numpy as np
+import pytest
+
+from smcjax.studies import sweep_eval
+from smcjax.studies.sweep_config import make_setup
+from smcjax.studies.sweep_eval import ChunkEvaluator, compute_chunk, program_key, traced_sources
+from tests.test_sweep import CONTROLLER, SETUP, SYSTEM
+
+
+def test_traced_sources_are_the_layers_below_studies():
+    names = {str(p).split("smcjax/", 1)[-1] for p in traced_sources()}
+    for needed in ("closedloop/simulate.py", "batch/fixed_step.py", "control/controllers.py",
+                   "systems/spherical_pendulum.py", "model/problem.py", "studies/sweep_eval.py"):
+        assert needed in names
+    assert not any(n.startswith(("cli/", "plots/")) for n in names)
+    assert "studies/tune.py" not in names
+
+
+def test_program_cache_stores_loads_and_matches_plain_jit(tmp_path, monkeypatch):
+    monkeypatch.setattr(sweep_eval, "program_cache_dir", lambda: str(tmp_path))
+    # (the sources as imported: another process editing the work tree must not turn "stored" into "not stored")
+    monkeypatch.setattr(sweep_eval, "source_digest", lambda: sweep_eval.IMPORT_SOURCE_DIGEST)
+    kw = {k: v for k, v in SETUP.items() if k != "progress"}
+    setup = make_setup(SYSTEM, CONTROLLER, **kw)
+    key = program_key(setup, "test_program_cache")
+    assert key is not None and key != program_key(setup, "another evaluator")
+
+    def evaluator(program):
+        return ChunkEvaluator(setup.example, setup.controller, setup.settings, setup.layout.per_chunk, setup.names,
+                              program_key=program)
+
+    idx = setup.layout.indices(0)
+    plain = evaluator(None)
+    expected = compute_chunk(setup, plain, idx)
+    assert plain.program_cache == "off" and os.listdir(tmp_path) == []
+    results = {}
+    for status in ("stored", "hit"):
+        ev = evaluator(key)
+        results[status] = compute_chunk(setup, ev, idx)
+        assert ev.program_cache == status
+        assert os.listdir(tmp_path) == [f"{key}.jaxexport"]
+        for k in expected:
+            np.testing.assert_array_equal(results[status][k], expected[k], err_msg=f"{status}: {k}")
+    with open(tmp_path / f"{key}.jaxexport", "wb") as f:
+        f.write(b"not a program")
+    ev = evaluator(key)
+    with pytest.warns(RuntimeWarning, match="program cache: ignoring .*jaxexport"):
+        results["damaged"] = compute_chunk(setup, ev, idx)  # ignored, and the program traced again
+    assert ev.program_cache == "stored"
+    np.testing.assert_array_equal(results["damaged"]["max_abs_error"], expected["max_abs_error"])
+
+
+def test_hand_made_examples_are_not_cached_on_disk():
+    kw = {k: v for k, v in SETUP.items() if k != "progress"}
+    setup = make_setup(SYSTEM, CONTROLLER, **kw)
+    copy = dataclasses.replace(setup.example, nominal_params={**setup.example.nominal_params, "m": 2.0})
+    assert program_key(dataclasses.replace(setup, example=copy), "k") is None
+    assert jax.config.jax_enable_x64
+
+
+class FakeExported:
+    def serialize(self):
+        return b"program"
+
+
+def test_store_program_only_for_the_code_this_process_runs(tmp_path, monkeypatch):
+    path = str(tmp_path / "cache" / "k.jaxexport")
+    monkeypatch.setattr(sweep_eval, "source_digest", lambda: "edited since import")
+    assert sweep_eval._store_program(path, FakeExported()) == "not stored (smcjax sources changed since import)"
+    assert not os.path.exists(path)
+    monkeypatch.setattr(sweep_eval, "source_digest", lambda: sweep_eval.IMPORT_SOURCE_DIGEST)
+    (tmp_path / "file").write_text("")
+    assert sweep_eval._store_program(str(tmp_path / "file" / "k.jaxexport"), FakeExported()).startswith("not stored")
+    assert sweep_eval._store_program(path, FakeExported()) == "stored"
+    assert open(path, "rb").read() == b"program" and os.listdir(tmp_path / "cache") == ["k.jaxexport"]
