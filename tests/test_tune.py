@@ -248,6 +248,9 @@ def test_heldout_setup_is_checked_before_training(tmp_path, monkeypatch, heldout
     (["--heldout-t1", "0"], "--heldout-t1"),
     (["--max-s-gain", "big"], "--max-s-gain"),
     (["--effort-limit", "x"], "--effort-limit"),
+    (["--robust", "average"], "--robust"),
+    (["--robust", "worst-case", "--inner-steps", "0"], "--inner-steps"),
+    (["--robust", "worst-case", "--inner-starts", "two"], "--inner-starts"),
 ])
 def test_cli_tune_refuses_bad_options_up_front(tmp_path, monkeypatch, capsys, extra, message):
     """Exit status 2 with the option named, before any training (nothing replaced by a default)."""
@@ -256,3 +259,44 @@ def test_cli_tune_refuses_bad_options_up_front(tmp_path, monkeypatch, capsys, ex
         cli.main(["tune", SYSTEM, "--out", str(tmp_path / "t"), *extra])
     assert exc.value.code == 2
     assert message in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("kwargs, option", [(dict(robust="average"), "robust"),
+                                            (dict(robust="worst-case", inner_steps=0), "inner_steps"),
+                                            (dict(robust="worst-case", inner_starts=1.5), "inner_starts")])
+def test_tune_refuses_bad_robust_options_before_simulating(monkeypatch, kwargs, option):
+    monkeypatch.setattr("smcjax.studies.tune.reference_scales", _must_not_run)
+    with pytest.raises(ConfigError, match=option):
+        tune(SYSTEM, "diag-smc", draws=1, steps=1, t1=0.05, **kwargs)
+
+
+@pytest.mark.slow  # ~3-5 min on 2 shared cores: compiles the training step, the inner ascent and the fresh search
+def test_cli_robust_worst_case_tuning(tmp_path, capsys):
+    """``smcjax tune --robust worst-case`` at toy size: every outer step runs the inner search, the
+    adversarial points stay in the draws' box, and tuning.json has the robust record and a fresh
+    worst-case search for the initial and the tuned gains (old keys kept)."""
+    out = tmp_path / "robust"
+    argv = ["tune", SYSTEM, "--draws", "2", "--steps", "2", "--lr", "0.2", "--seed", "3",
+            "--t1", "0.05", "--dt", "2e-4", "--loss", "max_error", "--heldout-draws", "2",
+            "--heldout-t1", "0.05", "--robust", "worst-case", "--inner-steps", "2", "--inner-starts", "2",
+            "--out", str(out)]
+    assert cli.main(argv) == 0
+    rep = json.loads((out / "tuning.json").read_text())
+    assert {"gains", "initial_gains", "loss_curve", "heldout", "training", "run_command", "robust"} <= set(rep)
+    rob = rep["robust"]
+    assert (rob["mode"], rob["inner_steps"], rob["inner_starts"]) == ("worst-case", 2, 2)
+    assert len(rob["steps"]) == len(rep["loss_curve"]) == 3
+    box = rob["box"]
+    for st in rob["steps"]:
+        z = np.asarray(st["z"])
+        assert z.shape == (2, len(box["searched"])) and np.all(np.abs(z) <= 1.0)
+        assert st["gradient_evaluations"] >= 1
+        assert all(v is not None and v > 0 for v in st["values"])
+    # the adversarial points' parameters (p = mid + half z) are what the outer loss was evaluated on
+    assert set(box["searched"]) == {"m", "g", "cd"}
+    wc = rep["heldout"]["worst_case"]
+    assert wc["settings"]["seed"] == rep["heldout"]["seed"]
+    for label in ("initial", "tuned"):
+        assert math.isfinite(wc[label]["value"]) and not wc[label]["diverged"]
+        assert all(box["lo"][k] - 1e-9 <= v <= box["hi"][k] + 1e-9 for k, v in wc[label]["params"].items())
+    assert "fresh worst case" in capsys.readouterr().out

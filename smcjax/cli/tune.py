@@ -62,6 +62,14 @@ def add_cli(subparsers) -> None:
     p.add_argument("--heldout-draws", type=int, default=16)
     p.add_argument("--heldout-seed", type=int, default=None, help="default SEED + 1000")
     p.add_argument("--heldout-t1", type=float, default=None, help="default: the paper's t1")
+    p.add_argument("--robust", default="none", metavar="{none,worst-case}",
+                   help="worst-case: min-max tuning against adversarial points of the draws' box (inner "
+                        "worst-case search of max_t ||e||_inf per step), plus a fresh worst-case search "
+                        "on the held-out set-up (default none)")
+    p.add_argument("--inner-steps", default="3", metavar="S",
+                   help="--robust worst-case: ascent steps of the inner search per outer step (default 3)")
+    p.add_argument("--inner-starts", default="4", metavar="K",
+                   help="--robust worst-case: adversarial points (default 4)")
     p.add_argument("--out", default=None, metavar="DIR", help="default tune-SYSTEM-CONTROLLER")
     p.set_defaults(func=tune_command)
 
@@ -106,6 +114,24 @@ def _heldout_sim(args, example) -> dict | None:
     return dict(t1=args.heldout_t1)
 
 
+def robust_options(args) -> dict:
+    """``--robust/--inner-steps/--inner-starts`` as :func:`tune` keywords (errors name the option)."""
+    mode = str(args.robust).strip().lower()
+    if mode not in ("none", "worst-case"):
+        raise ConfigError(f"--robust: {args.robust!r} is not one of none, worst-case")
+    out: dict = {"robust": None if mode == "none" else mode}
+    for option, value, key in (("--inner-steps", args.inner_steps, "inner_steps"),
+                               ("--inner-starts", args.inner_starts, "inner_starts")):
+        try:
+            n = int(str(value))
+        except ValueError:
+            n = 0
+        if n < 1:
+            raise ConfigError(f"{option} must be an integer >= 1, got {value!r}")
+        out[key] = n
+    return out
+
+
 def _loss_spec(args) -> LossSpec:
     return LossSpec(weights=parse_loss_option(args.loss), reduce=args.reduce, alpha=args.cvar_alpha,
                     effort_limit=_number_or_none(args.effort_limit, "--effort-limit"))
@@ -124,6 +150,7 @@ def tune_command(args) -> int:
         cap = TRAINING_DEFAULTS.get(ex.name, {}).get("max_s_gain") if name in ("diag-smc", "matrix-smc") else None
     else:
         cap = _number_or_none(args.max_s_gain, "--max-s-gain")
+    robust = robust_options(args)
     out = args.out or f"tune-{ex.name}-{name}"
     check_output_dir(out, "--out")
     rep = tune_and_evaluate(
@@ -133,11 +160,15 @@ def tune_command(args) -> int:
         tuned=None if args.tune is None else _names(args.tune),
         initial_gains=parse_key_values(args.gain, "--gain"), max_s_gain=cap, t1=training.t1,
         dt=training.dt, checkpoints=args.checkpoints, per_coordinate=_names(args.per_coordinate),
-        solver=training.solver, figures=save_tuning_figures)
+        solver=training.solver, figures=save_tuning_figures, **robust)
     tr = rep["training"]
     print(f"{tr['seconds_per_step']:.2f} s per optimisation step (compile {tr['compile_seconds']:.1f} s), "
           f"peak RSS {tr['peak_rss_mb']:.0f} MB")
     print("tuned gains:", rep["gains"])
+    wc = rep["heldout"].get("worst_case")
+    if wc:
+        print(f"fresh worst case max_t ||e||_inf: initial {wc['initial']['value']:.6g}, "
+              f"tuned {wc['tuned']['value']:.6g} {rep['unit']}")
     if rep["run_command"]:
         print(rep["run_command"])
     for f in rep["files"]:

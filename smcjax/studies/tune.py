@@ -46,6 +46,21 @@ almost all of the sensitivity lives; do not tune sign-smc by gradients (tests sh
 
 Gradients flow through ``diffrax.RecursiveCheckpointAdjoint`` (bounded, checkpointed memory;
 pass ``checkpoints``).  Use a short horizon and a step where the gains stay stable.
+
+**Robust tuning** (``robust="worst-case"``): min over θ of the loss on the N training draws plus
+K adversarial points z_k of the box P of the draws' spread (:class:`WorstCaseAdversary`).  Each
+outer step first runs ``inner_steps`` steps of the projected multi-start ascent
+:func:`smcjax.studies.worst_case_search.ascend` of J(z) = max_t ‖e(t)‖∞ for the current gains
+(warm-started at the previous step's points; the first K training draws at step 0), keeps each
+start's best finite iterate, then takes one optimiser step on the loss of the N + K draws (one
+compiled program: the batch size never changes).  By Danskin's theorem ∂/∂θ max_z J(z, θ) is
+∂J/∂θ at the maximiser, which the gradient at the found points approximates.  The loss of a step
+is measured against that step's adversary (losses of different steps are not comparable), so the
+*last* accepted θ is returned, not the lowest loss; the inner search is approximate (a few ascent
+steps), hence the fresh worst-case check of :func:`smcjax.studies.tuning_run.tune_and_evaluate`.
+The scales (and the effort reference ΔE_ref of ``effort_limit``) stay those of the *training draws*;
+adversarial points usually need more effort (e.g. the heaviest m), so with ``effort_limit=1`` the
+penalty can dominate and the optimiser lowers the gains: give a larger limit or ``None``.
 """
 
 from __future__ import annotations
@@ -69,6 +84,7 @@ from smcjax.closedloop.settings import SolverSettings
 from smcjax.control.controllers import controller_gain_keys, make_controller
 from smcjax.errors import ConfigError
 from smcjax.studies.uncertainty import DEFAULT_SPREADS, UncertaintySet, check_seed
+from smcjax.studies.worst_case_search import ParameterBox, ascend, objective_for
 from smcjax.systems import get_example
 
 #: Gains tuned by default for each controller (the issue's B, K, η, ε).
@@ -94,6 +110,12 @@ LOSS_TERMS: dict[str, str] = {
     "effort": "control_cost",
     "chattering": "total_variation",
 }
+
+#: ``tune(robust=...)`` modes: plain tuning on the draws, or min–max against worst-case points.
+ROBUST_MODES = (None, "worst-case")
+#: the inner search's metric (max_t ||e(t)||_inf) and Adam learning rate in z units
+ROBUST_METRIC = "max_abs_error"
+ROBUST_INNER_LR = 0.3
 
 _THETA_BOUND = 300.0  # |θ| is clipped here so that exp(θ) neither overflows nor underflows
 _MU_GAP = 1e-9  # μ_M ≥ μ_m (1 + 1e-9) so that μ_m < μ_M survives rounding
@@ -315,6 +337,7 @@ class TuningResult:
     peak_rss_mb: float
     xla_temp_mb: float | None
     settings: dict
+    robust: dict | None = None  # robust="worst-case": the box and each outer step's adversarial points
 
 
 def _to_py(x):
@@ -407,26 +430,36 @@ def _step_record(step, value, aux, grad, gains, tuned, finite) -> dict:
             "grad": {k: _to_py(v) for k, v in grad.items()}}
 
 
-def _optimise(compiled, theta, draws, opt, steps: int, param: GainParametrisation, callback):
+def _optimise(compiled, theta, draws, opt, steps: int, param: GainParametrisation, callback,
+              adversary=None):
     """``steps`` optimiser updates of θ: (history, best θ, seconds per evaluation).
 
     A step whose loss or gradient is not finite is rejected: θ goes back to the best point and
-    the learning rate is halved.
+    the learning rate is halved.  ``adversary(θ) -> (extra draws, record)`` (robust tuning) is
+    called before each evaluation; the loss is then taken on ``draws`` + the extra draws, and the
+    returned θ is the last accepted one (losses against different adversaries are not comparable).
     """
     state = opt.init(theta)
     history, best, best_loss, step_times = [], theta, math.inf, []
     scale_lr = 1.0
     for step in range(steps + 1):
+        batch, adv_rec = draws, None
+        if adversary is not None:
+            extra, adv_rec = adversary(theta)
+            batch = {k: jnp.concatenate([draws[k], extra[k]]) for k in draws}
         t0 = time.perf_counter()
-        (value, aux), grad = jax.block_until_ready(compiled(theta, draws))
+        (value, aux), grad = jax.block_until_ready(compiled(theta, batch))
         step_times.append(time.perf_counter() - t0)
         finite = bool(jnp.isfinite(value)) and all(
             bool(jnp.all(jnp.isfinite(g))) for g in jax.tree_util.tree_leaves(grad))
         rec = _step_record(step, value, aux, grad, param.gains(theta), param.tuned, finite)
+        if adv_rec is not None:
+            rec["adversary"] = adv_rec
         history.append(rec)
         if callback is not None:
             callback(step, rec)
-        if finite and float(value) < best_loss:
+        # robust: each loss is against that step's adversary (not comparable): keep the last accepted θ
+        if finite and (adversary is not None or float(value) < best_loss):
             best_loss, best = float(value), theta
         if step == steps:
             break
@@ -437,6 +470,64 @@ def _optimise(compiled, theta, draws, opt, steps: int, param: GainParametrisatio
         updates, state = opt.update(grad, state, theta)
         theta = optax.apply_updates(theta, jax.tree_util.tree_map(lambda u: scale_lr * u, updates))
     return history, best, step_times
+
+
+def _check_robust(robust, inner_steps, inner_starts) -> None:
+    if robust not in ROBUST_MODES:
+        raise ConfigError(f"tune: robust must be None or 'worst-case', got {robust!r}")
+    for option, v in (("inner_steps", inner_steps), ("inner_starts", inner_starts)):
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < 1:
+            raise ConfigError(f"tune: {option} must be an integer >= 1, got {v!r}")
+
+
+def draw_box(ex) -> ParameterBox:
+    """The box of the training draws (:data:`DRAW_SPREAD` around the nominal parameters)."""
+    uset = UncertaintySet(ex.actual_keys, dict(ex.nominal_params), dict(DRAW_SPREAD.get(ex.name, {})))
+    return ParameterBox.from_uncertainty(uset)
+
+
+class WorstCaseAdversary:
+    """The inner max of robust tuning: K points z ∈ [−1, 1]^d of the draws' box, pushed towards the
+    largest max_t ‖e(t)‖∞ for the current gains by projected Adam (:func:`ascend`).
+
+    ``sim_kwargs``: the training set-up (diffrax path, checkpointed adjoint), so the inner search
+    sees the same closed loop as the outer loss.  ``scale``: J_ref of :func:`ascend` (Adam is
+    nearly invariant to it).  Calling it with θ returns (the K points' actual parameters, a record).
+    """
+
+    def __init__(self, ex, param: GainParametrisation, sim_kwargs: Mapping, z0, *, steps: int,
+                 scale: float, lr: float = ROBUST_INNER_LR):
+        self.box = draw_box(ex)
+        self.objective = objective_for(ex, self.box, ROBUST_METRIC, {**sim_kwargs, "method": "diffrax"})
+        self.param, self.steps, self.scale, self.lr = param, int(steps), float(scale), float(lr)
+        self.z = np.clip(np.asarray(z0, dtype=float), -1.0, 1.0)
+
+    @classmethod
+    def warm_started(cls, ex, param, sim_kwargs, seed: int, starts: int, **kwargs) -> WorstCaseAdversary:
+        """Start at the first ``starts`` training draws of ``seed`` (draw i depends on (seed, i) only)."""
+        z0 = draw_box(ex).z_of({k: np.asarray(v) for k, v in sample_draws(ex.name, starts, seed).items()})
+        return cls(ex, param, sim_kwargs, z0, **kwargs)
+
+    def params(self) -> dict:
+        return self.box.params(jnp.asarray(self.z, jnp.result_type(float)))
+
+    def report(self, history) -> dict:
+        """The ``robust`` record of :class:`TuningResult`: set-up, box, each outer step's points."""
+        return {"mode": "worst-case", "metric": ROBUST_METRIC, "inner_steps": self.steps,
+                "inner_starts": int(self.z.shape[0]), "inner_lr": self.lr, "objective_scale": self.scale,
+                "box": self.box.to_dict(), "steps": [{"step": h["step"], **h["adversary"]} for h in history]}
+
+    def __call__(self, theta):
+        path = ascend(self.objective, self.param.controller(theta), self.z, steps=self.steps, lr=self.lr,
+                      scale=self.scale)
+        v = np.where(np.isfinite(path.values) & ~path.diverged, path.values, -np.inf)
+        best = v.max(axis=0)
+        found = path.z[v.argmax(axis=0), np.arange(self.z.shape[0])]
+        self.z = np.where(np.isfinite(best)[:, None], found, self.z)  # a start with no finite iterate stays
+        rec = {"z": self.z.tolist(), "values": [float(x) if np.isfinite(x) else None for x in best],
+               "start_values": [float(x) if np.isfinite(x) else None for x in v[0]],
+               "gradient_evaluations": path.gradient_evaluations}
+        return self.params(), rec
 
 
 def tune(
@@ -458,6 +549,9 @@ def tune(
     per_coordinate: Sequence[str] = (),
     solver: diffrax.AbstractSolver | str | None = None,
     callback: Callable[[int, dict], None] | None = None,
+    robust: str | None = None,
+    inner_steps: int = 3,
+    inner_starts: int = 4,
 ) -> TuningResult:
     """Tune ``tuned`` gains of ``controller_name`` on ``draws`` draws (seed ``seed``) with optax.
 
@@ -467,6 +561,9 @@ def tune(
     Dormand–Prince 5, step ``dt``, horizon ``t1``, checkpointed adjoint) and one optimiser update
     of θ.  A step whose loss or gradient is not finite (a draw diverged) is rejected and the
     learning rate halved.  Returns the best gains seen (lowest training loss).
+    ``robust="worst-case"``: min–max tuning, ``inner_steps`` ascent steps of ``inner_starts``
+    adversarial points per outer step (module docstring, :class:`WorstCaseAdversary`); the
+    returned gains are then the last accepted step's.
     """
     ex = get_example(system)
     name = controller_name or ex.default_controller
@@ -476,6 +573,7 @@ def tune(
         raise ConfigError(f"tune: nothing to tune for controller {name!r}")
     if steps < 0:
         raise ConfigError(f"tune: steps must be >= 0, got {steps}")
+    _check_robust(robust, inner_steps, inner_starts)
     forward, with_adjoint = _training_setup(t1, dt, solver, checkpoints)
     opt = _optimizer(optimizer, lr)
     init = {**ex.gains.get(name, {}), **dict(initial_gains or {})}
@@ -486,8 +584,13 @@ def tune(
     draw_params = sample_draws(ex.name, draws, seed)
     scales = reference_scales(ex.name, name, start_gains, draw_params, forward)
     loss_fn = make_batch_loss(ex.name, param, spec, scales, sim_kwargs=with_adjoint)
-    compiled, compile_s, xla_temp_mb = _compile(loss_fn, theta, draw_params)
-    history, best, step_times = _optimise(compiled, theta, draw_params, opt, steps, param, callback)
+    adversary, batch = None, draw_params
+    if robust == "worst-case":
+        adversary = WorstCaseAdversary.warm_started(ex, param, with_adjoint, seed, inner_starts, steps=inner_steps,
+                                                    scale=scales["max_error"] / ex.problem().n or 1.0)
+        batch = {k: jnp.concatenate([draw_params[k], v]) for k, v in adversary.params().items()}
+    compiled, compile_s, xla_temp_mb = _compile(loss_fn, theta, batch)
+    history, best, step_times = _optimise(compiled, theta, draw_params, opt, steps, param, callback, adversary)
     return TuningResult(
         controller=name, tuned=tuned, initial_gains=start_gains,
         gains={k: _to_py(v) for k, v in param.gains(best).items()}, history=history, scales=scales,
@@ -499,7 +602,9 @@ def tune(
                       seed=seed, t1=forward["t1"], dt=forward["dt"], checkpoints=checkpoints,
                       max_s_gain=max_s_gain, solver=type(forward["solver"]).__name__,
                       per_coordinate=list(per_coordinate),
-                      loss=dataclasses.asdict(spec) | {"weights": dict(spec.weights)}),
+                      loss=dataclasses.asdict(spec) | {"weights": dict(spec.weights)},
+                      robust=robust, inner_steps=inner_steps, inner_starts=inner_starts),
+        robust=None if adversary is None else adversary.report(history),
     )
 
 
@@ -532,7 +637,8 @@ TRAINING_DEFAULTS: dict[str, dict] = {
 
 
 __all__ = [
-    "DEFAULT_TUNED", "DRAW_SPREAD", "LOSS_TERMS", "TRAINING_DEFAULTS", "GainParametrisation", "LossSpec",
-    "TuningResult", "combine_loss", "evaluate", "gains_command", "make_batch_loss", "per_draw_terms",
+    "DEFAULT_TUNED", "DRAW_SPREAD", "LOSS_TERMS", "ROBUST_METRIC", "ROBUST_MODES", "TRAINING_DEFAULTS",
+    "GainParametrisation", "LossSpec", "TuningResult", "WorstCaseAdversary", "combine_loss", "draw_box",
+    "evaluate", "gains_command", "make_batch_loss", "per_draw_terms",
     "reduce_draws", "reference_scales", "s_gain", "sample_draws", "tune",
 ]

@@ -9,6 +9,11 @@ simulates the *initial* (paper) gains and the tuned gains on held-out draws (see
   before/after metrics on the held-out draws (per draw and reduced);
 * with ``figures``: ``loss_curve.png``, ``error_bands.png`` (min–max band of e_i(t) over
   held-out draws).
+
+With ``robust="worst-case"`` (min–max tuning), ``tuning.json`` also holds ``robust`` (the box, each
+outer step's adversarial points and their max_t ‖e‖∞) and ``heldout.worst_case``: a *fresh*
+:func:`~smcjax.studies.worst_case_search.worst_case` search (seed ``heldout_seed``, the held-out
+set-up) for the initial and for the tuned gains.
 """
 
 from __future__ import annotations
@@ -25,6 +30,7 @@ from smcjax.closedloop.settings import SolverSettings
 from smcjax.errors import ConfigError
 from smcjax.studies.tune import (
     LOSS_TERMS,
+    ROBUST_METRIC,
     LossSpec,
     TuningResult,
     combine_loss,
@@ -34,6 +40,7 @@ from smcjax.studies.tune import (
     sample_draws,
     tune,
 )
+from smcjax.studies.worst_case_search import worst_case
 from smcjax.systems import get_example
 
 
@@ -101,6 +108,24 @@ def _evaluate_heldout(ex, name: str, candidates: Mapping[str, Mapping], draws, s
     return evals, scales
 
 
+def _fresh_worst_case(ex, name: str, candidates: Mapping[str, Mapping], sim: SolverSettings, *, seed: int,
+                      sweep_draws: int, starts: int, steps: int, log) -> dict:
+    """A fresh worst-case search of max_t ‖e‖∞ (seed ``seed``, set-up ``sim``) for each gain set."""
+    out = {}
+    for label, gains in candidates.items():
+        r = worst_case(ex.name, name, gains, metric=ROBUST_METRIC, seed=seed, starts=starts, steps=steps,
+                       sweep_draws=sweep_draws, settings=sim)
+        w, ref = r.report["worst"], r.report.get("reference")
+        out[label] = {"value": w["value"], "params": w["params"], "location": w["location"],
+                      "source": w["source"], "diverged": w["diverged"],
+                      "reference_value": None if not ref else ref["value"],
+                      "simulations": r.report["simulations"]["total"]}
+        log(f"fresh worst case {label:8s}: max_t ||e||_inf {w['value']:.6g} at {w['params']} ({w['location']})")
+    out["settings"] = {"metric": ROBUST_METRIC, "seed": seed, "sweep_draws": sweep_draws, "starts": starts,
+                       "steps": steps, "sim": sim.to_dict()}
+    return out
+
+
 def _tuning_report(ex, name: str, res: TuningResult, tune_wall: float, paper: dict, heldout: dict) -> dict:
     """The ``tuning.json`` content (``heldout``: draws, seed, sim, scales, params, evaluations)."""
     run_cmd = gains_command(ex.name, name, res.gains)
@@ -119,6 +144,7 @@ def _tuning_report(ex, name: str, res: TuningResult, tune_wall: float, paper: di
                        for h in res.history],
         "heldout": heldout,
         "coordinates": list(ex.coordinates), "unit": ex.unit,
+        **({} if res.robust is None else {"robust": res.robust}),
     }
 
 
@@ -134,7 +160,8 @@ def tune_and_evaluate(system: str, controller_name: str | None = None, *, out: s
     normalised by the initial gains' *held-out* means (the horizon may differ from training), so
     the initial gains score objective 1 and effort ratio 1 there; the raw terms are reported too.
     ``figures(report, ts, e_initial, e_tuned, out) -> [paths]`` draws the figures (the command
-    line passes :func:`smcjax.plots.tuning.save_tuning_figures`).
+    line passes :func:`smcjax.plots.tuning.save_tuning_figures`).  ``robust="worst-case"`` (a
+    :func:`tune` keyword) adds a fresh worst-case search on the held-out set-up (module docstring).
     """
     ex = get_example(system)
     name = controller_name or ex.default_controller
@@ -156,6 +183,10 @@ def tune_and_evaluate(system: str, controller_name: str | None = None, *, out: s
     heldout = {"draws": heldout_draws, "seed": heldout_seed, "sim": sim.to_dict(), "scales": scales,
                "params": {k: np.asarray(v).tolist() for k, v in hd.items()},
                **{k: {kk: vv for kk, vv in v.items() if kk != "e"} for k, v in evals.items()}}
+    if res.robust is not None:
+        heldout["worst_case"] = _fresh_worst_case(
+            ex, name, {"initial": paper, "tuned": res.gains}, sim, seed=heldout_seed, sweep_draws=heldout_draws,
+            starts=res.robust["inner_starts"], steps=res.robust["inner_steps"], log=log)
     report = _tuning_report(ex, name, res, tune_wall, paper, heldout)
     write_json(os.path.join(out, "tuning.json"), report)
     files = [os.path.join(out, "tuning.json")]
