@@ -125,8 +125,10 @@ def test_one_solver_settings_object():
     assert (sph.dt, sph.rtol, sph.atol, sph.adaptive, sph.t1) == (1e-4, None, None, False, 10.0)
     tri = _settings("triple-pendulum")
     assert (tri.dt, tri.rtol, tri.atol, tri.adaptive) == (None, 1e-8, 1e-12, True)
-    fixed = _settings("triple-pendulum", "--dt", "1e-5", "--t1", "0.1", "--solver", "kvaerno5")
-    assert (fixed.dt, fixed.rtol, fixed.atol, fixed.solver) == (1e-5, None, None, "kvaerno5")
+    fixed = _settings("triple-pendulum", "--dt", "1e-5", "--t1", "0.1", "--solver", "bosh3")
+    assert (fixed.dt, fixed.rtol, fixed.atol, fixed.solver) == (1e-5, None, None, "bosh3")
+    with pytest.raises(ConfigError, match="solver kvaerno5 is implicit.*--rtol and --atol"):
+        _settings("triple-pendulum", "--dt", "1e-5", "--t1", "0.1", "--solver", "kvaerno5")
     init = _settings("spherical-pendulum", "--dt", "1e-4", "--rtol", "1e-6", "--atol", "1e-9")
     assert init.adaptive and init.dt == 1e-4 and "dt0=0.0001" in init.describe()
     s = resolve_run_settings(build_parser().parse_args(["run", "triple-pendulum", "--t1", "0.5"]))

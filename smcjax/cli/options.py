@@ -15,9 +15,12 @@ import re
 import sys
 from collections.abc import Sequence
 
+import numpy as np
+
 from smcjax.closedloop.settings import SOLVERS as SOLVERS
 from smcjax.closedloop.settings import SolverSettings
 from smcjax.closedloop.settings import make_solver as make_solver
+from smcjax.closedloop.simulate import ADAPTIVE_MAX_STEPS
 from smcjax.closedloop.stability import StabilityReport, check_step
 from smcjax.control.controllers import CONTROLLERS, make_controller
 from smcjax.errors import ConfigError
@@ -134,18 +137,133 @@ def resolve_run_settings(args) -> dict:
     gains = {**ex.gains.get(name, {}), **parse_key_values(getattr(args, "gain", []), "--gain")}
     actual = parse_key_values(args.actual, "--actual")
     try:
+        make_solver(args.solver)
+    except ConfigError as err:
+        raise ConfigError(f"--solver: {err}") from None
+    try:
         settings = SolverSettings.resolve(ex, t1=args.t1, dt=args.dt, rtol=args.rtol, atol=args.atol,
                                           solver=args.solver, max_steps=getattr(args, "max_steps", None))
     except ConfigError as err:
-        raise ConfigError(as_option_names(str(err))) from None
-    problem = ex.problem(actual=actual)
-    controller = make_controller(name, gains)
-    controller.check_dimension(problem.n)
+        message = as_option_names(str(err))
+        raise ConfigError("--" + message if message.startswith("solver ") else message) from None
+    try:
+        problem = ex.problem(actual=actual)
+    except ConfigError as err:
+        raise ConfigError(f"--actual: {err}") from None
+    try:
+        controller = make_controller(name, gains)
+        controller.check_dimension(problem.n)
+    except ConfigError as err:
+        raise ConfigError(f"--gain: {err}") from None
     out = dict(example=ex, problem=problem, controller_name=name, controller=controller,
                gains=gains, actual={**ex.actual_params, **actual}, settings=settings,
                sim=settings.simulate_kwargs())
+    check_run_length(args, out)  # refuses (exit 2) > 1e9 fixed steps unless --force; announces long runs
     stability_guard(args, out)  # refuses (ConfigError, exit 2) an unstable fixed step unless --force
     return out
+
+
+#: fixed-step runs of more steps than this are refused unless ``--force`` (1e9 steps ≈ hours)
+MAX_STEPS_WITHOUT_FORCE: int = 10**9
+#: fixed-step runs of at least this many steps print their step count and estimated time first
+ANNOUNCE_STEPS: int = 10**6
+#: closed-loop right-hand-side evaluations per step (implicit solvers: a rough count with Newton iterations)
+EVALS_PER_STEP: dict[str, int] = {"euler": 1, "heun": 2, "bosh3": 3, "tsit5": 6, "dopri5": 6, "dopri8": 12,
+                                  "kvaerno3": 15, "kvaerno5": 30}
+#: µs per right-hand-side evaluation, measured with compiled ``simulate`` (Dopri5: spherical 24 µs/step,
+#: triple 55 µs/step) on a shared 2-core CPU at load ≈ 8, so an upper estimate for most machines
+US_PER_EVAL: dict[str, float] = {"spherical-pendulum": 4.0, "triple-pendulum": 9.0}
+
+
+def estimated_run_time(system: str, settings: SolverSettings) -> float | None:
+    """A rough run time (s, compile excluded) of a fixed-step run: steps × evaluations × µs; ``None`` if adaptive."""
+    steps = settings.fixed_steps
+    if steps is None:
+        return None
+    return steps * EVALS_PER_STEP.get(settings.solver, 12) * US_PER_EVAL.get(system, 10.0) * 1e-6
+
+
+def _duration(seconds: float) -> str:
+    for unit, size in (("days", 86400.0), ("h", 3600.0), ("min", 60.0)):
+        if seconds >= size:
+            return f"{seconds / size:.3g} {unit}"
+    return f"{seconds:.2g} s"
+
+
+def _adaptive_steps(settings: dict) -> tuple[float, float] | None:
+    """(at least how many steps, the stable step h) of an adaptive *explicit* run, else ``None``.
+
+    An explicit solver cannot step beyond its stability limit h_max = |real-axis limit| / |λ| for
+    the closed loop's fastest rate λ (at q₀, :func:`~smcjax.closedloop.stability.check_step`), so
+    it needs at least about t₁ / h_max steps (triple pendulum, paper gains, 10 s: h_max = 6.2e-5 s at
+    q₀, 1.6e5 estimated, 4.0e5 taken at rtol 1e-8).  ``None`` for implicit solvers and controllers
+    without a linear rate (sign SMC, u = 0).
+    """
+    solver_settings: SolverSettings = settings["settings"]
+    report = _checked_step(settings["problem"], settings["controller"], None, solver_settings.diffrax_solver())
+    h = None if report is None else report.max_stable_dt
+    if h is None:
+        return None
+    return (solver_settings.t1 / h if h > 0 else math.inf), h
+
+
+def check_run_length(args, settings: dict) -> float | None:
+    """Refuse an absurdly long run before it starts; announce a long one.  Returns the step count.
+
+    * fixed step: more than :data:`MAX_STEPS_WITHOUT_FORCE` steps (``--t1``/``--dt``) is a
+      :class:`ConfigError` unless ``--force``;
+    * adaptive explicit: when the stability limit alone (:func:`_adaptive_steps`) needs more than
+      twice the step cap (``--max-steps``, default 1e7), the run could only end in
+      ``max_steps_reached`` after minutes: a :class:`ConfigError` unless ``--force``;
+    * from :data:`ANNOUNCE_STEPS` steps on, the step count and an estimate of the run time
+      (:func:`estimated_run_time`) are printed to stderr first.
+    """
+    solver_settings: SolverSettings = settings["settings"]
+    force = getattr(args, "force", False)
+    if solver_settings.adaptive:
+        est = _adaptive_steps(settings)
+        if est is None:
+            return None
+        steps, h = est
+        cap = solver_settings.max_steps or ADAPTIVE_MAX_STEPS
+        what = (f"the closed loop's fastest rate limits {solver_settings.solver}'s stable step to {h:.3g} s, so "
+                f"--t1 {solver_settings.t1:g} needs at least {steps:.3g} adaptive steps")
+        if steps > 2 * cap:
+            if not force:
+                raise ConfigError(f"{what}, more than the cap --max-steps {cap:.3g}: the run cannot finish. Use "
+                                  "an implicit solver (--solver kvaerno5), a shorter --t1 or gentler --gain values, "
+                                  "or pass --force to run anyway")
+            print(f"warning: {what}, more than the cap --max-steps {cap:.3g} (--force: running anyway)",
+                  file=sys.stderr)
+        elif steps >= ANNOUNCE_STEPS:
+            seconds = steps * EVALS_PER_STEP.get(solver_settings.solver, 12) * US_PER_EVAL.get(
+                settings["example"].name, 10.0) * 1e-6
+            print(f"note: {what} (estimated {_duration(seconds)}, compile excluded)", file=sys.stderr)
+        return steps
+    steps = solver_settings.fixed_steps
+    est = estimated_run_time(settings["example"].name, solver_settings)
+    what = (f"--t1 {solver_settings.t1:g} / --dt {solver_settings.dt:g} = {steps:,} fixed steps "
+            f"(estimated {_duration(est)} per run with {solver_settings.solver}, compile excluded)")
+    if steps > MAX_STEPS_WITHOUT_FORCE:
+        if not force:
+            raise ConfigError(f"{what}: more than {MAX_STEPS_WITHOUT_FORCE:.0e} steps; give a shorter --t1 or "
+                              "a larger --dt (or --rtol/--atol for adaptive steps), or pass --force to run anyway")
+        print(f"warning: {what} (--force: running anyway)", file=sys.stderr)
+    elif steps >= ANNOUNCE_STEPS:
+        print(f"note: {what}", file=sys.stderr)
+    return steps
+
+
+def _checked_step(problem, controller, dt, solver, **kw) -> StabilityReport | None:
+    """:func:`check_step`, or ``None`` where the linearisation is not finite (e.g. masses of 1e-282 kg).
+
+    Huge gains overflow the stability polynomial; that is reported in the result, not warned about.
+    """
+    with np.errstate(all="ignore"):
+        try:
+            return check_step(problem, controller, dt, solver, **kw)
+        except np.linalg.LinAlgError:  # eigvals of a matrix with inf/NaN entries
+            return None
 
 
 def stability_guard(args, settings: dict) -> StabilityReport | None:
@@ -169,16 +287,21 @@ def stability_guard(args, settings: dict) -> StabilityReport | None:
         problem = ex.problem(actual=center)
     else:
         problem = settings["problem"]
-    report = check_step(problem, controller, solver_settings.dt, solver_settings.diffrax_solver(),
-                        bounds=bounds, configurations=configurations)
+    report = _checked_step(problem, controller, solver_settings.dt, solver_settings.diffrax_solver(),
+                           bounds=bounds, configurations=configurations)
+    if report is None:
+        print("warning: step-stability guard: not assessed (the closed loop's linearisation at q0 is not "
+              "finite for these --gain/--actual values)", file=sys.stderr)
+        return None
     if report.stable is False:
         if getattr(args, "force", False):
             print(f"warning: {report.message()} (--force: running anyway)", file=sys.stderr)
             settings["stability_forced"] = True
         else:
-            raise ConfigError(report.message() + " Pass --force to run anyway.")
+            raise ConfigError(f"--dt {solver_settings.dt:g}: {report.message()} Pass --force to run anyway.")
     return report
 
 
-__all__ = ["SOLVERS", "add_problem_options", "as_option_names", "check_output_dir", "check_output_file", "make_solver",
+__all__ = ["SOLVERS", "add_problem_options", "as_option_names", "check_output_dir", "check_output_file",
+           "check_run_length", "estimated_run_time", "make_solver",
            "parse_key_values", "resolve_run_settings", "stability_guard"]

@@ -11,6 +11,8 @@ import jax
 
 from smcjax._io import write_json
 from smcjax.cli.options import add_problem_options, check_output_file, resolve_run_settings
+from smcjax.closedloop.divergence import describe_divergence
+from smcjax.closedloop.metrics import design_assumptions
 from smcjax.closedloop.settings import SolverSettings
 from smcjax.closedloop.simulate import simulate
 from smcjax.closedloop.stability import StepStabilityWarning
@@ -20,6 +22,9 @@ def add_cli(subparsers) -> None:
     """``smcjax run``: its parser and options."""
     p = subparsers.add_parser("run", help="simulate one paper system with one controller")
     add_problem_options(p)
+    p.add_argument("--max-steps", type=int, default=None, metavar="N",
+                   help="cap on the solver's steps (default: t1/dt for a fixed step, 1e7 adaptive); a run "
+                        "that reaches it is reported as diverged (status max_steps_reached)")
     p.add_argument("--json", metavar="PATH", default=None, help="write the metrics as JSON (checked before the run)")
     p.set_defaults(func=run_command)
 
@@ -34,7 +39,10 @@ def run_command(args) -> int:
     """``smcjax run``: one closed loop, its metrics printed and optionally written as JSON.
 
     Every option and the ``--json`` path are checked before the simulation starts.  Exit status
-    0, or 1 when the run diverged or did not finish.
+    0, or 1 when the run diverged (:mod:`smcjax.closedloop.divergence`: the solver did not finish,
+    a value is NaN/inf, or max|e| left 100 system sizes); the reason is printed and written as
+    ``divergence_reason``.  A finished run that violates a design assumption of its controller
+    (max‖δq̈‖∞ < Γ, Eq. (21); the mass bounds, Eqs. (29)/(41)) prints a warning naming it.
     """
     check_output_file(args.json, "--json")
     s = resolve_run_settings(args)
@@ -57,6 +65,9 @@ def run_command(args) -> int:
         "wall_time_s": wall,
     }
     ex = s["example"]
+    diverged = bool(result.diverged)
+    assumptions = [] if diverged else design_assumptions(s["problem"], s["controller"], result.metrics,
+                                                         result.final_state, settings.t1)
     out = {
         "system": ex.name,
         "controller": s["controller_name"],
@@ -65,16 +76,23 @@ def run_command(args) -> int:
         "t1": settings.t1,
         "coordinates": list(ex.coordinates),
         **metrics,
-        "diverged": bool(result.diverged),
+        "diverged": diverged,
+        "divergence_reason": result.divergence_reason_name(),
+        "assumptions": {a.name: {"equation": a.equation, "held": a.held, "detail": a.detail} for a in assumptions},
         "solver": solver,
     }
     _print_summary(ex, s["controller_name"], settings, solver, metrics, wall)
-    if result.diverged:
-        print("  WARNING: the run diverged or did not finish (see solver.status)", file=sys.stderr)
+    if diverged:
+        why = describe_divergence(s["problem"], result.metrics, result.divergence_reason, solver["status"])
+        print(f"  DIVERGED: {why}; the metrics above are not a result", file=sys.stderr)
+    for a in assumptions:
+        if not a.held:
+            print(f"  warning: design assumption {a.equation} violated: {a.detail}; the controller's "
+                  "guarantee does not cover this run", file=sys.stderr)
     if args.json:
         write_json(args.json, out)
         print(f"wrote {args.json}")
-    return 1 if result.diverged else 0
+    return 1 if diverged else 0
 
 
 def _print_summary(ex, controller_name: str, settings: SolverSettings, solver: dict, metrics: dict,

@@ -1,6 +1,9 @@
-"""Scalar performance measures of one closed-loop run (the keys of ``smcjax run --json``)."""
+"""Scalar performance measures of one closed-loop run (the keys of ``smcjax run --json``), and
+the check of the design assumptions a finished run was meant to satisfy."""
 
 from __future__ import annotations
+
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -59,3 +62,57 @@ class Metrics(eqx.Module):
     def to_dict(self) -> dict:
         """Plain Python lists/floats (for JSON); works on unbatched and batched metrics."""
         return {k: np.asarray(getattr(self, k)).tolist() for k in METRIC_INFO}
+
+
+class AssumptionCheck(NamedTuple):
+    """One design assumption of the controller, checked on a finished run."""
+
+    name: str  # "uncertainty_bound", "mass_bounds", "mass_norm_bound"
+    equation: str  # where the paper states it
+    held: bool
+    detail: str  # the numbers, for people
+
+
+def _actual_mass_matrices(problem, final_state, t1) -> list[np.ndarray]:
+    """M_a at the actual state at t₀ and at t₁ (the only actual states a run keeps)."""
+    qc0 = problem.actual_initial_state()[0]
+    return [np.asarray(problem.actual.mass_matrix(qc0, problem.t0)),
+            np.asarray(problem.actual.mass_matrix(final_state.qc, t1))]
+
+
+def design_assumptions(problem, controller, metrics: Metrics, final_state, t1: float) -> list[AssumptionCheck]:
+    """The paper's assumptions behind ``controller``'s guarantee, checked on one concrete run.
+
+    * every controller with a gain Γ: max_t ‖δq̈(t)‖∞ < Γ over the accepted steps (Eq. (21));
+    * gains μ_m, μ_M (the diagonal SMCs): μ_m < 1/μ_i < μ_M with μ_i = (M_a)_ii (Eq. (29)) and
+      M_a diagonal (Eq. (27)), at the actual state at t₀ and t₁;
+    * gain λ_M (the matrix SMC): ‖M_a‖₂ < λ_M (Eq. (41)) at t₀ and t₁.
+
+    PID and u = 0 have none (an empty list).  Host-side: concrete, unbatched results only.
+    """
+    out: list[AssumptionCheck] = []
+    gamma = getattr(controller, "gamma", None)
+    if gamma is not None:
+        peak, g = float(metrics.max_uncertainty_inf_norm), float(np.min(np.asarray(gamma)))
+        out.append(AssumptionCheck("uncertainty_bound", "Eq. (21)", bool(peak < g),
+                                   f"max‖δq̈‖∞ = {peak:.4g} {'<' if peak < g else '>='} Γ = {g:.4g}"))
+    mu_min, mu_max = getattr(controller, "mu_min", None), getattr(controller, "mu_max", None)
+    lam = getattr(controller, "lambda_max", None)
+    if (mu_min is None or mu_max is None) and lam is None:
+        return out
+    mats = _actual_mass_matrices(problem, final_state, t1)
+    if mu_min is not None and mu_max is not None:
+        inv = np.stack([1.0 / np.diagonal(M) for M in mats])  # (2, n): t0, t1
+        lo, hi = np.asarray(mu_min, float), np.asarray(mu_max, float)  # scalars or per coordinate
+        off = max(float(np.max(np.abs(M - np.diag(np.diagonal(M))))) / float(np.max(np.abs(np.diagonal(M))))
+                  for M in mats)
+        held = bool(np.all((lo < inv) & (inv < hi)) and off <= 1e-12)
+        out.append(AssumptionCheck("mass_bounds", "Eqs. (27), (29)", held,
+                                   f"1/μ_i in [{inv.min():.4g}, {inv.max():.4g}] against μ_m = {lo.tolist()}, "
+                                   f"μ_M = {hi.tolist()}; max |M_a,ij (i≠j)|/max|M_a,ii| = {off:.2g}"))
+    if lam is not None:
+        norm2 = max(float(np.linalg.norm(M, 2)) for M in mats)
+        lam_v = float(np.min(np.asarray(lam)))
+        out.append(AssumptionCheck("mass_norm_bound", "Eq. (41)", bool(norm2 < lam_v),
+                                   f"‖M_a‖₂ = {norm2:.4g} {'<' if norm2 < lam_v else '>='} λ_M = {lam_v:.4g}"))
+    return out

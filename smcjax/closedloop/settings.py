@@ -9,6 +9,9 @@
   with them is the *initial* step of the adaptive controller;
 * only one of ``rtol``/``atol`` is an error naming the missing one; zero, negative or non-finite
   values are errors naming the option; nothing is silently replaced by a default;
+* an implicit solver (Kvaerno) needs ``rtol``/``atol`` (its Newton tolerances), even with ``dt``;
+* a fixed-step run of more than :data:`MAX_FIXED_STEPS` steps (``t1/dt``) is an error naming
+  ``t1`` and ``dt`` (the ``smcjax`` command refuses far fewer, 1e9, unless ``--force``);
 * :meth:`SolverSettings.resolve` fills what the user left out from a paper example's set-up, and
   only when the user gave *no* stepping option at all (``dt``, ``rtol``, ``atol``).
 """
@@ -21,6 +24,7 @@ from typing import Any
 
 import diffrax
 
+from smcjax.closedloop.tableau import fixed_grid_steps
 from smcjax.errors import ConfigError
 
 #: solver names accepted everywhere (lower case) -> diffrax class name
@@ -28,6 +32,12 @@ SOLVERS: dict[str, str] = {
     "dopri5": "Dopri5", "tsit5": "Tsit5", "dopri8": "Dopri8", "bosh3": "Bosh3", "heun": "Heun",
     "euler": "Euler", "kvaerno3": "Kvaerno3", "kvaerno5": "Kvaerno5",
 }
+
+
+#: the implicit ones (they need rtol/atol for their Newton iterations)
+IMPLICIT_SOLVERS: frozenset[str] = frozenset({"kvaerno3", "kvaerno5"})
+#: the most fixed steps t1/dt accepted anywhere (counters and t0 + k·dt stay exact in float64)
+MAX_FIXED_STEPS: int = 10**15
 
 
 def make_solver(name: str) -> diffrax.AbstractSolver:
@@ -89,7 +99,14 @@ class SolverSettings:
             set_("atol", _positive_finite("atol", self.atol))
         elif self.dt is None:
             raise ConfigError("give a fixed step dt, or rtol and atol for adaptive stepping")
+        elif not self.t1 / self.dt <= MAX_FIXED_STEPS:  # t1/dt may overflow to inf
+            raise ConfigError(f"t1/dt = {self.t1:g}/{self.dt:g} = {self.t1 / self.dt:.3g} fixed steps; at most "
+                              f"{MAX_FIXED_STEPS:.0e} are supported: give a shorter t1 or a larger dt")
         set_("solver", solver_name(self.solver))
+        if not self.adaptive and self.solver in IMPLICIT_SOLVERS:
+            raise ConfigError(f"solver {self.solver} is implicit: its Newton iterations take their tolerances from "
+                              "rtol and atol, so give both (dt then is the initial step) or choose an explicit "
+                              "solver for a fixed dt")
         if self.max_steps is not None:
             if isinstance(self.max_steps, bool) or int(self.max_steps) != self.max_steps or self.max_steps < 1:
                 raise ConfigError(f"max_steps must be a positive integer, got {self.max_steps!r}")
@@ -103,7 +120,7 @@ class SolverSettings:
     @property
     def fixed_steps(self) -> int | None:
         """Number of steps of a fixed-step run from t = 0 (``None`` when adaptive)."""
-        return None if self.adaptive else int(math.ceil(self.t1 / self.dt * (1 - 1e-12)))
+        return None if self.adaptive else fixed_grid_steps(0.0, self.t1, self.dt)
 
     def diffrax_solver(self) -> diffrax.AbstractSolver:
         return make_solver(self.solver)
@@ -145,4 +162,4 @@ class SolverSettings:
                    solver="dopri5" if solver is None else solver, max_steps=max_steps)
 
 
-__all__ = ["SOLVERS", "SolverSettings", "make_solver", "solver_name"]
+__all__ = ["IMPLICIT_SOLVERS", "MAX_FIXED_STEPS", "SOLVERS", "SolverSettings", "make_solver", "solver_name"]

@@ -14,9 +14,12 @@ import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
+from smcjax.closedloop.divergence import DIVERGED, DIVERGENCE_REASONS, check_divergence
 from smcjax.closedloop.metrics import Metrics
+from smcjax.closedloop.settings import MAX_FIXED_STEPS
 from smcjax.closedloop.signals import (
     ClosedLoopState,
     closed_loop_signals,
@@ -35,11 +38,13 @@ def _is_imex(solver) -> bool:
     return isinstance(getattr(solver, "tableau", None), diffrax.MultiButcherTableau)
 
 
-#: diffrax's solver statuses, in the order of ``SimulationResult.status`` (0 = successful)
+#: the statuses of ``SimulationResult.status`` (0 = successful): diffrax's solver statuses, then
+#: ``"diverged"`` (index 14, :data:`~smcjax.closedloop.divergence.DIVERGED_STATUS`) for a run the
+#: solver finished but :func:`~smcjax.closedloop.divergence.check_divergence` flags
 STATUS_NAMES: tuple[str, ...] = (
     "successful", "max_steps_reached", "singular", "breakdown", "stagnation", "conlim",
     "nonfinite_input", "nonlinear_max_steps_reached", "nonlinear_divergence", "nonfinite",
-    "dt_min_reached", "event_occurred", "max_steps_rejected", "internal_error",
+    "dt_min_reached", "event_occurred", "max_steps_rejected", "internal_error", DIVERGED,
 )
 
 
@@ -47,6 +52,8 @@ def status_index(result) -> Array:
     """The index into :data:`STATUS_NAMES` of a (batched) ``diffrax.RESULTS`` value."""
     idx = jnp.zeros(jnp.shape(result == diffrax.RESULTS.successful), jnp.int32)
     for i, name in enumerate(STATUS_NAMES[1:], start=1):
+        if name == DIVERGED:  # ours, not diffrax's
+            continue
         member = getattr(diffrax.RESULTS, name, None)
         if member is not None:
             idx = jnp.where(result == member, i, idx)
@@ -149,18 +156,35 @@ class SimulationResult(eqx.Module):
     num_steps: Array
     num_accepted_steps: Array
     num_rejected_steps: Array
-    status: Array  # index into STATUS_NAMES; 0 = successful
-    diverged: Array  # True when the solve failed or any metric is not finite
+    status: Array  # index into STATUS_NAMES; 0 = successful, 14 = diverged (solver finished)
+    diverged: Array  # smcjax.closedloop.divergence.check_divergence: solver failed, NaN/inf or max|e| > bound
+    divergence_reason: Array | None = None  # index into DIVERGENCE_REASONS (0 = not diverged)
 
     def status_name(self) -> str:
-        """The diffrax status as a name (concrete, unbatched results only)."""
+        """The status as a name (concrete, unbatched results only)."""
         return STATUS_NAMES[int(self.status)]
+
+    def divergence_reason_name(self) -> str:
+        """Why the run diverged, as a name of ``DIVERGENCE_REASONS`` (concrete, unbatched results only)."""
+        if self.divergence_reason is not None:
+            return DIVERGENCE_REASONS[int(self.divergence_reason)]
+        if not bool(self.diverged):  # a kernel that does not record the reason
+            return "none"
+        return "solver" if STATUS_NAMES[int(self.status)] not in ("successful", DIVERGED) else "nonfinite"
+
+
+#: the step cap of an adaptive :func:`simulate` when ``max_steps`` is not given
+ADAPTIVE_MAX_STEPS: int = 10_000_000
 
 
 def _default_max_steps(t0, t1, dt, adaptive) -> int:
     if adaptive:
-        return 10_000_000
-    return int(math.ceil((t1 - t0) / dt * (1 + 1e-12))) + 2
+        return ADAPTIVE_MAX_STEPS
+    steps = (t1 - t0) / dt
+    if not steps <= MAX_FIXED_STEPS:  # also catches an overflow to inf (t1 = 1e300, dt = 1e-300)
+        raise ConfigError(f"simulate: (t1 - t0)/dt = {steps:.3g} fixed steps; at most {MAX_FIXED_STEPS:.0e} "
+                          "are supported: choose a shorter t1 or a larger dt")
+    return int(math.ceil(steps * (1 + 1e-12))) + 2
 
 
 def simulate(
@@ -198,11 +222,19 @@ def simulate(
       :func:`~smcjax.closedloop.stability.check_step`) raises a
       :class:`~smcjax.closedloop.stability.StepStabilityWarning`
       (concrete inputs only; nothing is checked inside jit/vmap/grad).
+    * Gains of the wrong length (e.g. ``b`` of length 2 for n = 3) raise a ``ConfigError`` naming
+      the gain and the expected shape; ``diverged`` follows
+      :func:`~smcjax.closedloop.divergence.check_divergence` (solver failure, NaN/inf, or max|e|
+      beyond 100 system sizes), with ``status`` ``"diverged"`` when the solver itself succeeded.
     """
+    controller.check_dimension(problem.n)
     fixed = rtol is None and (stepsize_controller is None
                               or isinstance(stepsize_controller, diffrax.ConstantStepSize))
     if fixed and dt is not None:
-        warn_if_unstable(problem, controller, dt, diffrax.Dopri5() if solver is None else solver)
+        try:
+            warn_if_unstable(problem, controller, dt, diffrax.Dopri5() if solver is None else solver)
+        except np.linalg.LinAlgError:  # a linearisation with inf/NaN entries: nothing to warn about
+            pass
     return _simulate(problem, controller, t1=t1, dt=dt, solver=solver, rtol=rtol, atol=atol,
                      stepsize_controller=stepsize_controller, save_ts=save_ts,
                      max_steps=max_steps, adjoint=adjoint)
@@ -235,6 +267,11 @@ def _simulate(problem, controller, *, t1, dt, solver, rtol, atol, stepsize_contr
         saveat = diffrax.SaveAt(
             subs=[diffrax.SubSaveAt(t1=True), diffrax.SubSaveAt(ts=save_ts, fn=_save_trajectory)]
         )
+    if (not adaptive and isinstance(solver, diffrax.AbstractImplicitSolver)
+            and not isinstance(getattr(solver.root_finder, "rtol", None), (int, float))):
+        raise ConfigError(f"simulate: the implicit solver {type(solver).__name__} with a fixed step needs tolerances "
+                          "for its Newton iterations: give rtol and atol (adaptive steps), or a root_finder with "
+                          "rtol/atol")
     if _is_imex(solver):
         raise ConfigError(f"simulate: IMEX solver {type(solver).__name__} is not supported (an "
                          "IMEX split gave wrong results); use an implicit solver such as "
@@ -259,8 +296,7 @@ def _simulate(problem, controller, *, t1, dt, solver, rtol, atol, stepsize_contr
         final, trajectory = sol.ys
     final = jax.tree_util.tree_map(lambda x: x[-1], final)
     metrics = Metrics.from_state(problem, final, t1)
-    status = status_index(sol.result)
-    diverged = (status != 0) | ~metrics.all_finite()
+    verdict = check_divergence(problem, metrics, final, status_index(sol.result))
     return SimulationResult(
         metrics=metrics,
         final_state=final,
@@ -268,10 +304,11 @@ def _simulate(problem, controller, *, t1, dt, solver, rtol, atol, stepsize_contr
         num_steps=sol.stats["num_steps"],
         num_accepted_steps=sol.stats["num_accepted_steps"],
         num_rejected_steps=sol.stats["num_rejected_steps"],
-        status=status,
-        diverged=diverged,
+        status=verdict.status,
+        diverged=verdict.diverged,
+        divergence_reason=verdict.reason,
     )
 
 
-__all__ = ["STATUS_NAMES", "MonitoredSolver", "SimulationResult", "Trajectory", "simulate",
+__all__ = ["ADAPTIVE_MAX_STEPS", "STATUS_NAMES", "MonitoredSolver", "SimulationResult", "Trajectory", "simulate",
            "status_index"]

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from collections.abc import Callable, Mapping
 
 from smcjax.errors import ConfigError
@@ -57,6 +58,7 @@ def _build_spherical(nom, act) -> TrackingProblem:
         constraint=sp.orbit_constraint(),
         q0=q0,
         qd0=qd0,
+        size=sp.LENGTH,  # Cartesian coordinates of a bob on a rod of length L (divergence bound)
     )
 
 
@@ -68,6 +70,7 @@ def _build_triple(nom, act) -> TrackingProblem:
         constraint=tp.energy_constraint(g=nom["g"]),
         q0=q0,
         qd0=qd0,
+        size=math.pi,  # angles (divergence bound)
     )
 
 

@@ -8,11 +8,15 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array
 
 from smcjax._validation import require
 from smcjax.model.constraints import HolonomicConstraint
 from smcjax.model.mechanics import MechanicalSystem
+
+#: the rod length L of Sect. 4.1 (m)
+LENGTH = 3.0
 
 
 class SphericalPendulum(MechanicalSystem):
@@ -24,7 +28,7 @@ class SphericalPendulum(MechanicalSystem):
     m: Array = eqx.field(converter=jnp.asarray, default=5.0)
     g: Array = eqx.field(converter=jnp.asarray, default=9.0)
     cd: Array = eqx.field(converter=jnp.asarray, default=0.6)
-    length: Array = eqx.field(converter=jnp.asarray, default=3.0)
+    length: Array = eqx.field(converter=jnp.asarray, default=LENGTH)
     s_ref: Array = eqx.field(converter=jnp.asarray, default=0.01 * jnp.pi)
     rho0: Array = eqx.field(converter=jnp.asarray, default=1.2754)
 
@@ -32,6 +36,9 @@ class SphericalPendulum(MechanicalSystem):
         for name in ("m", "length", "s_ref", "rho0"):
             require("SphericalPendulum", name, getattr(self, name), lambda v: v > 0, "> 0")
         require("SphericalPendulum", "cd", self.cd, lambda v: v >= 0, ">= 0")
+        # any finite g: a reversed field (g < 0) is a mechanical system too; a controller designed
+        # for the paper's g is warned about by the Γ check of Eq. (21) after the run
+        require("SphericalPendulum", "g", self.g, lambda v: np.ones_like(v, bool), "any finite value (m/s²)")
 
     def mass_matrix(self, q, t):
         return self.m * jnp.eye(3, dtype=q.dtype)  # Eq. (50)
@@ -60,19 +67,19 @@ class CircularOrbit(eqx.Module):
     Residuals e₁ = x² + y² − L²/4 and e₂ = z + (√3/2) L, as plotted in Fig. 3.
     """
 
-    length: Array = eqx.field(converter=jnp.asarray, default=3.0)
+    length: Array = eqx.field(converter=jnp.asarray, default=LENGTH)
 
     def __call__(self, q, t):
         L = self.length
         return jnp.stack([q[0] ** 2 + q[1] ** 2 - L**2 / 4, q[2] + jnp.sqrt(3.0) / 2 * L])
 
 
-def orbit_constraint(length=3.0, alpha=6.0, beta=5.0) -> HolonomicConstraint:
+def orbit_constraint(length=LENGTH, alpha=6.0, beta=5.0) -> HolonomicConstraint:
     """Eq. (51) stabilised by Eq. (10) with the paper's α = 6, β = 5 (Eq. (53))."""
     return HolonomicConstraint(phi=CircularOrbit(length), alpha=alpha, beta=beta)
 
 
-def initial_state(length=3.0):
+def initial_state(length=LENGTH):
     """Eq. (52): q₀ = (L/√2, L/2, −L/2) m, q̇₀ = (−√2, 2, 0) m/s."""
     L = length
     q0 = jnp.array([L / jnp.sqrt(2.0), L / 2, -L / 2])

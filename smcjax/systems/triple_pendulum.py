@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array
 
 from smcjax._validation import require
@@ -32,6 +33,8 @@ class TriplePendulum(MechanicalSystem):
     def __check_init__(self):
         for name in ("m1", "m2", "m3", "l1", "l2", "l3"):
             require("TriplePendulum", name, getattr(self, name), lambda v: v > 0, "> 0")
+        # any finite g (g < 0 reverses gravity; the Γ check of Eq. (21) warns after the run)
+        require("TriplePendulum", "g", self.g, lambda v: np.ones_like(v, bool), "any finite value (m/s²)")
 
     def mass_matrix(self, q, t):
         """Eq. (60)."""
