@@ -39,6 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from smcjax.batch._lowering import evaluate_scalar, pack_scalars, scalar_objects
+from smcjax.closedloop.divergence import check_divergence
 from smcjax.closedloop.metrics import Metrics
 from smcjax.closedloop.signals import (
     DYNAMIC_FIELDS,
@@ -305,8 +306,9 @@ def _kernel(problems, axes, controller, ctrl_axis, t1, dt, tab: Tableau, unroll,
     dyn, mon, _ = to_axis0(_run_steps(step, carry, n, unroll, checkpoint_every))
     final = ClosedLoopState(*dyn, monitors=mon)
     metrics = eqx.filter_vmap(Metrics.from_state, in_axes=(axes, 0, None))(problems, final, t1)
-    finite = jax.vmap(Metrics.all_finite)(metrics)
     nb = final.q.shape[0]
+    verdict = eqx.filter_vmap(check_divergence, in_axes=(axes, 0, 0, 0))(
+        problems, metrics, final, jnp.zeros((nb,), jnp.int32))
     steps = jnp.full((nb,), n, dtype=jnp.asarray(0).dtype)  # diffrax's integer type
     return SimulationResult(
         metrics=metrics,
@@ -315,8 +317,9 @@ def _kernel(problems, axes, controller, ctrl_axis, t1, dt, tab: Tableau, unroll,
         num_steps=steps,
         num_accepted_steps=steps,
         num_rejected_steps=jnp.zeros((nb,), jnp.int32),
-        status=jnp.zeros((nb,), jnp.int32),
-        diverged=~finite,
+        status=verdict.status,
+        diverged=verdict.diverged,
+        divergence_reason=verdict.reason,
     )
 
 

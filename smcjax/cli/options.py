@@ -260,10 +260,7 @@ def _checked_step(problem, controller, dt, solver, **kw) -> StabilityReport | No
     Huge gains overflow the stability polynomial; that is reported in the result, not warned about.
     """
     with np.errstate(all="ignore"):
-        try:
-            return check_step(problem, controller, dt, solver, **kw)
-        except np.linalg.LinAlgError:  # eigvals of a matrix with inf/NaN entries
-            return None
+        return check_step(problem, controller, dt, solver, **kw)
 
 
 def stability_guard(args, settings: dict) -> StabilityReport | None:

@@ -1,6 +1,9 @@
 """Layer 3 — one closed loop: its signals (Eqs. (7), (8), (13), (16), (17), (20)), ``simulate``
 with diffrax, the metrics, and the step-stability guard."""
 
+from smcjax.closedloop.divergence import DIVERGENCE_REASONS as DIVERGENCE_REASONS
+from smcjax.closedloop.divergence import Divergence as Divergence
+from smcjax.closedloop.divergence import check_divergence as check_divergence
 from smcjax.closedloop.metrics import METRIC_INFO as METRIC_INFO
 from smcjax.closedloop.metrics import Metrics as Metrics
 from smcjax.closedloop.settings import SolverSettings as SolverSettings

@@ -14,7 +14,6 @@ import diffrax
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from smcjax.closedloop.divergence import DIVERGED, DIVERGENCE_REASONS, check_divergence
@@ -231,10 +230,7 @@ def simulate(
     fixed = rtol is None and (stepsize_controller is None
                               or isinstance(stepsize_controller, diffrax.ConstantStepSize))
     if fixed and dt is not None:
-        try:
-            warn_if_unstable(problem, controller, dt, diffrax.Dopri5() if solver is None else solver)
-        except np.linalg.LinAlgError:  # a linearisation with inf/NaN entries: nothing to warn about
-            pass
+        warn_if_unstable(problem, controller, dt, diffrax.Dopri5() if solver is None else solver)
     return _simulate(problem, controller, t1=t1, dt=dt, solver=solver, rtol=rtol, atol=atol,
                      stepsize_controller=stepsize_controller, save_ts=save_ts,
                      max_steps=max_steps, adjoint=adjoint)

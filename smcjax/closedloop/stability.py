@@ -306,7 +306,11 @@ def closed_loop_eigenvalues(problem, controller, *, bounds=None, configurations=
         I = np.broadcast_to(np.eye(n), Gc.shape)
         A = np.concatenate([np.concatenate([Z, I, Z], -1), np.concatenate([Z, Z, I], -1),
                             np.concatenate([Gc @ NI, Gc @ NP, Gc @ ND], -1)], -2)
-        eigs.append(np.linalg.eigvals(A))
+        finite = np.all(np.isfinite(A), axis=(-2, -1))  # eigvals raises on inf/NaN entries
+        ev = np.full(A.shape[:-1], np.nan, dtype=complex)
+        if finite.any():
+            ev[finite] = np.linalg.eigvals(A[finite])
+        eigs.append(ev)
     eigs = np.stack(eigs)  # (corners, configs, 3n)
     c, k, j = np.unravel_index(int(np.argmax(np.abs(eigs))), eigs.shape)
     worst = {"params": corners[c], "configuration": np.asarray(qcs[k]).tolist(),
@@ -364,7 +368,7 @@ class StabilityReport:
             return head + ": inside the stability region."
         return (head + f": OUTSIDE the stability region, the fixed-step run will diverge. "
                 f"Use a step <= {self.suggested_dt:.3g} s (largest stable {self.max_stable_dt:.3g} s), "
-                "an adaptive step (--rtol/--atol), or an implicit solver (--solver kvaerno5).")
+                "an adaptive step (--rtol/--atol), or an implicit solver (--solver kvaerno5 --rtol ... --atol ...).")
 
     def to_dict(self) -> dict:
         d = dataclasses.asdict(self)

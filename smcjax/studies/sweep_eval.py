@@ -54,7 +54,7 @@ from smcjax.systems import get_example
 
 #: draws per CPU device above which a multi-device sweep warns (a stall was seen at 8192)
 CPU_SHARD_WARN = 4096
-CHUNK_KEYS = ("draw_index", "diverged", "nonfinite", "status", "num_steps", "mass_inv_diag_min",
+CHUNK_KEYS = ("draw_index", "diverged", "divergence_reason", "nonfinite", "status", "num_steps", "mass_inv_diag_min",
               "mass_inv_diag_max", "mass_norm2", "mass_offdiag_rel", *METRIC_INFO)
 #: sub-folder of JAX's compilation cache folder that holds the traced chunk programs
 PROGRAM_CACHE = "smcjax-programs"
@@ -199,6 +199,9 @@ class ChunkEvaluator:
             out["diverged"] = res.diverged
             out["nonfinite"] = ~jax.vmap(lambda m: m.all_finite())(res.metrics)
             out["status"] = jnp.asarray(res.status, jnp.int32)
+            reason = res.divergence_reason
+            out["divergence_reason"] = (jnp.asarray(reason, jnp.int32) if reason is not None
+                                        else jnp.zeros_like(out["status"]))
             out["num_steps"] = jnp.asarray(res.num_steps, jnp.int32)
             out.update(jax.vmap(lambda pi, qc: _mass_bounds(example, pi, qc, t1))(
                 p, res.final_state.qc))

@@ -22,6 +22,7 @@ import jax
 import numpy as np
 
 from smcjax._version import __version__
+from smcjax.closedloop.divergence import DIVERGENCE_REASONS
 from smcjax.closedloop.metrics import METRIC_INFO
 from smcjax.closedloop.simulate import STATUS_NAMES
 from smcjax.control.controllers import controller_gain_keys
@@ -40,9 +41,11 @@ DIAGONAL_TOL = 1e-12
 #: per-draw arrays besides the metrics (name -> (unit, description))
 EXTRA_INFO: dict[str, tuple[str, str]] = {
     "draw_index": ("-", "index i of the draw (its random stream is fold_in(key(seed), i))"),
-    "diverged": ("bool", "solver failed or some metric is not finite"),
+    "diverged": ("bool", "check_divergence: solver failed, a metric/state is NaN or inf, or max|e| > 100 "
+                         "system sizes (smcjax.closedloop.divergence)"),
+    "divergence_reason": ("-", "index into DIVERGENCE_REASONS (none, solver, nonfinite, error_bound)"),
     "nonfinite": ("bool", "some metric is NaN or inf"),
-    "status": ("-", "diffrax status, index into metadata['status_names'] (0 = successful)"),
+    "status": ("-", "solver status, index into metadata['status_names'] (0 = successful, 14 = diverged)"),
     "num_steps": ("-", "solver steps taken"),
     "mass_inv_diag_min": ("1/mass unit", "min over {t0, t1} of 1/μ_i, μ_i = (M_a)_ii (Eq. (29))"),
     "mass_inv_diag_max": ("1/mass unit", "max over {t0, t1} of 1/μ_i (Eq. (29))"),
@@ -152,6 +155,15 @@ def sweep_metadata(setup: SweepSetup, arrays: Mapping[str, np.ndarray], *, compl
     }
 
 
+def _reason_counts(arrays: Mapping[str, np.ndarray]) -> dict[str, int]:
+    """Diverged draws per reason of :func:`smcjax.closedloop.divergence.check_divergence`."""
+    if "divergence_reason" not in arrays:
+        return {}
+    r = np.asarray(arrays["divergence_reason"], dtype=np.int64)
+    counts = np.bincount(r, minlength=len(DIVERGENCE_REASONS))
+    return {DIVERGENCE_REASONS[i]: int(c) for i, c in enumerate(counts) if c and i > 0}
+
+
 def summarize_sweep(arrays: Mapping[str, np.ndarray], metadata: Mapping,
                     tolerances: Mapping[str, float] | None = None) -> dict:
     """The content of ``summary.json`` (see :mod:`smcjax.studies.stats` for the statistics)."""
@@ -175,6 +187,7 @@ def summarize_sweep(arrays: Mapping[str, np.ndarray], metadata: Mapping,
         "fraction_diverged_ci95": list(clopper_pearson(int(diverged.sum()), n)),
         "nonfinite_draws": int(np.sum(arrays["nonfinite"])),
         "status_counts": {status_names[i]: int(c) for i, c in enumerate(counts) if c},
+        "divergence_reasons": _reason_counts(arrays),
         "statistics_over": "valid (non-diverged) draws; std is the population std (ddof=0), std_ddof1 "
                            "the sample std (ddof=1); cvar95 = mean of the values >= q95",
         "confidence": CONFIDENCE_NOTE,
