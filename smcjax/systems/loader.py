@@ -1,0 +1,510 @@
+"""Any system as a CLI ``SYSTEM``: a paper name, an MJCF file, ``package.module:attribute`` or a study file.
+
+:func:`resolve_system` turns a ``SYSTEM`` string into an example object with everything the
+command line and the studies use of :class:`~smcjax.systems.registry.PaperExample` (a
+:class:`SystemExample` *is* one, with a default spread and a description added):
+
+* ``spherical-pendulum``, ``triple-pendulum``: the paper's examples;
+* ``arm.xml`` (a path): :func:`mjcf_example` with its defaults — the end effector (last site,
+  else deepest body) draws a circle through its start, matrix SMC, every mass +20 % in the
+  actual system;
+* ``package:path/to/model.xml``: an MJCF file shipped inside an installed package
+  (``gymnasium:envs/mujoco/assets/reacher.xml``);
+* ``package.module:attribute``: a :class:`PaperExample`, or a function of no arguments that
+  returns one (:func:`make_example` builds one from a ``build(nominal, actual)`` function);
+* ``study.toml``: a study file holding all of it (:func:`load_study`; format in its docstring).
+
+A resolved example is remembered under its ``name``, so the studies can look it up again by name.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import fnmatch
+import importlib
+import importlib.util
+import math
+import os
+import re
+import sys
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from smcjax.errors import ConfigError
+from smcjax.model.constraints import Constraint
+from smcjax.model.fecm import reference_control_force
+from smcjax.model.problem import TrackingProblem
+from smcjax.systems.mjcf import HINGE, MjcfSystem
+from smcjax.systems.registry import PAPER_EXAMPLES, PaperExample, get_example
+from smcjax.systems.task_space import (
+    Circle,
+    FixedPoint,
+    FixedRotation,
+    KinematicChain,
+    default_circle,
+    end_effector,
+    task_space_constraint,
+)
+
+if sys.version_info >= (3, 11):
+    import tomllib
+else:  # pragma: no cover - Python 3.10
+    import tomli as tomllib
+
+#: the attributes of an example that ``smcjax run/sweep/tune`` read
+EXAMPLE_ATTRIBUTES = ("name", "section", "coordinates", "unit", "nominal_params", "actual_params",
+                      "default_controller", "gains", "gains_source", "t1", "dt", "rtol", "atol",
+                      "actual_keys", "problem")
+#: the default actual system of an MJCF example: every mass this much heavier (the "+20 % mass" draw)
+DEFAULT_MASS_ERROR = 0.2
+#: the default relative spreads of an MJCF example (``smcjax sweep``/``tune``); patterns match names
+DEFAULT_MJCF_SPREAD = {"mass:*": 0.2, "damping:*": 0.2}
+_MODULE_SPEC = re.compile(r"^[A-Za-z_][\w]*(\.[A-Za-z_][\w]*)*:[A-Za-z_][\w]*(\.[A-Za-z_][\w]*)*$")
+_PACKAGE_FILE = re.compile(r"^([A-Za-z_][\w]*(?:\.[A-Za-z_][\w]*)*):(.+\.(?:xml|toml))$")
+
+
+@dataclasses.dataclass(frozen=True)
+class SystemExample(PaperExample):
+    """A user's system as a CLI ``SYSTEM``: a :class:`PaperExample` plus the spread its sweeps and
+    tuning draw from by default (``default_spread``, parameter -> relative half-width), the SYSTEM
+    spec that reproduces it in another process (``source``: the study file, MJCF file or
+    ``module:attribute``) and a one-paragraph ``description``."""
+
+    default_spread: Mapping[str, float] = dataclasses.field(default_factory=dict)
+    source: str = ""
+    description: str = ""
+
+
+# ----------------------------------------------------------------------------------------------
+# resolving a SYSTEM string
+# ----------------------------------------------------------------------------------------------
+
+_RESOLVED: dict[str, PaperExample] = {}  # name -> example, for look-ups by name
+_BY_SPEC: dict[tuple, PaperExample] = {}  # (kind, absolute path or spec, mtime, x64) -> example
+
+
+def resolve_system(spec: str) -> PaperExample:
+    """The example a ``SYSTEM`` string names (see the module docstring); a clear error otherwise.
+
+    Files are loaded once per path, modification time and float width (``jax_enable_x64``: MJX
+    arrays take the width in force when the model is loaded, so enable float64 first); the
+    example is remembered by name.
+    """
+    if not isinstance(spec, str) or not spec.strip():
+        raise ConfigError(f"SYSTEM must be a non-empty string, got {spec!r}")
+    spec = spec.strip()
+    if spec in PAPER_EXAMPLES:
+        return get_example(spec)
+    if spec in _RESOLVED:
+        return _RESOLVED[spec]
+    m = _PACKAGE_FILE.match(spec)
+    if m and not os.path.exists(spec):
+        return resolve_system(package_file(m.group(1), m.group(2)))
+    lower = spec.lower()
+    if lower.endswith((".xml", ".mjcf", ".toml")):
+        if not os.path.isfile(spec):
+            raise ConfigError(f"SYSTEM {spec!r}: no such file")
+        path = os.path.abspath(spec)
+        key = ("file", path, os.path.getmtime(path), bool(jax.config.jax_enable_x64))
+        if key not in _BY_SPEC:
+            _BY_SPEC[key] = load_study(path) if lower.endswith(".toml") else mjcf_example(path)
+        return _remember(_BY_SPEC[key])
+    if _MODULE_SPEC.match(spec):
+        key = ("module", spec, None, bool(jax.config.jax_enable_x64))
+        if key not in _BY_SPEC:
+            _BY_SPEC[key] = example_from_module(spec)
+        return _remember(_BY_SPEC[key])
+    raise ConfigError(
+        f"unknown system {spec!r}; give one of: {', '.join(PAPER_EXAMPLES)}, an MJCF file (.xml), "
+        f"package:path/model.xml, a study file (.toml) or package.module:attribute")
+
+
+def _remember(example: PaperExample) -> PaperExample:
+    known = PAPER_EXAMPLES.get(example.name)
+    if known is not None and known is not example:
+        _check_name(example.name)
+    _RESOLVED[example.name] = example
+    return example
+
+
+def _check_name(name) -> None:
+    if not isinstance(name, str) or not name.strip():
+        raise ConfigError(f"an example needs a non-empty name, got {name!r}")
+    if name in PAPER_EXAMPLES:
+        raise ConfigError(f"system name {name!r} is taken by the paper's example; choose another name")
+
+
+def package_file(package: str, relative: str) -> str:
+    """The path of a file inside an installed package (without importing the package)."""
+    try:
+        found = importlib.util.find_spec(package)
+    except (ImportError, ValueError):
+        found = None
+    if found is None or not found.submodule_search_locations:
+        raise ConfigError(f"SYSTEM {package}:{relative}: package {package!r} is not installed")
+    for root in found.submodule_search_locations:
+        path = os.path.join(root, relative)
+        if os.path.isfile(path):
+            return path
+    raise ConfigError(f"SYSTEM {package}:{relative}: package {package!r} has no file {relative!r}")
+
+
+def example_from_module(spec: str) -> PaperExample:
+    """``package.module:attribute``: an example, or a function of no arguments returning one."""
+    module_name, _, attribute = spec.partition(":")
+    try:
+        obj: Any = importlib.import_module(module_name)
+    except ImportError as err:
+        raise ConfigError(f"SYSTEM {spec}: cannot import {module_name!r} ({err})") from None
+    for part in attribute.split("."):
+        if not hasattr(obj, part):
+            raise ConfigError(f"SYSTEM {spec}: {module_name} has no attribute {attribute!r}")
+        obj = getattr(obj, part)
+    if callable(obj) and not isinstance(obj, PaperExample):
+        obj = obj()
+    obj = check_example(obj, spec)
+    if isinstance(obj, SystemExample) and not obj.source:
+        obj = dataclasses.replace(obj, source=spec)
+    return obj
+
+
+def check_example(obj, spec: str = "SYSTEM") -> PaperExample:
+    """Refuse an object that lacks what the command line uses of an example."""
+    missing = [a for a in EXAMPLE_ATTRIBUTES if not hasattr(obj, a)]
+    if missing:
+        raise ConfigError(f"{spec}: {type(obj).__name__} is not an example (missing {', '.join(missing)}); "
+                          f"return a smcjax.systems.PaperExample, e.g. from smcjax.systems.make_example")
+    if not callable(obj.problem):
+        raise ConfigError(f"{spec}: the example's problem is not callable")
+    return obj
+
+
+# ----------------------------------------------------------------------------------------------
+# examples from Python
+# ----------------------------------------------------------------------------------------------
+
+
+def make_example(name: str, build: Callable[[Mapping, Mapping], TrackingProblem], nominal: Mapping[str, float],
+                 actual: Mapping[str, float] | None = None, *, gains: Mapping[str, Mapping[str, float]] | None = None,
+                 default_controller: str = "matrix-smc", coordinates: Sequence[str] | None = None,
+                 unit: str = "", t1: float = 1.0, dt: float | None = None, rtol: float | None = 1e-6,
+                 atol: float | None = 1e-9, spread: Mapping[str, float] | None = None,
+                 gains_source: Mapping[str, str] | None = None, section: str = "user",
+                 source: str = "", description: str = "") -> SystemExample:
+    """A :class:`SystemExample` from ``build(nominal, actual) -> TrackingProblem`` and numbers.
+
+    ``nominal``/``actual`` name every uncertain parameter (the actual draw defaults to the
+    nominal values); ``build`` must accept traced values (it runs inside ``jax.vmap`` for sweeps).
+    Stepping: adaptive ``rtol``/``atol`` by default (give ``dt`` and ``rtol=atol=None`` for a fixed step).
+    """
+    _check_name(name)
+    nominal = {k: float(v) for k, v in nominal.items()}
+    actual = {**nominal, **{k: float(v) for k, v in (actual or {}).items()}}
+    unknown = sorted(set(actual) - set(nominal))
+    if unknown:
+        raise ConfigError(f"{name}: actual parameter(s) {', '.join(unknown)} have no nominal value")
+    gains = {"none": {}, **{k: dict(v) for k, v in (gains or {}).items()}}
+    if default_controller not in gains:
+        raise ConfigError(f"{name}: no gains for the default controller {default_controller!r}; "
+                          f"gains are given for: {', '.join(gains)}")
+    if coordinates is None:
+        n = build(nominal, nominal).n
+        coordinates = tuple(f"q{i + 1}" for i in range(n))
+    return SystemExample(
+        name=name, section=section, coordinates=tuple(coordinates), unit=unit, nominal_params=nominal,
+        actual_params=actual, default_controller=default_controller, gains=gains,
+        gains_source=dict(gains_source or {k: "user" for k in gains if k != "none"}), t1=float(t1),
+        dt=dt, rtol=rtol, atol=atol, _build=build, default_spread=dict(spread or {}), source=source,
+        description=description)
+
+
+def expand_patterns(values: Mapping[str, float] | None, names: Sequence[str], what: str) -> dict[str, float]:
+    """``{"mass:*": 0.2}`` -> one entry per matching name (glob patterns; later keys win)."""
+    out: dict[str, float] = {}
+    for key, value in (values or {}).items():
+        matches = [n for n in names if fnmatch.fnmatchcase(n, key)]
+        if not matches:
+            raise ConfigError(f"{what}: {key!r} matches no parameter; parameters: {', '.join(names)}")
+        try:
+            number = float(value)
+        except (TypeError, ValueError):
+            raise ConfigError(f"{what} {key}: {value!r} is not a number") from None
+        if not math.isfinite(number):
+            raise ConfigError(f"{what} {key}: must be finite, got {value!r}")
+        out.update(dict.fromkeys(matches, number))
+    return out
+
+
+# ----------------------------------------------------------------------------------------------
+# MJCF examples
+# ----------------------------------------------------------------------------------------------
+
+_SYSTEM_KEYS = ("joints", "lock", "actuation", "contacts", "limits", "frictionloss", "keyframe")
+_TASK_KEYS = ("point", "kind", "radius", "period", "plane", "center", "axes", "orientation", "alpha",
+              "beta", "kinematics", "reference", "target")
+
+
+def mjcf_example(path: str, *, name: str | None = None, system_options: Mapping[str, Any] | None = None,
+                 q0: Sequence[float] | None = None, qd0: Sequence[float] | None = None,
+                 task: Mapping[str, Any] | Constraint | None = None, nominal: Mapping[str, float] | None = None,
+                 actual: Mapping[str, float] | None = None, actual_factor: Mapping[str, float] | None = None,
+                 spread: Mapping[str, float] | None = None, controller: str = "matrix-smc",
+                 gains: Mapping[str, Mapping[str, float]] | None = None,
+                 t1: float = 2.0, dt: float | None = None, rtol: float | None = 1e-6,
+                 atol: float | None = 1e-9, description: str = "", source: str | None = None) -> SystemExample:
+    """An MJCF robot as an example (what ``smcjax run arm.xml`` simulates).
+
+    * ``system_options``: :meth:`MjcfSystem.from_model`'s options (joints, lock, actuation,
+      contacts, limits, frictionloss, keyframe); ``q0``/``qd0``: the initial state (default: the
+      keyframe ``home`` or ``qpos0``, at rest).
+    * ``task``: a :class:`~smcjax.model.constraints.Constraint`, or a table (:func:`task_constraint`);
+      default: the end effector draws a circle through its start (:func:`default_circle`).
+    * ``nominal``/``actual``/``spread``: parameter values and relative spreads, keys may be glob
+      patterns (``"mass:*"``); ``actual_factor``: the actual values as multiples of the nominal ones
+      (applied before ``actual``).  Default actual system (neither given): every mass +20 %;
+      default spread: ±20 % on masses and damping.
+    * ``gains``: per controller; matrix-smc's defaults come from :func:`matrix_smc_gains`.
+    * ``source``: the SYSTEM spec that reproduces the example (default: the MJCF path).
+    * Stepping: adaptive (``rtol`` 1e-6, ``atol`` 1e-9) by default, so that ``smcjax sweep`` uses
+      the diffrax path (``simulate_batch(method="diffrax")``).
+    """
+    name = name or os.path.splitext(os.path.basename(path))[0]
+    _check_name(name)
+    options = dict(system_options or {})
+    bad = sorted(set(options) - set(_SYSTEM_KEYS))
+    if bad:
+        raise ConfigError(f"{path}: unknown system option(s) {', '.join(bad)}; allowed: {', '.join(_SYSTEM_KEYS)}")
+    joints = options.pop("joints", None)
+    base = MjcfSystem.from_xml(path, joints, q0=q0, **options)
+    q0_ = base.q0
+    qd0_ = jnp.zeros(base.n) if qd0 is None else jnp.asarray(qd0, dtype=float)
+    if qd0_.shape != (base.n,):
+        raise ConfigError(f"{path}: qd0 must hold {base.n} values (one per joint: {', '.join(base.joint_names)})")
+    constraint = task if isinstance(task, Constraint) else task_constraint(base, task, q0_)
+    names = base.parameter_names
+    nom = {**base.parameters(), **expand_patterns(nominal, names, "nominal")}
+    if actual is None and actual_factor is None:
+        act = {**nom, **{k: v * (1 + DEFAULT_MASS_ERROR) for k, v in nom.items() if k.startswith("mass:")}}
+    else:
+        factors = expand_patterns(actual_factor, names, "actual_factor")
+        act = {**{k: v * factors.get(k, 1.0) for k, v in nom.items()}, **expand_patterns(actual, names, "actual")}
+    spread_ = expand_patterns(DEFAULT_MJCF_SPREAD if spread is None else spread, names, "spread")
+
+    q0_np, qd0_np = np.asarray(q0_), np.asarray(qd0_)
+
+    def build(nominal_values, actual_values) -> TrackingProblem:
+        # q0 made here, like the paper's examples: under a trace (jit, vmap, eval_shape) it is then a
+        # tracer too, and TrackingProblem skips its concrete-value checks instead of failing in them
+        return TrackingProblem(nominal=base.with_parameters(nominal_values),
+                               actual=base.with_parameters(actual_values), constraint=constraint,
+                               q0=jnp.asarray(q0_np), qd0=jnp.asarray(qd0_np))
+
+    all_gains = {k: dict(v) for k, v in (gains or {}).items()}
+    gains_from = {k: "study file" for k in all_gains}
+    if controller == "matrix-smc" and "matrix-smc" not in all_gains:
+        all_gains["matrix-smc"] = matrix_smc_gains(build, nom, spread_)
+        gains_from["matrix-smc"] = MATRIX_SMC_GAINS_SOURCE
+    unit = "rad" if all(_is_hinge(base, j) for j in base.joint_ids) else ""
+    return make_example(
+        name, build, nom, act, gains=all_gains, default_controller=controller, coordinates=base.joint_names,
+        unit=unit, t1=t1, dt=dt, rtol=rtol, atol=atol, spread=spread_, gains_source=gains_from, section="MJCF",
+        source=source or os.path.abspath(path), description=description or base.describe())
+
+
+def _is_hinge(system: MjcfSystem, j: int) -> bool:
+    return int(np.asarray(system.model.jnt_type)[j]) == HINGE
+
+
+def task_constraint(system: MjcfSystem, task: Mapping[str, Any] | None, q0) -> Constraint:
+    """A task-space requirement from a table (a study file's ``[task]``).
+
+    * ``point``: site or body (default: :func:`~smcjax.systems.task_space.end_effector`);
+    * ``kind = "circle"`` (default): ``radius`` (m), ``period`` (s, default 2), optional ``plane``
+      = [u, v] and ``center`` (default: the circle passes through the start);
+      ``kind = "hold"``: keep the start position (or ``target = [x, y, z]``);
+      ``kind = "function"``: ``reference = "package.module:function"``, r(t) -> (3,);
+    * ``axes``: "xyz", "xz", ... (default: from the rank of ∂p/∂q at q0, see ``default_circle``);
+    * ``orientation = "hold"``: also keep the start orientation (3 more rows);
+    * ``alpha``, ``beta``: Eq. (10)'s gains (default 20, 100); ``kinematics``: "chain" or "mjx".
+    """
+    task = dict(task or {})
+    bad = sorted(set(task) - set(_TASK_KEYS))
+    if bad:
+        raise ConfigError(f"[task]: unknown key(s) {', '.join(bad)}; allowed: {', '.join(_TASK_KEYS)}")
+    point = task.get("point") or end_effector(system)
+    kind = task.get("kind", "circle")
+    pose = KinematicChain.of(system, point)
+    p0, R0 = (np.asarray(x) for x in pose(q0))
+    axes = task.get("axes")
+    if kind == "circle":
+        circle, default_axes = default_circle(system, point, q0, radius=task.get("radius"),
+                                              period=float(task.get("period", 2.0)), plane=task.get("plane"))
+        if task.get("center") is not None:
+            circle = Circle(center=np.asarray(task["center"], dtype=float), radius=circle.radius,
+                            period=circle.period, u=circle.u, v=circle.v)
+        reference = circle
+    elif kind == "hold":
+        reference = FixedPoint(np.asarray(task.get("target", p0), dtype=float))
+        default_axes = "xyz"
+    elif kind == "function":
+        if not isinstance(task.get("reference"), str) or not _MODULE_SPEC.match(task["reference"]):
+            raise ConfigError("[task] kind = 'function' needs reference = 'package.module:function'")
+        reference = _import_attribute(task["reference"])
+        default_axes = "xyz"
+    else:
+        raise ConfigError(f"[task] kind must be one of circle, hold, function; got {kind!r}")
+    orientation = task.get("orientation")
+    if orientation not in (None, "hold"):
+        raise ConfigError(f"[task] orientation must be 'hold' (keep the start orientation) or absent, "
+                          f"got {orientation!r}")
+    return task_space_constraint(
+        system, point, reference, axes=default_axes if axes is None else axes,
+        orientation=None if orientation is None else FixedRotation(R0), alpha=float(task.get("alpha", 20.0)),
+        beta=float(task.get("beta", 100.0)), kinematics=task.get("kinematics", "chain"))
+
+
+def _import_attribute(spec: str):
+    module_name, _, attribute = spec.partition(":")
+    try:
+        obj: Any = importlib.import_module(module_name)
+        for part in attribute.split("."):
+            obj = getattr(obj, part)
+    except (ImportError, AttributeError) as err:
+        raise ConfigError(f"{spec}: cannot import it ({err})") from None
+    return obj
+
+
+MATRIX_SMC_GAINS_SOURCE = ("smcjax choice: λ_M = 1.5 λ_max(M_a(q0)) with masses and armature at the spread's "
+                           "upper bound (Eq. (41)); Γ = 2 max ‖δq̈(q0)‖∞ over the spread's two extreme draws "
+                           "(Eqs. (20)-(21)), at least 1; B = 10, K = 5, ε = 0.05, η = 0")
+
+
+def matrix_smc_gains(build, nominal: Mapping[str, float], spread: Mapping[str, float]) -> dict[str, float]:
+    """Default matrix-SMC gains of an MJCF example (:data:`MATRIX_SMC_GAINS_SOURCE`)."""
+    up = {k: v * (1 + spread.get(k, 0.0)) for k, v in nominal.items()}
+    down = {k: v * (1 - spread.get(k, 0.0)) for k, v in nominal.items()}
+    heavy = {k: (up[k] if k.startswith(("mass:", "armature:")) else v) for k, v in nominal.items()}
+    problem = build(nominal, heavy)
+    q0, qd0, t0 = problem.q0, problem.qd0, problem.t0
+    lam = float(np.linalg.eigvalsh(np.asarray(problem.actual.mass_matrix(q0, t0))).max())
+    worst = max(float(_uncertainty_norm(build(nominal, draw), q0, qd0, t0)) for draw in (up, down))
+    gamma = max(1.0, float(f"{2.0 * worst:.2g}"))
+    return {"b": 10.0, "k": 5.0, "gamma": gamma, "eps": 0.05, "lambda_max": float(f"{1.5 * lam:.3g}"), "eta": 0.0}
+
+
+@eqx.filter_jit
+def _uncertainty_norm(problem: TrackingProblem, q, qd, t):
+    """‖δq̈‖∞ of Eq. (20) at (q, q̇, t) on the nominal path (q_c = q)."""
+    nom, act = problem.nominal, problem.actual
+    Qc = reference_control_force(nom, problem.constraint, q, qd, t)
+    dM_inv = act.inverse_mass_matrix(q, t) - nom.inverse_mass_matrix(q, t)
+    return jnp.max(jnp.abs(act.acceleration(q, qd, t) - nom.acceleration(q, qd, t) + dM_inv @ Qc))
+
+
+# ----------------------------------------------------------------------------------------------
+# study files (TOML)
+# ----------------------------------------------------------------------------------------------
+
+_STUDY_KEYS = ("name", "description", "system", "initial", "task", "nominal", "actual", "actual_factor",
+               "spread", "controller", "simulation")
+_SIMULATION_KEYS = ("t1", "dt", "rtol", "atol")
+
+
+def load_study(path: str) -> SystemExample:
+    """A study file (TOML) as an example.  Every table is optional except ``[system]``'s ``mjcf``::
+
+        name = "arm-circle"                  # default: the file name
+        description = "..."
+        [system]
+        mjcf = "arm.xml"                     # relative to this file, or "package:path/arm.xml"
+        joints = ["shoulder", "elbow"]       # and lock, actuation, contacts, limits, frictionloss, keyframe
+        [initial]
+        q0 = [-0.3, 1.2]                     # qd0 = [...] (default: at rest)
+        [task]                               # see task_constraint
+        point = "hand"
+        radius = 0.1
+        period = 2.0
+        [nominal]                            # parameter overrides; glob patterns allowed
+        [actual_factor]                      # the single actual draw, as factors (default: masses x 1.2)
+        "mass:*" = 1.2
+        [actual]                             # or as absolute values (applied after the factors)
+        "mass:upper_arm" = 1.3
+        [spread]                             # default --spread of sweep/tune (relative half-widths)
+        "mass:*" = 0.2
+        [controller]
+        default = "matrix-smc"
+        [controller.gains.matrix-smc]        # default: matrix_smc_gains
+        b = 10.0
+        [simulation]
+        t1 = 1.0                             # rtol, atol (adaptive, default 1e-6, 1e-9) or dt (fixed)
+
+    Unknown tables or keys are refused (a typo never passes silently).
+    """
+    try:
+        with open(path, "rb") as f:
+            data = tomllib.load(f)
+    except (OSError, tomllib.TOMLDecodeError) as err:
+        raise ConfigError(f"study file {path}: cannot read it ({err})") from None
+    label = f"study file {path}"
+    _check_keys(label, data, _STUDY_KEYS)
+    system = dict(_table(label, data, "system"))
+    mjcf = system.pop("mjcf", None)
+    if not isinstance(mjcf, str):
+        raise ConfigError(f"{label}: [system] needs mjcf = \"path/to/model.xml\"")
+    m = _PACKAGE_FILE.match(mjcf)
+    folder = os.path.dirname(os.path.abspath(path))
+    mjcf_path = package_file(m.group(1), m.group(2)) if m and not os.path.exists(
+        os.path.join(folder, mjcf)) else os.path.join(folder, mjcf)
+    initial = _table(label, data, "initial")
+    _check_keys(f"{label} [initial]", initial, ("q0", "qd0"))
+    controller = dict(_table(label, data, "controller"))
+    _check_keys(f"{label} [controller]", controller, ("default", "gains"))
+    simulation = _table(label, data, "simulation")
+    _check_keys(f"{label} [simulation]", simulation, _SIMULATION_KEYS)
+    stepping = _stepping(label, simulation)
+    return mjcf_example(
+        mjcf_path, name=data.get("name") or os.path.splitext(os.path.basename(path))[0], system_options=system,
+        q0=initial.get("q0"), qd0=initial.get("qd0"), task=_table(label, data, "task"),
+        nominal=_table(label, data, "nominal"), actual=data.get("actual"), actual_factor=data.get("actual_factor"),
+        spread=data.get("spread"),
+        controller=controller.get("default", "matrix-smc"), gains=controller.get("gains"),
+        t1=float(simulation.get("t1", 2.0)), description=str(data.get("description", "")),
+        source=os.path.abspath(path), **stepping)
+
+
+def _stepping(label: str, simulation: Mapping) -> dict:
+    if "dt" in simulation and not {"rtol", "atol"} & set(simulation):
+        return dict(dt=float(simulation["dt"]), rtol=None, atol=None)
+    if ("rtol" in simulation) != ("atol" in simulation):
+        raise ConfigError(f"{label} [simulation]: give both rtol and atol, or dt alone")
+    return dict(dt=simulation.get("dt"), rtol=float(simulation.get("rtol", 1e-6)),
+                atol=float(simulation.get("atol", 1e-9)))
+
+
+def _table(label: str, data: Mapping, key: str) -> Mapping:
+    value = data.get(key, {})
+    if not isinstance(value, Mapping):
+        raise ConfigError(f"{label}: {key} must be a table ([{key}]), got {type(value).__name__}")
+    return value
+
+
+def _check_keys(label: str, table: Mapping, allowed: Sequence[str]) -> None:
+    bad = sorted(set(table) - set(allowed))
+    if bad:
+        raise ConfigError(f"{label}: unknown key(s) {', '.join(bad)}; allowed: {', '.join(allowed)}")
+
+
+def resolved_examples() -> dict[str, PaperExample]:
+    """The paper's examples and every example resolved so far, by name."""
+    return {**PAPER_EXAMPLES, **_RESOLVED}
+
+
+__all__ = ["DEFAULT_MASS_ERROR", "DEFAULT_MJCF_SPREAD", "EXAMPLE_ATTRIBUTES", "MATRIX_SMC_GAINS_SOURCE",
+           "SystemExample", "check_example", "example_from_module", "expand_patterns", "load_study",
+           "make_example", "matrix_smc_gains", "mjcf_example", "package_file", "resolve_system",
+           "resolved_examples", "task_constraint"]
