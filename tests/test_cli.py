@@ -54,7 +54,8 @@ def test_run_gain_and_actual_overrides(tmp_path):
         (["run", "spherical-pendulum", "--gain", "eps"], "expects KEY=VALUE"),
         (["run", "spherical-pendulum", "--solver", "rk99"], "unknown solver"),
         (["run", "spherical-pendulum", "--controller", "lqr"], "invalid choice"),
-        (["run", "pendulum"], "invalid choice"),
+        (["run", "pendulum"], "unknown system 'pendulum'; give one of: spherical-pendulum, triple-pendulum"),
+        (["run", "no-such-arm.xml"], "SYSTEM 'no-such-arm.xml': no such file"),
     ],
 )
 def test_unknown_names_are_errors(argv, message, capsys):

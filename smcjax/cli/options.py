@@ -24,8 +24,8 @@ from smcjax.closedloop.simulate import ADAPTIVE_MAX_STEPS
 from smcjax.closedloop.stability import StabilityReport, check_step
 from smcjax.control.controllers import CONTROLLERS, make_controller
 from smcjax.errors import ConfigError
-from smcjax.studies.uncertainty import DEFAULT_SPREADS, UncertaintySet
-from smcjax.systems import PAPER_EXAMPLES, get_example
+from smcjax.studies.uncertainty import UncertaintySet, default_spread
+from smcjax.systems import PAPER_EXAMPLES, resolve_system
 
 
 def parse_key_values(pairs: Sequence[str] | None, option: str) -> dict[str, float]:
@@ -99,9 +99,11 @@ def as_option_names(message: str) -> str:
 
 
 def add_problem_options(p: argparse.ArgumentParser, *, with_controller: bool = True) -> None:
-    """Options shared by every subcommand that simulates a paper system."""
-    p.add_argument("system", choices=list(PAPER_EXAMPLES), metavar="SYSTEM",
-                   help=f"one of: {', '.join(PAPER_EXAMPLES)}")
+    """Options shared by every subcommand that simulates a system."""
+    # resolved by resolve_run_settings (after float64 is on: MJX models take the width in force)
+    p.add_argument("system", metavar="SYSTEM",
+                   help=f"one of: {', '.join(PAPER_EXAMPLES)}; or an MJCF file (.xml), package:path/model.xml, "
+                        "a study file (.toml) or package.module:attribute (README: Your own robot)")
     if with_controller:
         p.add_argument("--controller", choices=list(CONTROLLERS), metavar="NAME", default=None,
                        help=f"one of: {', '.join(CONTROLLERS)} (default: the paper's for SYSTEM)")
@@ -132,7 +134,7 @@ def resolve_run_settings(args) -> dict:
     ``settings`` (the one :class:`SolverSettings`) and ``sim`` (= ``settings.simulate_kwargs()``,
     for callers not yet converted); ``stability_forced`` when ``--force`` overrode the guard.
     """
-    ex = get_example(args.system)
+    ex = resolve_system(args.system)
     name = getattr(args, "controller", None) or ex.default_controller
     gains = {**ex.gains.get(name, {}), **parse_key_values(getattr(args, "gain", []), "--gain")}
     actual = parse_key_values(args.actual, "--actual")
@@ -277,7 +279,7 @@ def stability_guard(args, settings: dict) -> StabilityReport | None:
     # angle coordinates: M_a(q) changes along the motion, so take the worst case over the torus
     configurations = "angles" if getattr(ex, "unit", None) == "rad" else None
     if getattr(args, "draws", None) is not None:
-        spread = parse_key_values(getattr(args, "spread", []), "--spread") or DEFAULT_SPREADS.get(ex.name, {})
+        spread = parse_key_values(getattr(args, "spread", []), "--spread") or default_spread(ex)
         center = {**ex.nominal_params, **parse_key_values(args.actual, "--actual")}
         uset = UncertaintySet(ex.actual_keys, center, spread, getattr(args, "dist", "uniform"))
         bounds = uset.bounds()

@@ -10,7 +10,7 @@ from smcjax.errors import ConfigError
 from smcjax.plots.tuning import save_tuning_figures
 from smcjax.studies.tune import LOSS_TERMS, TRAINING_DEFAULTS, LossSpec
 from smcjax.studies.tuning_run import heldout_settings, tune_and_evaluate
-from smcjax.systems import get_example
+from smcjax.systems import resolve_system
 
 
 def parse_loss_option(items: Sequence[str] | None) -> dict[str, float]:
@@ -143,7 +143,7 @@ def _names(text: str | None) -> tuple[str, ...]:
 
 def tune_command(args) -> int:
     """``smcjax tune``: tune on training draws, judge on held-out draws, write ``--out``."""
-    ex = get_example(args.system)
+    ex = resolve_system(args.system)
     name = args.controller or ex.default_controller
     training = training_settings(args, ex)
     if args.max_s_gain is None:

@@ -22,8 +22,8 @@ from smcjax.closedloop.metrics import METRIC_INFO
 from smcjax.closedloop.settings import SolverSettings
 from smcjax.control.controllers import Controller, make_controller
 from smcjax.errors import ConfigError
-from smcjax.studies.uncertainty import DEFAULT_SPREADS, UncertaintySet, check_seed
-from smcjax.systems import PaperExample, get_example
+from smcjax.studies.uncertainty import UncertaintySet, check_seed, default_spread
+from smcjax.systems import PaperExample, resolve_system
 
 #: version of the sweep folder's layout; /2: chunks sized from the work (:class:`ChunkLayout`),
 #: chunk files carrying the configuration hash, their index and a checksum of their arrays
@@ -182,7 +182,7 @@ def resolve_draws(ex, *, draws, spread, dist, fixed, params):
         return UncertaintySet(names, center, {}, dist), table, len(table[names[0]])
     if draws is None:
         raise ConfigError("give the number of draws (--draws N)")
-    spread = DEFAULT_SPREADS.get(ex.name, {}) if spread is None else spread
+    spread = default_spread(ex) if spread is None else spread
     return UncertaintySet(names, center, spread, dist), None, draws
 
 
@@ -218,7 +218,7 @@ def make_setup(example, controller=None, gains=None, *, draws=None, spread=None,
 
     ``solver_options``: ``t1, dt, rtol, atol, solver, max_steps`` (or one ``settings``).
     """
-    ex = get_example(example) if isinstance(example, str) else example
+    ex = resolve_system(example) if isinstance(example, str) else example
     name = controller or ex.default_controller
     all_gains = {**ex.gains.get(name, {}), **dict(gains or {})}
     ctrl = make_controller(name, all_gains)

@@ -83,9 +83,9 @@ from smcjax.batch import example_builder, simulate_batch
 from smcjax.closedloop.settings import SolverSettings
 from smcjax.control.controllers import controller_gain_keys, make_controller
 from smcjax.errors import ConfigError
-from smcjax.studies.uncertainty import DEFAULT_SPREADS, UncertaintySet, check_seed
+from smcjax.studies.uncertainty import DEFAULT_SPREADS, UncertaintySet, check_seed, default_spread
 from smcjax.studies.worst_case_search import ParameterBox, ascend, objective_for
-from smcjax.systems import get_example
+from smcjax.systems import resolve_system
 
 #: Gains tuned by default for each controller (the issue's B, K, η, ε).
 DEFAULT_TUNED: dict[str, tuple[str, ...]] = {
@@ -141,13 +141,13 @@ def sample_draws(system: str, n: int, seed: int, spread: Mapping[str, float] | N
     The same draws as ``smcjax sweep SYSTEM --draws n --seed seed`` (uniform, default spreads):
     :class:`smcjax.studies.uncertainty.UncertaintySet` draw i depends on (seed, i, j) only.
     """
-    ex = get_example(system)
+    ex = resolve_system(system)
     if n < 1:
         raise ConfigError(f"sample_draws: n (the number of draws) must be >= 1, got {n}")
     uset = UncertaintySet(
         names=ex.actual_keys,
         center=dict(ex.nominal_params if nominal is None else nominal),
-        spread=dict(DRAW_SPREAD.get(ex.name, {}) if spread is None else spread),
+        spread=dict(default_spread(ex) if spread is None else spread),
         dist="uniform",
     )
     draws = uset.sample(check_seed(seed), np.arange(n))
@@ -360,7 +360,7 @@ def make_batch_loss(system: str, param: GainParametrisation, spec: LossSpec, sca
 
     Not jitted; wrap with ``jax.jit(jax.value_and_grad(loss, has_aux=True))``.
     """
-    build = example_builder(get_example(system))
+    build = example_builder(resolve_system(system))
     sim_kwargs = dict(sim_kwargs)
 
     def loss(theta, draws):
@@ -375,7 +375,7 @@ def make_batch_loss(system: str, param: GainParametrisation, spec: LossSpec, sca
 
 def reference_scales(system: str, controller_name: str, gains, draws, sim_kwargs) -> dict:
     """Batch means of the loss terms for ``gains`` (the normalisation; also 'before' numbers)."""
-    res = _simulate_draws(example_builder(get_example(system)), draws,
+    res = _simulate_draws(example_builder(resolve_system(system)), draws,
                           make_controller(controller_name, gains), **sim_kwargs)
     if bool(jnp.any(res.diverged)):
         raise ConfigError("tune: the initial gains diverge on some training draws; "
@@ -565,7 +565,7 @@ def tune(
     adversarial points per outer step (module docstring, :class:`WorstCaseAdversary`); the
     returned gains are then the last accepted step's.
     """
-    ex = get_example(system)
+    ex = resolve_system(system)
     name = controller_name or ex.default_controller
     spec = LossSpec() if loss is None else loss
     tuned = tuple(DEFAULT_TUNED.get(name, ()) if tuned is None else tuned)
@@ -611,7 +611,7 @@ def tune(
 def evaluate(system: str, controller_name: str, gains: Mapping, draws, *, save_ts=None,
              **sim_kwargs):
     """Forward-only batch simulation for held-out evaluation: (per-draw terms, result)."""
-    res = _simulate_draws(example_builder(get_example(system)), draws,
+    res = _simulate_draws(example_builder(resolve_system(system)), draws,
                           make_controller(controller_name, dict(gains)), save_ts=save_ts,
                           **sim_kwargs)
     return {k: np.asarray(v) for k, v in per_draw_terms(res.metrics).items()}, res

@@ -41,7 +41,7 @@ from smcjax.studies.tune import (
     tune,
 )
 from smcjax.studies.worst_case_search import worst_case
-from smcjax.systems import get_example
+from smcjax.systems import resolve_system
 
 
 def heldout_settings(example, t1=None, dt=None, rtol=None, atol=None, solver=None,
@@ -128,7 +128,8 @@ def _fresh_worst_case(ex, name: str, candidates: Mapping[str, Mapping], sim: Sol
 
 def _tuning_report(ex, name: str, res: TuningResult, tune_wall: float, paper: dict, heldout: dict) -> dict:
     """The ``tuning.json`` content (``heldout``: draws, seed, sim, scales, params, evaluations)."""
-    run_cmd = gains_command(ex.name, name, res.gains)
+    # a user's system is named on the command line by the spec that reproduces it (study file, MJCF, module)
+    run_cmd = gains_command(getattr(ex, "source", "") or ex.name, name, res.gains)
     sweep_cmd = None if run_cmd is None else (
         run_cmd.replace("smcjax run", "smcjax sweep", 1) + f" --draws 1000 --seed {heldout['seed']}")
     return {
@@ -163,7 +164,7 @@ def tune_and_evaluate(system: str, controller_name: str | None = None, *, out: s
     line passes :func:`smcjax.plots.tuning.save_tuning_figures`).  ``robust="worst-case"`` (a
     :func:`tune` keyword) adds a fresh worst-case search on the held-out set-up (module docstring).
     """
-    ex = get_example(system)
+    ex = resolve_system(system)
     name = controller_name or ex.default_controller
     heldout_seed = seed + 1000 if heldout_seed is None else heldout_seed
     if heldout_seed == seed:

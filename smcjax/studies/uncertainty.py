@@ -36,6 +36,12 @@ DEFAULT_SPREADS: dict[str, dict[str, float]] = {
 MAX_SEED = 2**31 - 1
 
 
+def default_spread(example) -> dict[str, float]:
+    """The spread a sweep/tuning draws from when none is given: :data:`DEFAULT_SPREADS` for the
+    paper's systems, else the example's own ``default_spread`` (e.g. an MJCF or study-file system)."""
+    return dict(DEFAULT_SPREADS.get(example.name) or getattr(example, "default_spread", None) or {})
+
+
 def check_seed(seed) -> int:
     if isinstance(seed, bool) or int(seed) != seed or not 0 <= int(seed) <= MAX_SEED:
         raise ConfigError(f"seed must be an integer in [0, {MAX_SEED}], got {seed!r}")
@@ -141,5 +147,5 @@ def standard_draws(seed: int, indices, n_params: int, dist: str) -> np.ndarray:
     raise ConfigError(f"dist must be one of {', '.join(DISTRIBUTIONS)}, got {dist!r}")
 
 
-__all__ = ["DEFAULT_SPREADS", "DISTRIBUTIONS", "NORMAL_TRUNCATION", "UncertaintySet",
+__all__ = ["DEFAULT_SPREADS", "DISTRIBUTIONS", "default_spread", "NORMAL_TRUNCATION", "UncertaintySet",
            "standard_draws", "unit_uniforms"]
