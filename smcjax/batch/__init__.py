@@ -1,11 +1,17 @@
 """Layer 4 — many closed loops in one compiled computation (the sweep and tuning engine).
 
 ``simulate_batch`` dispatches to ``jax.vmap`` of :func:`smcjax.closedloop.simulate` or to the
-batched kernels; the jaxpr rewriting that makes the fixed-step kernel fast is fenced in
-:mod:`smcjax.batch._lowering` (see its README).
+batched kernels (fixed-step :mod:`~smcjax.batch.fixed_step`; per-draw adaptive steps with
+explicit pairs or Rosenbrock methods :mod:`~smcjax.batch.adaptive`); the jaxpr rewriting that
+makes the fixed-step kernel fast is fenced in :mod:`smcjax.batch._lowering` (see its README).
 """
 
+from smcjax.batch.adaptive import ADAPTIVE_METHODS as ADAPTIVE_METHODS
+from smcjax.batch.adaptive import choose_method as choose_method
+from smcjax.batch.adaptive import simulate_adaptive_batch as simulate_adaptive_batch
+from smcjax.batch.adaptive import simulate_adaptive_batch_from_params as simulate_adaptive_batch_from_params
 from smcjax.batch.dispatch import METHODS as METHODS
+from smcjax.batch.dispatch import adaptive_eligible as adaptive_eligible
 from smcjax.batch.dispatch import example_builder as example_builder
 from smcjax.batch.dispatch import fixed_step_eligible as fixed_step_eligible
 from smcjax.batch.dispatch import simulate_batch as simulate_batch
