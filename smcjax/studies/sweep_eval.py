@@ -45,6 +45,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from smcjax.batch import example_builder, simulate_batch
+from smcjax.batch.adaptive import ADAPTIVE_METHODS, choose_method
 from smcjax.closedloop.metrics import METRIC_INFO
 from smcjax.closedloop.settings import SolverSettings
 from smcjax.errors import ConfigError
@@ -159,6 +160,28 @@ def _store_program(path: str, exported) -> str:
     return "stored"
 
 
+def integration_method(example, controller, kw: dict, method: str | None, saves: bool) -> dict:
+    """The batch engine of a sweep, and why (recorded in the sweep's timing metadata).
+
+    ``method``: ``None``/``"auto"`` — an adaptive request (rtol/atol) without saved trajectories
+    goes to the per-draw adaptive kernel with the method :func:`smcjax.batch.adaptive.choose_method`
+    picks from the step-stability guard on the nominal draw (Rosenbrock Rodas5P for stiff gains,
+    else the explicit pair); fixed steps go to the fixed-step kernel.  A kernel method name
+    (``"rodas5p"``, ``"dopri5"``, ...) forces the adaptive kernel with that method; ``"diffrax"``,
+    ``"fixed-step"``, ``"adaptive"`` are passed to ``simulate_batch`` unchanged.
+    """
+    if method in ADAPTIVE_METHODS and method != "auto":
+        return {"method": method, "reason": f"{method}: given by --method",
+                "simulate_batch": {"method": "adaptive", "adaptive_method": method}}
+    if method not in (None, "auto"):
+        return {"method": method, "reason": f"{method}: given by --method", "simulate_batch": {"method": method}}
+    if kw.get("rtol") is None or saves:
+        why = "fixed step" if kw.get("rtol") is None else "saved trajectories need diffrax"
+        return {"method": "auto", "reason": f"simulate_batch auto routing ({why})", "simulate_batch": {}}
+    name, reason = choose_method(example.problem(), controller, kw["t1"], kw["rtol"], kw["atol"])
+    return {"method": name, "reason": reason, "simulate_batch": {"method": "adaptive", "adaptive_method": name}}
+
+
 class ChunkEvaluator:
     """One compiled computation for a chunk of up to ``chunk`` draws, sharded over ``jax.local_devices()``.
 
@@ -190,8 +213,8 @@ class ChunkEvaluator:
         t1 = kw["t1"]
         if save_ts is not None:
             kw["save_ts"] = save_ts
-        if method is not None:
-            kw["method"] = method
+        self.integration = integration_method(example, controller, kw, method, save_ts is not None)
+        kw.update(self.integration["simulate_batch"])
 
         def local(p):
             res = simulate_batch(build, p, controller, **kw)
@@ -331,11 +354,13 @@ class _Timer:
     chunk_run_s: list = dataclasses.field(default_factory=list)
     devices: list = dataclasses.field(default_factory=list)
     program_cache: str | None = None
+    integration: dict | None = None
 
     def add(self, ev: ChunkEvaluator, compiled_now: bool, draws: int) -> None:
         if compiled_now:
             self.compile_s = ev.compile_s
             self.program_cache = ev.program_cache
+        self.integration = {k: v for k, v in ev.integration.items() if k != "simulate_batch"}
         self.chunk_run_s.append(ev.last_run_s)
         self.run_s += ev.last_run_s
         self.chunks += 1
@@ -349,6 +374,7 @@ class _Timer:
             "draws_per_s": (self.draws / self.run_s) if self.draws and self.run_s > 0 else None,
             "chunk_run_s": self.chunk_run_s, "devices": self.devices, "padded_chunk": self.padded,
             "lanes_computed": self.chunks * self.padded, "program_cache": self.program_cache,
+            "integration": self.integration,
         }
 
 
