@@ -222,6 +222,9 @@ def check_run_length(args, settings: dict) -> float | None:
     """
     solver_settings: SolverSettings = settings["settings"]
     force = getattr(args, "force", False)
+    if solver_settings.adaptive and getattr(args, "draws", None) is not None and \
+            getattr(args, "method", None) in (None, "auto", "rodas5p", "rodas4", "ros3p"):
+        return None  # a sweep picks a Rosenbrock method for stiff loops (choose_method): no explicit-step bound
     if solver_settings.adaptive:
         est = _adaptive_steps(settings)
         if est is None:
