@@ -1,7 +1,7 @@
 """The fixed-step batched kernel (smcjax.batch.fixed_step) against the diffrax path (jax.vmap of simulate).
 
 Tolerance: both paths apply the same Butcher tableau on the same grid; they differ only in
-floating-point association (stage sums, t_k = t₀ + k h vs diffrax's accumulated t), i.e. a few
+floating-point association (stage sums, the same t_k = t₀ + (t₁ − t₀)k/n), i.e. a few
 ε·|q| ≈ 1e-15 per step on states of size |q| ≈ 3, and the closed loop is contracting so the
 round-off does not grow.  Measured differences are ≤ 1e-9 of each metric's scale (max|e| ≈ 2e-5
 is itself a difference q_c − q of O(1) numbers, hence the scale-relative test).  A real bug —
@@ -119,7 +119,7 @@ def test_triple_pendulum_matrix_smc_matches_diffrax():
 
 
 def test_non_fsal_tableau_clipped_last_step_and_batched_controller():
-    """Heun (not FSAL), a grid whose last step is clipped to t1, super-twisting's own state.
+    """Heun (not FSAL), a dt that does not divide t1 (293 uniform steps), super-twisting's own state.
 
     Super-twisting's sgn(s) is discontinuous: where s crosses 0 a round-off difference can flip
     one sign for one stage, which moves the metrics by up to ~1e-7 of their scale (measured
@@ -138,7 +138,7 @@ def test_non_fsal_tableau_clipped_last_step_and_batched_controller():
     build = example_builder(ex)
     fast = simulate_batch(build, params, ctrl, batch_controller=True, method="fixed-step", **kw)
     ref = simulate_batch(build, params, ctrl, batch_controller=True, method="diffrax", **kw)
-    assert fixed_grid_steps(0.0, 0.0205, 7e-5) == 293  # 292 steps of h, one clipped
+    assert fixed_grid_steps(0.0, 0.0205, 7e-5) == 293  # 293 steps of 0.0205/293 < dt
     np.testing.assert_array_equal(fast.num_steps, ref.num_steps)
     assert_metrics_close(fast, ref, lanes=[0, 1], rtol=1e-6)
     assert fast.final_state.ctrl.shape == (2, 3)
@@ -204,3 +204,28 @@ def test_checkpointed_reverse_mode_equals_plain():
     g_ckpt = jax.grad(loss)(2.0, 7)  # 100 steps = 14 blocks of 7 + 2
     assert np.isfinite(g_plain) and g_plain != 0
     np.testing.assert_allclose(g_ckpt, g_plain, rtol=1e-12)
+
+
+def test_grid_is_uniform_and_shared_when_dt_does_not_divide_t1():
+    """t₁ = 2.5 dt: both paths take n = 3 steps of h = t₁/3 (not dt, dt, dt/2, and not diffrax 0.7's
+    own dt0-then-(t₁/3) grid).  Euler makes the grid visible: a different grid moves the final
+    state by O(h² q̈) ≈ 1e-5, far above the 1e-13 round-off allowed here."""
+    ex = get_example("spherical-pendulum")
+    params = {"m": jnp.array([6.0, 5.5])}
+    ctrl = make_controller("diag-smc", ex.gains["diag-smc"])
+    kw = dict(t1=2.5e-3, dt=1e-3, solver=diffrax.Euler())
+    build = example_builder(ex)
+    fast = simulate_batch(build, params, ctrl, method="fixed-step", **kw)
+    ref = simulate_batch(build, params, ctrl, method="diffrax", **kw)
+    np.testing.assert_array_equal(fast.num_steps, [3, 3])
+    np.testing.assert_array_equal(ref.num_steps, [3, 3])
+    np.testing.assert_allclose(fast.final_state.q, ref.final_state.q, rtol=0, atol=1e-13)
+    np.testing.assert_allclose(fast.final_state.qd, ref.final_state.qd, rtol=0, atol=1e-12)
+    # and the grid is the uniform one: three Euler steps of h = t₁/3 by hand (draw 0)
+    problem = build({"m": params["m"][0]})
+    y, h = initial_state(problem, ctrl), 2.5e-3 / 3
+    for k in range(3):
+        dy = vector_field(k * h, y, (problem, ctrl))
+        y = jax.tree_util.tree_map(lambda a, b: a + h * b, y, dy)
+    for field in ("q", "qd", "qc", "qcd"):
+        np.testing.assert_allclose(getattr(fast.final_state, field)[0], getattr(y, field), rtol=0, atol=1e-12)

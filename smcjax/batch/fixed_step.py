@@ -22,8 +22,10 @@ vectorised step.  It gives the same :class:`~smcjax.closedloop.metrics.Metrics` 
 * the draw axis is laid out for SIMD and processed in cache-sized chunks, and a batch whose
   draws are sharded over several devices (e.g. two host CPU devices) runs on all of them.
 
-The grid is the one ``diffrax.ConstantStepSize`` produces: t_k = t₀ + k h, the last step
-clipped to t₁ (diffrax clips a step that would end within 1e-10 of t₁ in float64).  Each draw is
+The grid is uniform: n = ⌊(t₁ − t₀ − 1e-10)/dt⌋ + 1 steps of h = (t₁ − t₀)/n ≤ dt
+(:func:`~smcjax.closedloop.tableau.fixed_grid_steps`; h = dt when t₁ − t₀ is a multiple of dt), with
+t_k = t₀ + (t₁ − t₀)(k/n) — the grid :func:`~smcjax.closedloop.simulate.simulate` hands
+``diffrax.ConstantStepSize`` (as ``dt0 = h``), so both paths step through the same times.  Each draw is
 an independent lane: a NaN or diverging draw is flagged by ``diverged`` and never touches the
 other lanes (nothing reduces across the draw axis).
 """
@@ -125,9 +127,11 @@ def _lane_step(problem, controller, k, carry, *, tab: Tableau, n, t0, t1, dt, ba
     a fusion barrier between stages (the scalarised body needs it, the vmapped one does not)."""
     dyn, mon, k1 = carry
     dtype = dyn[0].dtype
-    kf = k.astype(dtype)
-    tk = t0 + kf * dt
-    tn = jnp.where(k == n - 1, jnp.asarray(t1, dtype), t0 + (kf + 1) * dt)
+    kf, nf = k.astype(dtype), jnp.asarray(n, dtype)
+    h_grid = (t1 - t0) / n  # the uniform grid of module docstring; h_grid <= dt
+    tk = jnp.where(k == 0, t0, t0 + (t1 - t0) * (kf / nf))
+    tn = jnp.where(k == n - 1, jnp.asarray(t1, dtype),
+                   jnp.where(k == 0, t0 + h_grid, t0 + (t1 - t0) * ((kf + 1) / nf)))
     h = tn - tk
     ks = [k1]
     sig = None

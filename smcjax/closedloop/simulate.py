@@ -176,6 +176,15 @@ class SimulationResult(eqx.Module):
 ADAPTIVE_MAX_STEPS: int = 10_000_000
 
 
+def _uniform_step(t0, t1, dt):
+    """h = (t₁ − t₀)/n, n = ⌊(t₁ − t₀ − 1e-10)/dt⌋ + 1 (:func:`fixed_grid_steps`): diffrax 0.7's
+    ``ConstantStepSize`` takes a first step dt0 and then steps of (t₁ − t₀)/n, so a dt that does
+    not divide t₁ − t₀ would give a non-uniform grid that the fixed-step kernel does not share."""
+    if all(isinstance(x, (int, float)) for x in (t0, t1, dt)):
+        return (t1 - t0) / (math.floor((t1 - t0 - 1e-10) / dt) + 1)
+    return (t1 - t0) / (jnp.floor((t1 - t0 - 1e-10) / dt) + 1)
+
+
 def _default_max_steps(t0, t1, dt, adaptive) -> int:
     if adaptive:
         return ADAPTIVE_MAX_STEPS
@@ -255,6 +264,8 @@ def _simulate(problem, controller, *, t1, dt, solver, rtol, atol, stepsize_contr
         raise ConfigError(f"simulate: need t1 > t0 = {t0}, got t1 = {t1}")
     if max_steps is None:
         max_steps = _default_max_steps(t0, t1, dt, adaptive)
+    if not adaptive:
+        dt = _uniform_step(t0, t1, dt)
     y0 = initial_state(problem, controller)
     args = (problem, controller)
     if save_ts is None:

@@ -55,10 +55,11 @@ def tableau_of(solver) -> Tableau | None:
 
 
 def fixed_grid_steps(t0: float, t1: float, dt: float) -> int:
-    """Number of steps of diffrax's ConstantStepSize grid t_k = t₀ + k h (last step clipped).
+    """Number n = ⌊(t₁ − t₀ − 1e-10)/dt⌋ + 1 of steps of the fixed-step grid.
 
-    diffrax ends the integration at the first t_k > t₁ − 1e-10 (its float64 clipping
-    tolerance), so n = ⌊(t₁ − t₀ − 1e-10)/h⌋ + 1.
+    The grid is uniform, t_k = t₀ + (t₁ − t₀)k/n with h = (t₁ − t₀)/n ≤ dt, in both the
+    fixed-step kernel and :func:`~smcjax.closedloop.simulate.simulate` (which passes diffrax
+    ``dt0 = h``); h = dt when dt divides t₁ − t₀ (up to the 1e-10 tolerance).
     """
     if not dt > 0:
         raise ConfigError(f"fixed-step integration needs dt > 0, got dt = {dt}")
