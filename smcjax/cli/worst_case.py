@@ -43,7 +43,10 @@ def add_cli(subparsers) -> None:
     p.add_argument("--corners", choices=["auto", "yes", "no"], default="auto",
                    help="simulate the 2^d corners too (auto: when 2^d <= 64)")
     p.add_argument("--no-verify", action="store_true", help="skip the reference re-simulation of the worst point")
-    p.add_argument("--method", default="auto", help="simulate_batch method: auto, fixed-step or diffrax")
+    p.add_argument("--method", default="auto",
+                   help="integration engine: auto (the fixed-step kernel for a fixed step, the adaptive kernel with "
+                        "the sweep's method choice for tolerances), fixed-step, adaptive, diffrax, or an adaptive-"
+                        "kernel method (rodas5p, dopri5, ...)")
     p.add_argument("--checkpoint-every", type=int, default=None, metavar="B",
                    help="fixed-step kernel: steps per gradient checkpoint (bounds reverse-mode memory)")
     p.add_argument("--max-steps", type=int, default=None, help="solver step cap per draw")

@@ -40,6 +40,7 @@ import numpy as np
 
 from smcjax._io import write_json
 from smcjax.errors import ConfigError
+from smcjax.studies import sweep_export
 from smcjax.studies.sweep_config import FORMAT, config_differences
 
 CONFIG_FILE = "sweep.json"
@@ -51,7 +52,8 @@ TRAJECTORY_INDEX = -1
 
 @dataclasses.dataclass
 class SweepResult:
-    """Per-draw arrays (N leading), metadata, ``summary.json`` content and saved trajectories."""
+    """Per-draw arrays (N leading), metadata, ``summary.json`` content and saved trajectories;
+    :meth:`to_dataframe` / :meth:`to_xarray` label them for pandas / xarray."""
     arrays: dict[str, np.ndarray]
     metadata: dict
     summary: dict | None
@@ -62,6 +64,18 @@ class SweepResult:
     def params(self) -> dict[str, np.ndarray]:
         """The parameter draws, by name."""
         return {k: self.arrays[f"param_{k}"] for k in self.metadata["config"]["uncertainty"]["names"]}
+
+    def to_dataframe(self):
+        """A pandas ``DataFrame``, one row per draw (index ``draw``): ``param_*``, every metric with one
+        column per coordinate (``max_abs_error[x]``), the flags; units, descriptions and the config in
+        ``df.attrs`` (:func:`smcjax.studies.sweep_export.to_dataframe`; needs ``smcjax[analysis]``)."""
+        return sweep_export.to_dataframe(self.arrays, self.metadata)
+
+    def to_xarray(self):
+        """An xarray ``Dataset`` with dimensions ``draw`` and ``coordinate``, units and long names per
+        variable, the sweep's set-up in its attrs (:func:`smcjax.studies.sweep_export.to_xarray`; needs
+        ``smcjax[analysis]``)."""
+        return sweep_export.to_xarray(self.arrays, self.metadata)
 
 
 def arrays_sha256(arrays: Mapping[str, np.ndarray]) -> str:

@@ -67,6 +67,19 @@ CONFIDENCE_NOTE = {
     "std": "std: population (ddof=0); std_ddof1: sample (ddof=1)",
 }
 PARAM_UNITS = {"m": "kg", "m1": "kg", "m2": "kg", "m3": "kg", "g": "m/s^2", "cd": "-"}
+#: the unit of each metric of METRIC_INFO; "{u}" is the system's coordinate unit (``example.unit``:
+#: m for the spherical pendulum, rad for the triple); e and u are the tracking error of Eq. (17)
+#: and the control (a generalised acceleration), δq̈ of Eq. (20) an acceleration
+METRIC_UNITS: dict[str, str] = {
+    "max_abs_error": "{u}", "max_abs_error_rate": "{u}/s", "control_cost": "{u}/s", "max_abs_control": "{u}/s^2",
+    "total_variation": "{u}/s^2", "integral_squared_error": "{u}^2 s", "final_abs_error": "{u}",
+    "max_uncertainty_inf_norm": "{u}/s^2", "final_constraint_residual": "the constraint's own unit",
+}
+
+
+def metric_unit(name: str, coordinate_unit: str) -> str:
+    """The unit of metric ``name`` for a system whose coordinates are in ``coordinate_unit``."""
+    return METRIC_UNITS[name].format(u=coordinate_unit)
 
 
 def assumption_flags(arrays: Mapping[str, np.ndarray], controller: str, gains: Mapping) -> dict:
@@ -98,14 +111,15 @@ def component_labels(metadata: Mapping) -> dict[str, list[str]]:
 
 
 def _metric_entry(ex, k: str, v: np.ndarray) -> dict:
-    unit, per_coord = METRIC_INFO[k]
+    description, per_coord = METRIC_INFO[k]
     if per_coord:
         components = list(ex.coordinates)
     elif v.ndim == 2:
         components = [f"phi{i + 1}" for i in range(v.shape[1])]
     else:
         components = [k]
-    return {"description": unit, "unit": unit, "components": components, "coordinate_unit": ex.unit}
+    return {"description": description, "unit": metric_unit(k, ex.unit), "components": components,
+            "coordinate_unit": ex.unit}
 
 
 def array_info(ex, arrays: Mapping[str, np.ndarray]) -> dict:
@@ -239,5 +253,6 @@ def print_summary(summary: dict, wall: float | None = None) -> None:
               f"B = {BOOTSTRAP_RESAMPLES}, seed {BOOTSTRAP_SEED}; std: ddof=0, std_ddof1: ddof=1)")
 
 
-__all__ = ["CONFIDENCE_NOTE", "DIAGONAL_TOL", "EXTRA_INFO", "array_info", "assumption_flags", "component_labels",
-           "package_versions", "print_summary", "summarize_sweep", "sweep_metadata"]
+__all__ = ["CONFIDENCE_NOTE", "DIAGONAL_TOL", "EXTRA_INFO", "METRIC_UNITS", "PARAM_UNITS", "array_info",
+           "assumption_flags", "component_labels", "metric_unit", "package_versions", "print_summary",
+           "summarize_sweep", "sweep_metadata"]
