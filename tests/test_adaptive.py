@@ -22,7 +22,17 @@ import numpy as np
 import pytest
 
 from smcjax.batch import adaptive_eligible, example_builder, simulate_batch
-from smcjax.batch.adaptive import DEFAULT_ATOL, DEFAULT_RTOL, choose_method, simulate_adaptive_batch_from_params
+from smcjax.batch.adaptive import (
+    CHECKPOINT_BYTES,
+    DEFAULT_ATOL,
+    DEFAULT_RTOL,
+    MAX_CHECKPOINTS,
+    MIN_CHECKPOINTS,
+    choose_method,
+    default_checkpoints,
+    simulate_adaptive_batch_from_params,
+    state_bytes,
+)
 from smcjax.closedloop.metrics import METRIC_INFO
 from smcjax.closedloop.simulate import STATUS_NAMES
 from smcjax.control.controllers import make_controller
@@ -157,21 +167,37 @@ def test_forward_mode_gradient_matches_finite_differences(sph):
 
 def test_reverse_mode_gradient_equals_forward_mode(sph):
     """jax.grad through the checkpointed, max_steps-bounded loop = the jvp of the same discrete
-    scheme (measured: 1e-12 relative) and central differences (≤ 1e-4, as above)."""
-    def loss(gamma, gradients):
+    scheme (measured: 1e-12 relative) and central differences (≤ 1e-4, as above) — with the default
+    checkpoints (every state stored here) and with 5 (online checkpointing recomputes steps)."""
+    def loss(gamma, gradients, checkpoints=None):
         c = eqx.tree_at(lambda c: c.gamma, sph["ctrl"], gamma)
         r = simulate_adaptive_batch_from_params(sph["build"], sph["params"], c, method="dopri5",
-                                                extrema="steps", gradients=gradients,
+                                                extrema="steps", gradients=gradients, checkpoints=checkpoints,
                                                 **{**KW, "max_steps": 400})
         return jnp.sum(r.metrics.integral_squared_error)
 
     g = sph["ctrl"].gamma
     rev = jax.grad(lambda x: loss(x, "reverse"))(g)
+    few = jax.grad(lambda x: loss(x, "reverse", 5))(g)
     _, fwd = jax.jvp(lambda x: loss(x, "forward"), (g,), (jnp.ones_like(g),))
     np.testing.assert_allclose(float(rev), float(fwd), rtol=1e-9)
+    np.testing.assert_allclose(float(few), float(rev), rtol=1e-12)
     d = 1e-3 * g
     fd = (loss(g + d, "forward") - loss(g - d, "forward")) / (2 * d)
     np.testing.assert_allclose(float(rev), float(fd), rtol=1e-3)
+
+
+def test_default_checkpoints_are_bounded_by_memory():
+    """Reverse mode stores MAX_CHECKPOINTS loop states, fewer where CHECKPOINT_BYTES would not hold
+    them (memory = checkpoints x draws x state bytes), at least MIN_CHECKPOINTS, at most max_steps."""
+    small = {"x": jnp.zeros((8, 100))}  # 6.4 kB per state
+    assert state_bytes(small) == 8 * 100 * 8
+    assert default_checkpoints(small, 10**7) == MAX_CHECKPOINTS
+    assert default_checkpoints(small, 50) == 50
+    mid = {"x": jnp.zeros((1024, 400))}  # 3.3 MB per state
+    assert default_checkpoints(mid, 10**7) == CHECKPOINT_BYTES // (1024 * 400 * 8) < MAX_CHECKPOINTS
+    big = {"x": jnp.zeros((4096, 4000))}  # 131 MB per state
+    assert default_checkpoints(big, 10**7) == MIN_CHECKPOINTS
 
 
 def test_choose_method_reads_the_stability_guard():

@@ -14,16 +14,20 @@ import numpy as np
 import pytest
 
 from smcjax import cli
+from smcjax.batch.dispatch import FORWARD_MODE_MAX_INPUTS, plan_gradients
 from smcjax.control.controllers import make_controller
 from smcjax.errors import ConfigError
 from smcjax.studies.tune import (
     GainParametrisation,
     LossSpec,
+    WorstCaseAdversary,
     combine_loss,
     make_batch_loss,
     reduce_draws,
+    reference_scales,
     s_gain,
     sample_draws,
+    training_plan,
     tune,
 )
 from smcjax.studies.tuning_run import heldout_settings, tune_and_evaluate
@@ -78,6 +82,120 @@ def test_batch_loss_gradient_matches_central_differences(tuned):
     # not a vacuous check: the gradient is far from zero for b and eps
     for name in res.tuned:
         assert abs(res.history[0]["grad"][name]) > 1e-3, name
+
+
+def test_fixed_step_training_runs_on_the_kernel_and_matches_the_diffrax_gradient(tuned):
+    """A fixed-step set-up trains on the fixed-step kernel (reverse mode, its vmapped loop); its
+    gradient is that of the same discrete scheme as the old diffrax path (measured ~1e-12)."""
+    res, spec = tuned
+    eng = res.settings["engine"]
+    assert (eng["engine"], eng["method"], eng["gradients"]) == ("fixed-step", "dopri5", "reverse")
+    assert "fixed step" in eng["reason"]
+    param = GainParametrisation("diag-smc", res.tuned,
+                                {k: v for k, v in res.initial_gains.items() if k not in res.tuned}, CAP)
+    theta0 = param.theta({k: res.initial_gains[k] for k in res.tuned})
+    loss = make_batch_loss(SYSTEM, param, spec, res.scales, sim_kwargs={**SIM, "method": "diffrax"})
+    (value, _), grad = jax.jit(jax.value_and_grad(loss, has_aux=True))(theta0, sample_draws(SYSTEM, 2, 3))
+    assert float(value) == pytest.approx(res.history[0]["loss"], rel=1e-10)
+    for name in res.tuned:
+        assert float(grad[name]) == pytest.approx(res.history[0]["grad"][name], rel=1e-8), name
+
+
+TRIPLE = "triple-pendulum"
+
+
+def test_adaptive_training_gradient_matches_central_differences_without_recompiling(caplog):
+    """The triple pendulum's tolerances go to the adaptive kernel with Rodas5P (stiff), forward mode
+    for 4 gains; dL/dθ == central differences (h = 1e-3 in θ; tight tolerances keep the step-sequence
+    jumps of the adaptive map, O(rtol), below the FD truncation), and new gain values reuse the program."""
+    import logging
+
+    ex = get_example(TRIPLE)
+    tuned = ("b", "k", "eps", "eta")
+    gains = dict(ex.gains["matrix-smc"])
+    param = GainParametrisation("matrix-smc", tuned, {k: v for k, v in gains.items() if k not in tuned})
+    theta0 = param.theta({k: gains[k] for k in tuned})
+    _, plan = training_plan(ex, param.controller(theta0), t1=0.02, rtol=1e-9, atol=1e-12, inputs=4)
+    assert (plan.engine, plan.method, plan.gradients) == ("adaptive", "rodas5p", "forward")
+    assert "stiff" in plan.reason and "forward mode" in plan.reason
+    draws = sample_draws(TRIPLE, 2, 0)
+    spec = LossSpec(weights={"ise": 1.0}, effort_limit=None)
+    scales = reference_scales(TRIPLE, "matrix-smc", gains, draws, plan.forward_kwargs)
+    loss = make_batch_loss(TRIPLE, param, spec, scales, sim_kwargs=plan.gradient_kwargs)
+    vg = jax.jit(plan.value_and_grad(loss, has_aux=True))
+    (value, _), grad = vg(theta0, draws)
+    assert float(value) == pytest.approx(1.0, rel=1e-9)  # normalised by the same engine's forward run
+    f = jax.jit(lambda th: loss(th, draws)[0])
+    h = 1e-3
+    scale = max(abs(float(v)) for v in grad.values())
+    for name in tuned:
+        fd = (float(f({**theta0, name: theta0[name] + h})) - float(f({**theta0, name: theta0[name] - h}))) / (2 * h)
+        # measured: b, eps, eta within 1e-4 relative; dL/dθ_k (30x smaller than the rest) 3.6e-3 relative
+        assert float(grad[name]) == pytest.approx(fd, rel=1e-3, abs=1e-3 * scale), name
+    assert abs(float(grad["b"])) > 1e-2 and abs(float(grad["eps"])) > 1e-2  # not vacuous
+    jax.config.update("jax_log_compiles", True)
+    try:
+        with caplog.at_level(logging.WARNING):
+            (v2, _), _ = vg({k: v + 0.05 for k, v in theta0.items()}, draws)
+    finally:
+        jax.config.update("jax_log_compiles", False)
+    assert not [r for r in caplog.records if "ompil" in r.getMessage()], [r.getMessage() for r in caplog.records]
+    assert float(v2) != float(value)
+
+
+def test_one_engine_choice_for_tuning_and_the_worst_case_search():
+    """plan_gradients: fixed step -> the fixed-step kernel (reverse, vmapped loop, checkpoints as a block
+    length); tolerances -> the adaptive kernel with the guard's method, forward mode for few inputs;
+    'diffrax' -> RecursiveCheckpointAdjoint; impossible requests are refused naming the option."""
+    ex = get_example(TRIPLE)
+    ctrl = make_controller("matrix-smc", ex.gains["matrix-smc"])
+    p = plan_gradients(dict(t1=0.2, dt=1e-4), checkpoints=10)
+    assert (p.engine, p.gradients) == ("fixed-step", "reverse")
+    assert p.gradient_kwargs["lower_linalg"] is False and p.gradient_kwargs["checkpoint_every"] == 200
+    assert "lower_linalg" not in p.forward_kwargs  # forward runs keep the scalarised loop
+    kw = dict(t1=1.0, dt=None, rtol=1e-7, atol=1e-10)
+    few = plan_gradients(kw, ex.problem(), ctrl, inputs=FORWARD_MODE_MAX_INPUTS)
+    many = plan_gradients(kw, ex.problem(), ctrl, inputs=FORWARD_MODE_MAX_INPUTS + 1, checkpoints=50)
+    assert (few.method, few.gradients, many.gradients) == ("rodas5p", "forward", "reverse")
+    assert many.gradient_kwargs["checkpoints"] == 50 and few.forward_kwargs["adaptive_method"] == "rodas5p"
+    assert plan_gradients(kw, inputs=2).method == "dopri5"  # no problem to run the guard on: the pair
+    assert plan_gradients(kw, engine="ros3p").method == "ros3p"
+    d = plan_gradients(kw, engine="diffrax", checkpoints=7)
+    assert d.engine == "diffrax" and d.to_dict()["options"]["adjoint"].endswith("checkpoints=7)")
+    json.dumps(few.to_dict())
+    with pytest.raises(ConfigError, match="method must be one of"):
+        plan_gradients(kw, engine="rk45")
+    with pytest.raises(ConfigError, match="gradients='forward'"):
+        plan_gradients(dict(t1=0.2, dt=1e-4), gradients="forward")
+    with pytest.raises(ConfigError, match="checkpoints"):
+        plan_gradients(kw, checkpoints=0)
+
+
+class _FakeObjective:
+    """J(z) = Σ_j z_j: the corner (1, ..., 1) is the worst (for the corner-seeding test)."""
+
+    def evaluate(self, z, controller, lanes):
+        z = np.asarray(z)
+        return z.sum(axis=1), np.zeros(len(z), bool), lanes * -(-len(z) // lanes)
+
+
+def test_inner_search_is_seeded_with_the_worst_corner():
+    """Each outer step simulates the 2^d corners with the current points; the weakest point is
+    restarted at the worst corner when that corner is worse, and not twice."""
+    ex = get_example(SYSTEM)
+    param = GainParametrisation("diag-smc", ("b",), {k: v for k, v in ex.gains["diag-smc"].items() if k != "b"})
+    adv = WorstCaseAdversary.warm_started(ex, param, dict(SIM), 0, 2, steps=1, scale=1.0)
+    assert adv.corners.shape == (8, 3)
+    adv.objective = _FakeObjective()
+    z_before = adv.z.copy()
+    rec = adv._seed_with_corner(None)
+    weakest = int(np.argmin(z_before.sum(axis=1)))
+    assert rec["replaced_start"] == weakest and rec["worst_corner"] == [1.0, 1.0, 1.0]
+    np.testing.assert_array_equal(adv.z[weakest], [1.0, 1.0, 1.0])
+    np.testing.assert_array_equal(adv.z[1 - weakest], z_before[1 - weakest])
+    assert adv._seed_with_corner(None)["replaced_start"] is None  # already a current point
+    off = WorstCaseAdversary.warm_started(ex, param, dict(SIM), 0, 2, steps=1, scale=1.0, corners=False)
+    assert off._seed_with_corner(None) is None
 
 
 @pytest.mark.parametrize("name", ["diag-smc", "matrix-smc", "pid", "boundary-layer-smc"])
@@ -242,7 +360,10 @@ def test_heldout_setup_is_checked_before_training(tmp_path, monkeypatch, heldout
 @pytest.mark.parametrize("extra, message", [
     (["--dt", "0"], "--dt must be finite and > 0"),
     (["--t1", "-1"], "--t1 must be finite and > 0"),
-    (["--rtol", "1e-6", "--atol", "1e-9"], "training uses a fixed step"),
+    (["--rtol", "1e-6"], "atol"),
+    (["--method", "rk45"], "--method"),
+    (["--checkpoints", "0"], "checkpoints"),
+    (["--robust", "worst-case", "--inner-corners", "all"], "--inner-corners"),
     (["--actual", "m=5"], "--actual is not used"),
     (["--solver", "rk4"], "unknown solver"),
     (["--heldout-t1", "0"], "--heldout-t1"),

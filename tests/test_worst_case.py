@@ -174,3 +174,28 @@ def test_new_gains_do_not_recompile(result, caplog):
     assert not [r for r in caplog.records if "ompil" in r.getMessage()], [r.getMessage() for r in caplog.records]
     v_base, _ = obj.forward(z, base)
     assert np.all(v_strong < v_base)  # a larger Γ gives smaller errors (Fig. 15)
+
+
+def test_adaptive_setup_searches_on_the_adaptive_kernel_in_forward_mode():
+    """Tolerances: the search runs on the adaptive kernel with the method the step-stability guard picks
+    (Rodas5P for the paper gains, as ``smcjax sweep``); ∂J/∂z of the d = 3 inputs is taken in forward mode
+    (3 tangents, each moving one coordinate of every point: the points are independent lanes) and
+    equals central differences of the forward runs."""
+    s = make_worst_case_setup(SYSTEM, metric="control_cost", t1=0.02, rtol=1e-9, atol=1e-12, starts=2,
+                              sweep_draws=2, steps=1, corners=False, verify=False, seed=3)
+    assert (s.sim_kwargs["method"], s.sim_kwargs["adaptive_method"]) == ("adaptive", "rodas5p")
+    obj = objective_for(s.example, s.box, s.metric, s.sim_kwargs)
+    assert (obj.plan.engine, obj.plan.gradients) == ("adaptive", "forward")
+    ctrl = s.controller()
+    z0 = np.array([[0.3, -0.2, 0.5], [-0.6, 0.4, -0.1]])
+    v, g, div = obj.value_and_grad(z0, ctrl, 2.0)
+    assert not div.any() and g.shape == z0.shape
+    v_fwd, _ = obj.forward(z0, ctrl)
+    np.testing.assert_allclose(v, v_fwd, rtol=1e-12)
+    h = 1e-3
+    d = s.box.d
+    plus = np.repeat(z0, d, axis=0) + h * np.tile(np.eye(d), (2, 1))
+    minus = np.repeat(z0, d, axis=0) - h * np.tile(np.eye(d), (2, 1))
+    fd = ((obj.evaluate(plus, ctrl, 2)[0] - obj.evaluate(minus, ctrl, 2)[0]) / (2 * h)).reshape(z0.shape)
+    np.testing.assert_allclose(g, fd, rtol=1e-4, atol=1e-9 * np.max(np.abs(fd)))
+    assert np.all(np.abs(g[:, 0]) > 1e-3 * np.max(np.abs(g)))  # ΔE depends on the mass: not vacuous

@@ -57,9 +57,15 @@ estimate is skipped for the ``WrapTerm`` it wraps every term in; observed: first
 [0, 0.01], three rejections on the spherical pendulum).
 
 Gradients: forward mode (``jax.jvp``/``jax.jacfwd``) through the ``while_loop`` (default), or
-reverse mode with ``gradients="reverse"`` (the loop bounded by ``max_steps`` and recursively
-checkpointed); the step sizes carry no derivative (as in diffrax).  Both are checked against
-finite differences (tests/test_adaptive.py).
+reverse mode with ``gradients="reverse"`` (the loop bounded by ``max_steps``, online
+checkpointing with ``checkpoints`` stored loop states); the step sizes carry no derivative (as in
+diffrax).  Both are checked against finite differences (tests/test_adaptive.py).  Reverse mode's
+cost is the backward step (the vjp of one attempt, the Jacobian's second derivatives included),
+which every step needs once; a step recomputed from a checkpoint costs only a forward step, so a
+few checkpoints suffice (c states: c(c+1)/2 steps with at most one recomputation each) and more
+did not pay (measured, benchmarks/gradient_adaptive.py: see :data:`MAX_CHECKPOINTS`).  Forward
+mode over a few parameters (``jax.jacfwd``, one tangent each) is cheaper: 5.5x the forward run
+for 4 gains against 12-21x in reverse mode (same benchmark).
 """
 
 from __future__ import annotations
@@ -121,6 +127,18 @@ DT_MIN_FRACTION = 1e-12
 #: :func:`choose_method` picks a Rosenbrock method when the explicit pair needs more than this
 #: many steps per simulated second for stability alone (see its docstring for the measurement)
 STIFF_RATE = 500.0
+
+#: reverse mode (``gradients="reverse"``) stores by default (``checkpoints=None``) at most
+#: MAX_CHECKPOINTS loop states, fewer where they would take more than CHECKPOINT_BYTES, but at
+#: least MIN_CHECKPOINTS (:func:`default_checkpoints`): c states cover c(c+1)/2 steps with each
+#: step recomputed at most once, and a recomputed step costs one forward step, ~1/10 of the
+#: backward step every step needs.  Measured (benchmarks/gradient_adaptive.py, triple pendulum,
+#: Rodas5P, 1 s, ~93 attempts, 8 and 64 draws, load 8-12 on 2 shared cores): value_and_grad /
+#: forward 12-21x with 62, 128 or 2,516 states (equinox's default for max_steps = 1e7 would be
+#: 4,471), the differences within the run-to-run noise; memory is what the count changes
+MAX_CHECKPOINTS = 128
+CHECKPOINT_BYTES = 256 * 2**20
+MIN_CHECKPOINTS = 16
 
 _STATUS = {name: i for i, name in enumerate(STATUS_NAMES)}
 
@@ -412,7 +430,7 @@ def _final_state(problem, lane: _Lane) -> ClosedLoopState:
 
 @eqx.filter_jit
 def _kernel(problems, axes, controller, ctrl_axis, method, ctrl, t1, dt0, max_steps, lower_linalg,
-            linsolve, extrema, stage_loop, reverse_steps):
+            linsolve, extrema, stage_loop, reverse_steps, checkpoints):
     tab = _tableau(method)
     t0 = problems.t0
     rhs = lower_small_linalg(flat_rhs) if lower_linalg else flat_rhs
@@ -437,10 +455,12 @@ def _kernel(problems, axes, controller, ctrl_axis, method, ctrl, t1, dt0, max_st
     if reverse_steps is None:
         lanes = jax.lax.while_loop(unfinished, attempt_all, lanes)
     else:
-        # bounded by max_steps with recursive checkpointing (the loop diffrax's
+        # bounded by max_steps with online checkpointing (the loop diffrax's
         # RecursiveCheckpointAdjoint runs on): reverse mode, no forward mode
+        if checkpoints is None:
+            checkpoints = default_checkpoints(lanes, reverse_steps)
         lanes = eqxi.while_loop(unfinished, attempt_all, lanes, max_steps=reverse_steps,
-                                kind="checkpointed")
+                                kind="checkpointed", checkpoints=min(int(checkpoints), reverse_steps))
     final = eqx.filter_vmap(_final_state, in_axes=(axes, 0))(problems, lanes)
     metrics = eqx.filter_vmap(Metrics.from_state, in_axes=(axes, 0, None))(problems, final, t1)
     verdict = eqx.filter_vmap(check_divergence, in_axes=(axes, 0, 0, 0))(
@@ -449,6 +469,20 @@ def _kernel(problems, axes, controller, ctrl_axis, method, ctrl, t1, dt0, max_st
         metrics=metrics, final_state=final, trajectory=None, num_steps=lanes.num_steps,
         num_accepted_steps=lanes.num_accepted, num_rejected_steps=lanes.num_rejected,
         status=verdict.status, diverged=verdict.diverged, divergence_reason=verdict.reason)
+
+
+def state_bytes(lanes) -> int:
+    """Bytes of one copy of the kernel's loop state (all draws): what one checkpoint stores."""
+    return sum(int(np.prod(x.shape)) * x.dtype.itemsize for x in jax.tree_util.tree_leaves(lanes)
+               if hasattr(x, "dtype"))
+
+
+def default_checkpoints(lanes, max_steps: int) -> int:
+    """Reverse mode's stored loop states: :data:`MAX_CHECKPOINTS`, fewer where they would exceed
+    :data:`CHECKPOINT_BYTES` (memory: checkpoints × draws × state bytes), at least
+    :data:`MIN_CHECKPOINTS`, at most ``max_steps``."""
+    fit = CHECKPOINT_BYTES // max(state_bytes(lanes), 1)
+    return int(max(1, min(max_steps, MAX_CHECKPOINTS, max(MIN_CHECKPOINTS, fit))))
 
 
 def _check_method(method: str) -> str:
@@ -483,6 +517,7 @@ def simulate_adaptive_batch(
     extrema: str = "hermite",
     stage_loop: bool = True,
     gradients: str = "forward",
+    checkpoints: int | None = None,
 ) -> SimulationResult:
     """Integrate a batch of closed loops with per-draw adaptive steps (one compiled call).
 
@@ -506,11 +541,14 @@ def simulate_adaptive_batch(
     ``jax.jacfwd``) or ``"reverse"`` (the loop bounded by ``max_steps`` with recursive
     checkpointing, ``equinox.internal.while_loop(kind="checkpointed")`` as diffrax's
     ``RecursiveCheckpointAdjoint`` uses: ``jax.grad``/``jax.vjp``, no forward mode; ``max_steps``
-    is then compile-time).  In both, the step sizes and accept/reject decisions carry no
-    derivative (as in diffrax), so the gradient is that of the discrete solution along the step
-    sequence taken.  Measured (triple pendulum, Rodas5P, 8 draws, 1 s, d(Σ∫e²)/dΓ):
-    ``jax.jvp`` 2.9× and ``jax.value_and_grad`` 14× the forward run (compile 18 s and 80 s);
-    a rejected attempt whose candidate overflows to inf would make a reverse-mode gradient NaN.
+    is then compile-time; ``checkpoints``: the loop states stored, default
+    :func:`default_checkpoints`, memory checkpoints × draws × :func:`state_bytes` per draw).  In
+    both, the step sizes and accept/reject decisions carry no derivative (as in diffrax), so the
+    gradient is that of the discrete solution along the step sequence taken.  Measured: see
+    benchmarks/gradient_adaptive.py (forward mode over a few gains is cheaper than reverse mode:
+    :func:`smcjax.batch.dispatch.plan_gradients` picks it); a rejected attempt whose candidate
+    overflows to inf would make a reverse-mode gradient NaN.  (Over 80 lines: one validation per
+    keyword.)
     """
     method = _check_method(method)
     if not t1 > problems.t0:
@@ -525,6 +563,9 @@ def simulate_adaptive_batch(
         raise ConfigError(f"max_steps must be a positive integer, got {max_steps!r}")
     if gradients not in ("forward", "reverse"):
         raise ConfigError(f"gradients must be 'forward' or 'reverse', got {gradients!r}")
+    if checkpoints is not None and (isinstance(checkpoints, bool) or int(checkpoints) != checkpoints
+                                    or checkpoints < 1):
+        raise ConfigError(f"checkpoints must be a positive integer (or None), got {checkpoints!r}")
     if extrema not in ("hermite", "steps"):
         raise ConfigError(f"extrema must be 'hermite' or 'steps', got {extrema!r}")
     if linsolve not in LINEAR_SOLVERS:
@@ -540,7 +581,8 @@ def simulate_adaptive_batch(
     return _kernel(problems, axes, controller, ctrl_axis, method, ctrl, float(t1),
                    None if dt0 is None else jnp.asarray(float(dt0)),
                    jnp.asarray(int(max_steps)), bool(lower_linalg), linsolve, extrema,
-                   bool(stage_loop), int(max_steps) if gradients == "reverse" else None)
+                   bool(stage_loop), int(max_steps) if gradients == "reverse" else None,
+                   None if checkpoints is None else int(checkpoints))
 
 
 def simulate_adaptive_batch_from_params(
@@ -590,6 +632,11 @@ def choose_method(problem: TrackingProblem, controller: Controller, t1: float,
 
 __all__ = [
     "ADAPTIVE_METHODS",
+    "CHECKPOINT_BYTES",
+    "MAX_CHECKPOINTS",
+    "MIN_CHECKPOINTS",
+    "default_checkpoints",
+    "state_bytes",
     "DEFAULT_ATOL",
     "STIFF_RATE",
     "DEFAULT_RTOL",

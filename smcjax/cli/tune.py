@@ -8,7 +8,7 @@ from smcjax.cli.options import add_problem_options, as_option_names, check_outpu
 from smcjax.closedloop.settings import SolverSettings
 from smcjax.errors import ConfigError
 from smcjax.plots.tuning import save_tuning_figures
-from smcjax.studies.tune import LOSS_TERMS, TRAINING_DEFAULTS, LossSpec
+from smcjax.studies.tune import GRADIENT_ENGINES, LOSS_TERMS, TRAINING_DEFAULTS, LossSpec
 from smcjax.studies.tuning_run import heldout_settings, tune_and_evaluate
 from smcjax.systems import resolve_system
 
@@ -56,8 +56,15 @@ def add_cli(subparsers) -> None:
                    help="tune these of b,k entry by entry (diag of B, K); no --gain command then")
     p.add_argument("--max-s-gain", default=None,
                    help="cap c = Γ/(ε μ_m)+η (Eq. (38)) or λ_M Γ/ε+η (Eq. (47)); 'none' = no cap")
+    p.add_argument("--method", default="auto", metavar="ENGINE",
+                   help="training engine: auto (the fixed-step kernel for a fixed --dt; the adaptive kernel, "
+                        "Rodas5P for a stiff loop, for --rtol/--atol), fixed-step, adaptive, diffrax "
+                        "(jax.vmap(simulate), the old path) or a kernel method (rodas5p, dopri5, ...); "
+                        "the choice and its reason go into tuning.json")
+    p.add_argument("--gradients", default="auto", choices=["auto", "reverse", "forward"],
+                   help="AD mode on the adaptive kernel (default auto: forward mode for few tuned gains)")
     p.add_argument("--checkpoints", type=int, default=None,
-                   help="RecursiveCheckpointAdjoint checkpoints (default: diffrax's)")
+                   help="reverse mode's stored states (default: the engine's)")
     p.add_argument("--seed", type=int, default=0, help="training-draw seed")
     p.add_argument("--heldout-draws", type=int, default=16)
     p.add_argument("--heldout-seed", type=int, default=None, help="default SEED + 1000")
@@ -70,6 +77,9 @@ def add_cli(subparsers) -> None:
                    help="--robust worst-case: ascent steps of the inner search per outer step (default 3)")
     p.add_argument("--inner-starts", default="4", metavar="K",
                    help="--robust worst-case: adversarial points (default 4)")
+    p.add_argument("--inner-corners", default="auto", metavar="{auto,none}",
+                   help="--robust worst-case: seed the inner search with the box's worst corner each outer "
+                        "step (auto: when 2^d <= 64; none: off)")
     p.add_argument("--out", default=None, metavar="DIR", help="default tune-SYSTEM-CONTROLLER")
     p.set_defaults(func=tune_command)
 
@@ -85,22 +95,39 @@ def _number_or_none(value, option: str) -> float | None:
 
 
 def training_settings(args, example) -> SolverSettings:
-    """The fixed-step training set-up from ``--t1/--dt/--solver`` (the system's defaults for the rest).
+    """The training set-up from ``--t1/--dt/--rtol/--atol/--solver``, the system's training defaults
+    (:data:`~smcjax.studies.tune.TRAINING_DEFAULTS`) for the rest: their stepping (a fixed step, or
+    tolerances) only when none of ``--dt/--rtol/--atol`` is given.
 
-    ``--actual`` (the actual parameters are drawn) and ``--rtol/--atol`` (training uses a fixed
-    step) are refused; zero or negative values are errors naming the option.
+    ``--actual`` (the actual parameters are drawn) is refused; zero or negative values and
+    ``--rtol`` without ``--atol`` are errors naming the option.
     """
     if args.actual:
         raise ConfigError("tune: --actual is not used (actual parameters are drawn); "
                           "see --draws/--seed")
-    if args.rtol is not None or args.atol is not None:
-        raise ConfigError("tune: training uses a fixed step; give --dt, not --rtol/--atol")
     d = TRAINING_DEFAULTS.get(example.name, {})
+    dt, rtol, atol = args.dt, args.rtol, args.atol
+    if dt is None and rtol is None and atol is None:
+        dt, rtol, atol = d.get("dt", None if "rtol" in d else 1e-4), d.get("rtol"), d.get("atol")
     try:
-        return SolverSettings(t1=d.get("t1", 1.0) if args.t1 is None else args.t1,
-                              dt=d.get("dt", 1e-4) if args.dt is None else args.dt, solver=args.solver)
+        return SolverSettings(t1=d.get("t1", 1.0) if args.t1 is None else args.t1, dt=dt, rtol=rtol, atol=atol,
+                              solver=args.solver)
     except ConfigError as err:
         raise ConfigError(f"tune: {as_option_names(str(err))}") from None
+
+
+def engine_options(args) -> dict:
+    """``--method/--gradients/--inner-corners`` as :func:`~smcjax.studies.tune.tune` keywords
+    (``--checkpoints`` checked too)."""
+    method = str(args.method).strip().lower()
+    if method not in GRADIENT_ENGINES:
+        raise ConfigError(f"--method: {args.method!r} is not one of {', '.join(GRADIENT_ENGINES)}")
+    if args.checkpoints is not None and args.checkpoints < 1:
+        raise ConfigError(f"--checkpoints must be an integer >= 1, got {args.checkpoints}")
+    corners = str(args.inner_corners).strip().lower()
+    if corners not in ("auto", "none"):
+        raise ConfigError(f"--inner-corners: {args.inner_corners!r} is not one of auto, none")
+    return {"method": method, "gradients": args.gradients, "inner_corners": "auto" if corners == "auto" else False}
 
 
 def _heldout_sim(args, example) -> dict | None:
@@ -151,6 +178,7 @@ def tune_command(args) -> int:
     else:
         cap = _number_or_none(args.max_s_gain, "--max-s-gain")
     robust = robust_options(args)
+    engine = engine_options(args)
     out = args.out or f"tune-{ex.name}-{name}"
     check_output_dir(out, "--out")
     rep = tune_and_evaluate(
@@ -159,11 +187,12 @@ def tune_command(args) -> int:
         steps=args.steps, optimizer=args.optimizer, lr=args.lr, loss=_loss_spec(args),
         tuned=None if args.tune is None else _names(args.tune),
         initial_gains=parse_key_values(args.gain, "--gain"), max_s_gain=cap, t1=training.t1,
-        dt=training.dt, checkpoints=args.checkpoints, per_coordinate=_names(args.per_coordinate),
-        solver=training.solver, figures=save_tuning_figures, **robust)
+        dt=training.dt, rtol=training.rtol, atol=training.atol, checkpoints=args.checkpoints,
+        per_coordinate=_names(args.per_coordinate), solver=training.solver, figures=save_tuning_figures,
+        **robust, **engine)
     tr = rep["training"]
     print(f"{tr['seconds_per_step']:.2f} s per optimisation step (compile {tr['compile_seconds']:.1f} s), "
-          f"peak RSS {tr['peak_rss_mb']:.0f} MB")
+          f"peak RSS {tr['peak_rss_mb']:.0f} MB; engine: {tr['engine']['reason']}")
     print("tuned gains:", rep["gains"])
     wc = rep["heldout"].get("worst_case")
     if wc:

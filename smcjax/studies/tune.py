@@ -44,8 +44,18 @@ max|e| has kinks where the argmax jumps (a.e. gradient = that of the current max
 sign-smc the pathwise AD gradient ignores the change of the switching pattern, which is where
 almost all of the sensitivity lives; do not tune sign-smc by gradients (tests show the mismatch).
 
-Gradients flow through ``diffrax.RecursiveCheckpointAdjoint`` (bounded, checkpointed memory;
-pass ``checkpoints``).  Use a short horizon and a step where the gains stay stable.
+**Engine.**  The training runs on the batch engine that :func:`training_plan` picks through
+:func:`smcjax.batch.dispatch.plan_gradients` (the one place shared with the worst-case search): a
+fixed step → the fixed-step kernel, reverse mode through its vmapped loop (same discrete scheme as
+``jax.vmap(simulate)``: same gradient to round-off, tested); tolerances → the per-draw adaptive
+kernel with the method of the step-stability guard (Rodas5P for the stiff triple pendulum) and
+forward mode (``jax.jacfwd``) when at most :data:`~smcjax.batch.dispatch.FORWARD_MODE_MAX_INPUTS`
+scalars are tuned, else its checkpointed reverse mode; ``method="diffrax"`` keeps the old path
+(``RecursiveCheckpointAdjoint(checkpoints)``).  The choice and its reason are recorded
+(``TuningResult.settings["engine"]``, ``tuning.json``).  With adaptive steps the step sizes carry
+no derivative (as in diffrax): the gradient is that of the discrete solution along the steps
+taken, checked against finite differences (tests/test_tune.py).  Use a short horizon and a step
+(or tolerances) where the gains stay stable.
 
 **Robust tuning** (``robust="worst-case"``): min over θ of the loss on the N training draws plus
 K adversarial points z_k of the box P of the draws' spread (:class:`WorstCaseAdversary`).  Each
@@ -66,7 +76,6 @@ penalty can dominate and the optimiser lowers the gains: give a larger limit or 
 from __future__ import annotations
 
 import dataclasses
-import inspect
 import math
 import resource
 import time
@@ -80,11 +89,12 @@ import numpy as np
 import optax
 
 from smcjax.batch import example_builder, simulate_batch
+from smcjax.batch.dispatch import GRADIENT_ENGINES, GradientPlan, plan_gradients
 from smcjax.closedloop.settings import SolverSettings
 from smcjax.control.controllers import controller_gain_keys, make_controller
 from smcjax.errors import ConfigError
 from smcjax.studies.uncertainty import DEFAULT_SPREADS, UncertaintySet, check_seed, default_spread
-from smcjax.studies.worst_case_search import ParameterBox, ascend, objective_for
+from smcjax.studies.worst_case_search import MAX_CORNERS, ParameterBox, ascend, objective_for
 from smcjax.systems import resolve_system
 
 #: Gains tuned by default for each controller (the issue's B, K, η, ε).
@@ -124,14 +134,19 @@ _NONPOSITIVE = ("kp", "ki", "kd")
 
 
 def _simulate_draws(build, params, controller, **simulate_kwargs):
-    """:func:`smcjax.batch.simulate_batch` on the diffrax path (``jax.vmap`` of ``simulate``).
+    """:func:`smcjax.batch.simulate_batch` on the diffrax path (``jax.vmap`` of ``simulate``): the
+    held-out evaluation, which saves e(t) at ``save_ts`` (the batch kernels keep no trajectory)."""
+    return simulate_batch(build, params, controller, method="diffrax", **simulate_kwargs)
 
-    The diffrax path is the one whose gradients go through ``RecursiveCheckpointAdjoint``; the
-    fixed-step kernel of :mod:`smcjax.batch.fixed_step` is not used here (not shown differentiable).
-    """
-    if "method" in inspect.signature(simulate_batch).parameters:
-        simulate_kwargs["method"] = "diffrax"
-    return simulate_batch(build, params, controller, **simulate_kwargs)
+
+def _planned(sim_kwargs: Mapping, which: str) -> dict:
+    """``sim_kwargs`` as given when they name a ``method``; else the :func:`plan_gradients` choice
+    (``which``: ``"forward"`` or ``"gradient"`` keywords), so a bare set-up runs on the engine
+    ``smcjax tune`` trains on."""
+    if "method" in sim_kwargs:
+        return dict(sim_kwargs)
+    plan = plan_gradients(sim_kwargs)
+    return dict(plan.forward_kwargs if which == "forward" else plan.gradient_kwargs)
 
 
 def sample_draws(system: str, n: int, seed: int, spread: Mapping[str, float] | None = None,
@@ -358,13 +373,16 @@ def make_batch_loss(system: str, param: GainParametrisation, spec: LossSpec, sca
                     sim_kwargs: Mapping):
     """``loss(θ, draws) -> (scalar, aux)``: simulate the batch (Eqs. (13), (16)) and combine terms.
 
-    Not jitted; wrap with ``jax.jit(jax.value_and_grad(loss, has_aux=True))``.
+    ``sim_kwargs``: ``simulate_batch`` keywords; without a ``method`` those of
+    :func:`~smcjax.batch.dispatch.plan_gradients` for reverse mode (the fixed-step kernel for a
+    fixed step).  Not jitted; wrap with ``jax.jit(jax.value_and_grad(loss, has_aux=True))`` (or
+    the plan's :meth:`~smcjax.batch.dispatch.GradientPlan.value_and_grad` for forward mode).
     """
     build = example_builder(resolve_system(system))
-    sim_kwargs = dict(sim_kwargs)
+    sim_kwargs = _planned(sim_kwargs, "gradient")
 
     def loss(theta, draws):
-        res = _simulate_draws(build, draws, param.controller(theta), **sim_kwargs)
+        res = simulate_batch(build, draws, param.controller(theta), **sim_kwargs)
         terms = per_draw_terms(res.metrics)
         value, aux = combine_loss(terms, scales, spec)
         aux = {**aux, "terms": terms, "diverged": res.diverged}
@@ -374,9 +392,10 @@ def make_batch_loss(system: str, param: GainParametrisation, spec: LossSpec, sca
 
 
 def reference_scales(system: str, controller_name: str, gains, draws, sim_kwargs) -> dict:
-    """Batch means of the loss terms for ``gains`` (the normalisation; also 'before' numbers)."""
-    res = _simulate_draws(example_builder(resolve_system(system)), draws,
-                          make_controller(controller_name, gains), **sim_kwargs)
+    """Batch means of the loss terms for ``gains`` (the normalisation; also 'before' numbers);
+    ``sim_kwargs`` as :func:`make_batch_loss` (forward keywords)."""
+    res = simulate_batch(example_builder(resolve_system(system)), draws,
+                         make_controller(controller_name, gains), **_planned(sim_kwargs, "forward"))
     if bool(jnp.any(res.diverged)):
         raise ConfigError("tune: the initial gains diverge on some training draws; "
                          "choose a smaller dt or other initial gains")
@@ -384,18 +403,25 @@ def reference_scales(system: str, controller_name: str, gains, draws, sim_kwargs
     return {k: float(jnp.mean(v)) for k, v in terms.items()}
 
 
-def _training_setup(t1: float, dt: float, solver, checkpoints: int | None) -> tuple[dict, dict]:
-    """Validated fixed-step training set-up: (forward kwargs, kwargs with the checkpointed adjoint).
+def training_plan(example, controller, *, t1: float, dt: float | None = None, rtol: float | None = None,
+                  atol: float | None = None, solver=None, method: str = "auto", gradients: str = "auto",
+                  checkpoints: int | None = None, inputs: int | None = None) -> tuple[SolverSettings, GradientPlan]:
+    """The validated training set-up and how it is simulated and differentiated.
 
+    ``dt`` alone: a fixed step; ``rtol`` and ``atol``: adaptive steps (``dt`` the first step).
     ``solver``: ``None`` (Dormand–Prince 5), a name of :data:`smcjax.closedloop.settings.SOLVERS`
-    or an instance of one of those diffrax solvers (used as given).
+    or an instance of one of those diffrax solvers.  The engine (``method``: ``"auto"``, a
+    ``simulate_batch`` method or an adaptive-kernel method name; ``"diffrax"`` is the escape
+    hatch) and the AD mode come from :func:`~smcjax.batch.dispatch.plan_gradients` with the
+    nominal problem and the initial ``controller`` (``inputs``: the number of tuned scalars).
     """
-    setup = SolverSettings(t1=t1, dt=dt, solver="dopri5" if solver is None else solver)
-    forward = setup.simulate_kwargs()
+    setup = SolverSettings(t1=t1, dt=dt, rtol=rtol, atol=atol, solver="dopri5" if solver is None else solver)
+    kw = setup.simulate_kwargs()
     if solver is not None and not isinstance(solver, str):
-        forward["solver"] = solver
-    adjoint = diffrax.RecursiveCheckpointAdjoint(checkpoints=checkpoints)
-    return forward, {**forward, "adjoint": adjoint}
+        kw["solver"] = solver
+    plan = plan_gradients(kw, example.problem(), controller, engine=method, inputs=inputs,
+                          gradients=gradients, checkpoints=checkpoints)
+    return setup, plan
 
 
 def _initial_theta(param: GainParametrisation, init: Mapping, per_coordinate: Sequence[str],
@@ -409,9 +435,10 @@ def _initial_theta(param: GainParametrisation, init: Mapping, per_coordinate: Se
     return theta
 
 
-def _compile(loss_fn, theta, draws):
-    """``jax.jit(value_and_grad(loss))`` compiled ahead of time: (compiled, seconds, XLA temp MB)."""
-    vg = jax.jit(jax.value_and_grad(loss_fn, has_aux=True))
+def _compile(loss_fn, theta, draws, plan: GradientPlan):
+    """``jax.jit`` of the plan's ``value_and_grad(loss)`` (reverse or forward mode) compiled ahead
+    of time: (compiled, seconds, XLA temp MB)."""
+    vg = jax.jit(plan.value_and_grad(loss_fn, has_aux=True))
     t0 = time.perf_counter()
     compiled = vg.lower(theta, draws).compile()
     compile_s = time.perf_counter() - t0
@@ -490,17 +517,27 @@ class WorstCaseAdversary:
     """The inner max of robust tuning: K points z ∈ [−1, 1]^d of the draws' box, pushed towards the
     largest max_t ‖e(t)‖∞ for the current gains by projected Adam (:func:`ascend`).
 
-    ``sim_kwargs``: the training set-up (diffrax path, checkpointed adjoint), so the inner search
-    sees the same closed loop as the outer loss.  ``scale``: J_ref of :func:`ascend` (Adam is
-    nearly invariant to it).  Calling it with θ returns (the K points' actual parameters, a record).
+    ``sim_kwargs``: the training set-up's forward ``simulate_batch`` keywords (the engine of
+    :func:`training_plan`), so the inner search sees the same closed loop as the outer loss; its
+    gradients in z take the AD mode :func:`~smcjax.batch.dispatch.plan_gradients` picks for d
+    inputs.  ``scale``: J_ref of :func:`ascend` (Adam is nearly invariant to it).  ``corners``:
+    before each inner search, simulate the 2^d corners of the box with the current points (one
+    forward pass of 2^d + K lanes, K at a time) and, when the worst corner beats the weakest
+    point, restart that point from it (the local ascent alone never leaves the basin of the
+    training draws it starts at); ``"auto"``: when 2^d ≤ :data:`MAX_CORNERS` (d ≤ 6).
+    Calling it with θ returns (the K points' actual parameters, a record).
     """
 
     def __init__(self, ex, param: GainParametrisation, sim_kwargs: Mapping, z0, *, steps: int,
-                 scale: float, lr: float = ROBUST_INNER_LR):
+                 scale: float, lr: float = ROBUST_INNER_LR, corners="auto"):
         self.box = draw_box(ex)
-        self.objective = objective_for(ex, self.box, ROBUST_METRIC, {**sim_kwargs, "method": "diffrax"})
+        self.objective = objective_for(ex, self.box, ROBUST_METRIC, dict(sim_kwargs))
         self.param, self.steps, self.scale, self.lr = param, int(steps), float(scale), float(lr)
         self.z = np.clip(np.asarray(z0, dtype=float), -1.0, 1.0)
+        if corners not in (True, False, "auto"):
+            raise ConfigError(f"tune: inner_corners must be True, False or 'auto', got {corners!r}")
+        self.corners = self.box.corners() if (corners is True or (
+            corners == "auto" and 2 ** self.box.d <= MAX_CORNERS)) else None
 
     @classmethod
     def warm_started(cls, ex, param, sim_kwargs, seed: int, starts: int, **kwargs) -> WorstCaseAdversary:
@@ -515,19 +552,46 @@ class WorstCaseAdversary:
         """The ``robust`` record of :class:`TuningResult`: set-up, box, each outer step's points."""
         return {"mode": "worst-case", "metric": ROBUST_METRIC, "inner_steps": self.steps,
                 "inner_starts": int(self.z.shape[0]), "inner_lr": self.lr, "objective_scale": self.scale,
+                "inner_corners": None if self.corners is None else int(self.corners.shape[0]),
+                "engine": self.objective.plan.to_dict(),
                 "box": self.box.to_dict(), "steps": [{"step": h["step"], **h["adversary"]} for h in history]}
 
+    def _seed_with_corner(self, controller) -> dict | None:
+        """Restart the weakest point at the worst corner when that corner is worse (module docstring)."""
+        if self.corners is None:
+            return None
+        k = self.z.shape[0]
+        v, div, _ = self.objective.evaluate(np.concatenate([self.corners, self.z]), controller, k)
+        v = np.where(np.isfinite(v) & ~div, v, -np.inf)
+        corner_v, point_v = v[:-k], v[-k:]
+        c, weakest = int(np.argmax(corner_v)), int(np.argmin(point_v))
+        rec = {"worst_corner": self.corners[c].tolist(), "worst_corner_value": _finite_or_none(corner_v[c]),
+               "replaced_start": None}
+        already = np.any(np.all(self.z == self.corners[c], axis=1))
+        if np.isfinite(corner_v[c]) and corner_v[c] > point_v[weakest] and not already:
+            self.z = self.z.copy()
+            self.z[weakest] = self.corners[c]
+            rec["replaced_start"] = weakest
+        return rec
+
     def __call__(self, theta):
-        path = ascend(self.objective, self.param.controller(theta), self.z, steps=self.steps, lr=self.lr,
-                      scale=self.scale)
+        controller = self.param.controller(theta)
+        seeded = self._seed_with_corner(controller)
+        path = ascend(self.objective, controller, self.z, steps=self.steps, lr=self.lr, scale=self.scale)
         v = np.where(np.isfinite(path.values) & ~path.diverged, path.values, -np.inf)
         best = v.max(axis=0)
         found = path.z[v.argmax(axis=0), np.arange(self.z.shape[0])]
         self.z = np.where(np.isfinite(best)[:, None], found, self.z)  # a start with no finite iterate stays
-        rec = {"z": self.z.tolist(), "values": [float(x) if np.isfinite(x) else None for x in best],
-               "start_values": [float(x) if np.isfinite(x) else None for x in v[0]],
+        rec = {"z": self.z.tolist(), "values": [_finite_or_none(x) for x in best],
+               "start_values": [_finite_or_none(x) for x in v[0]],
                "gradient_evaluations": path.gradient_evaluations}
+        if seeded is not None:
+            rec["corner_seed"] = seeded
         return self.params(), rec
+
+
+def _finite_or_none(x) -> float | None:
+    return float(x) if np.isfinite(x) else None
 
 
 def tune(
@@ -544,7 +608,11 @@ def tune(
     initial_gains: Mapping[str, float] | None = None,
     max_s_gain: float | None = None,
     t1: float = 1.0,
-    dt: float = 2e-4,
+    dt: float | None = 2e-4,
+    rtol: float | None = None,
+    atol: float | None = None,
+    method: str = "auto",
+    gradients: str = "auto",
     checkpoints: int | None = None,
     per_coordinate: Sequence[str] = (),
     solver: diffrax.AbstractSolver | str | None = None,
@@ -552,18 +620,25 @@ def tune(
     robust: str | None = None,
     inner_steps: int = 3,
     inner_starts: int = 4,
+    inner_corners="auto",
 ) -> TuningResult:
     """Tune ``tuned`` gains of ``controller_name`` on ``draws`` draws (seed ``seed``) with optax.
 
     ``per_coordinate`` (subset of ``("b", "k")``) tunes the diagonals of B, K entry by entry
     (Eq. (23)); otherwise B = b I, K = k I as in the paper.
-    Each step is one ``jax.value_and_grad`` of the batch loss through ``simulate_batch`` (fixed-step
-    Dormand–Prince 5, step ``dt``, horizon ``t1``, checkpointed adjoint) and one optimiser update
-    of θ.  A step whose loss or gradient is not finite (a draw diverged) is rejected and the
-    learning rate halved.  Returns the best gains seen (lowest training loss).
+    Each step is one ``value_and_grad`` of the batch loss through ``simulate_batch`` over the
+    horizon ``t1`` — a fixed step ``dt`` (Dormand–Prince 5 by default) or, with ``rtol``/``atol``,
+    adaptive steps — on the batch engine of :func:`training_plan` (``method``: ``"auto"``: the
+    fixed-step kernel, or the adaptive kernel with the method the step-stability guard picks;
+    ``"diffrax"``: ``jax.vmap(simulate)`` with ``RecursiveCheckpointAdjoint``; ``gradients``:
+    reverse or forward mode, ``"auto"`` by the number of tuned scalars; ``checkpoints``: stored
+    states of reverse mode), then one optimiser update of θ.  The choice and its reason are in
+    ``settings["engine"]``.  A step whose loss or gradient is not finite (a draw diverged) is
+    rejected and the learning rate halved.  Returns the best gains seen (lowest training loss).
     ``robust="worst-case"``: min–max tuning, ``inner_steps`` ascent steps of ``inner_starts``
-    adversarial points per outer step (module docstring, :class:`WorstCaseAdversary`); the
-    returned gains are then the last accepted step's.
+    adversarial points per outer step, seeded with the box's worst corner (``inner_corners``;
+    module docstring, :class:`WorstCaseAdversary`); the returned gains are then the last accepted step's.
+    (Over 80 lines: the signature alone, one keyword per ``smcjax tune`` option, takes 29.)
     """
     ex = resolve_system(system)
     name = controller_name or ex.default_controller
@@ -574,22 +649,25 @@ def tune(
     if steps < 0:
         raise ConfigError(f"tune: steps must be >= 0, got {steps}")
     _check_robust(robust, inner_steps, inner_starts)
-    forward, with_adjoint = _training_setup(t1, dt, solver, checkpoints)
     opt = _optimizer(optimizer, lr)
     init = {**ex.gains.get(name, {}), **dict(initial_gains or {})}
     param = GainParametrisation(name, tuned, {k: float(v) for k, v in init.items() if k not in tuned},
                                 max_s_gain)
     theta = _initial_theta(param, init, per_coordinate, ex.problem().n)
+    setup, plan = training_plan(ex, param.controller(theta), t1=t1, dt=dt, rtol=rtol, atol=atol, solver=solver,
+                                method=method, gradients=gradients, checkpoints=checkpoints,
+                                inputs=sum(int(np.size(v)) for v in theta.values()))
     start_gains = {k: _to_py(v) for k, v in param.gains(theta).items()}
     draw_params = sample_draws(ex.name, draws, seed)
-    scales = reference_scales(ex.name, name, start_gains, draw_params, forward)
-    loss_fn = make_batch_loss(ex.name, param, spec, scales, sim_kwargs=with_adjoint)
+    scales = reference_scales(ex.name, name, start_gains, draw_params, plan.forward_kwargs)
+    loss_fn = make_batch_loss(ex.name, param, spec, scales, sim_kwargs=plan.gradient_kwargs)
     adversary, batch = None, draw_params
     if robust == "worst-case":
-        adversary = WorstCaseAdversary.warm_started(ex, param, with_adjoint, seed, inner_starts, steps=inner_steps,
+        adversary = WorstCaseAdversary.warm_started(ex, param, plan.forward_kwargs, seed, inner_starts,
+                                                    steps=inner_steps, corners=inner_corners,
                                                     scale=scales["max_error"] / ex.problem().n or 1.0)
         batch = {k: jnp.concatenate([draw_params[k], v]) for k, v in adversary.params().items()}
-    compiled, compile_s, xla_temp_mb = _compile(loss_fn, theta, batch)
+    compiled, compile_s, xla_temp_mb = _compile(loss_fn, theta, batch, plan)
     history, best, step_times = _optimise(compiled, theta, draw_params, opt, steps, param, callback, adversary)
     return TuningResult(
         controller=name, tuned=tuned, initial_gains=start_gains,
@@ -598,14 +676,21 @@ def tune(
         compile_seconds=compile_s,
         peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         xla_temp_mb=xla_temp_mb,
-        settings=dict(system=ex.name, draws=draws, steps=steps, optimizer=optimizer, lr=lr,
-                      seed=seed, t1=forward["t1"], dt=forward["dt"], checkpoints=checkpoints,
-                      max_s_gain=max_s_gain, solver=type(forward["solver"]).__name__,
+        settings=dict(system=ex.name, draws=draws, steps=steps, optimizer=optimizer, lr=lr, seed=seed,
+                      **_setup_record(setup, plan, method, gradients, checkpoints), max_s_gain=max_s_gain,
                       per_coordinate=list(per_coordinate),
                       loss=dataclasses.asdict(spec) | {"weights": dict(spec.weights)},
-                      robust=robust, inner_steps=inner_steps, inner_starts=inner_starts),
+                      robust=robust, inner_steps=inner_steps, inner_starts=inner_starts,
+                      inner_corners=inner_corners),
         robust=None if adversary is None else adversary.report(history),
     )
+
+
+def _setup_record(setup: SolverSettings, plan: GradientPlan, method, gradients, checkpoints) -> dict:
+    """The training set-up's keys of ``TuningResult.settings`` (and ``tuning.json``'s ``training``)."""
+    return dict(t1=setup.t1, dt=setup.dt, rtol=setup.rtol, atol=setup.atol, checkpoints=checkpoints,
+                solver=type(plan.forward_kwargs["solver"]).__name__, method=method, gradients=gradients,
+                engine=plan.to_dict())
 
 
 def evaluate(system: str, controller_name: str, gains: Mapping, draws, *, save_ts=None,
@@ -627,18 +712,20 @@ def gains_command(system: str, controller_name: str, gains: Mapping) -> str | No
     return " ".join(parts)
 
 
-#: Training set-up per paper system when ``smcjax tune`` gets no --t1/--dt/--max-s-gain:
-#: spherical: c ≤ 5e4 keeps h·c/m_a ≤ 2.5 at h = 2e-4 (m_a ≥ 4 kg; DP5 is stable to ≈ 3.3);
-#: triple: the paper's c = λ_M Γ/ε + η ≈ 1.2e5 needs explicit steps ≈ 1e-5 (stiff).
+#: Training set-up per paper system when ``smcjax tune`` gets no --t1/--dt/--rtol/--atol/--max-s-gain:
+#: spherical: fixed step, c ≤ 5e4 keeps h·c/m_a ≤ 2.5 at h = 2e-4 (m_a ≥ 4 kg; DP5 is stable to ≈ 3.3);
+#: triple: the paper's c = λ_M Γ/ε + η ≈ 1.2e5 needs explicit steps ≈ 1e-5 (stiff), so it trains with
+#: adaptive steps at the adaptive kernel's default tolerances (the accuracy contract of issue 11),
+#: where the step-stability guard picks Rodas5P (≈ 92 attempts per simulated second).
 TRAINING_DEFAULTS: dict[str, dict] = {
     "spherical-pendulum": dict(t1=1.0, dt=2e-4, max_s_gain=5e4),
-    "triple-pendulum": dict(t1=0.2, dt=1e-5, max_s_gain=1.5e5),
+    "triple-pendulum": dict(t1=1.0, rtol=1e-7, atol=1e-10, max_s_gain=1.5e5),
 }
 
 
 __all__ = [
     "DEFAULT_TUNED", "DRAW_SPREAD", "LOSS_TERMS", "ROBUST_METRIC", "ROBUST_MODES", "TRAINING_DEFAULTS",
-    "GainParametrisation", "LossSpec", "TuningResult", "WorstCaseAdversary", "combine_loss", "draw_box",
-    "evaluate", "gains_command", "make_batch_loss", "per_draw_terms",
-    "reduce_draws", "reference_scales", "s_gain", "sample_draws", "tune",
+    "GRADIENT_ENGINES", "GainParametrisation", "LossSpec", "TuningResult", "WorstCaseAdversary", "combine_loss",
+    "draw_box", "evaluate", "gains_command", "make_batch_loss", "per_draw_terms",
+    "reduce_draws", "reference_scales", "s_gain", "sample_draws", "training_plan", "tune",
 ]

@@ -5,8 +5,10 @@ simulates the *initial* (paper) gains and the tuned gains on held-out draws (see
 ``heldout_seed``, by default on the paper's full horizon and integrator) and writes into ``out``:
 
 * ``tuning.json``: settings, initial and tuned gains, the ``smcjax run``/``smcjax sweep`` command
-  lines that reuse them, the loss curve, seconds per optimisation step, peak memory, and
-  before/after metrics on the held-out draws (per draw and reduced);
+  lines that reuse them, the loss curve, seconds per optimisation step, peak memory, the training
+  engine (``training.engine``: the batch kernel or diffrax, the integrator, reverse or forward
+  mode and why, :func:`smcjax.batch.dispatch.plan_gradients`), and before/after metrics on the
+  held-out draws (per draw and reduced; simulated on the diffrax path, which saves e(t));
 * with ``figures``: ``loss_curve.png``, ``error_bands.png`` (min–max band of e_i(t) over
   held-out draws).
 

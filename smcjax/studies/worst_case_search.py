@@ -74,7 +74,8 @@ import numpy as np
 import optax
 
 from smcjax._io import write_json
-from smcjax.batch import METHODS, example_builder, fixed_step_eligible, simulate_batch
+from smcjax.batch import example_builder, simulate_batch
+from smcjax.batch.dispatch import GRADIENT_ENGINES, GradientPlan, plan_gradients
 from smcjax.closedloop.settings import SolverSettings
 from smcjax.closedloop.simulate import STATUS_NAMES, simulate
 from smcjax.control.controllers import make_controller
@@ -204,22 +205,30 @@ class ParameterBox:
                 "coordinates": "z in [-1, 1]^d, p = (lo + hi)/2 + (hi - lo)/2 z"}
 
 
-def search_kwargs(settings: SolverSettings, method: str = "auto", checkpoint_every: int | None = None) -> dict:
-    """``simulate_batch`` keyword arguments of the search (the settings, ``method``, ``checkpoint_every``)."""
-    kw = {**settings.simulate_kwargs(), "method": method}
+def search_kwargs(settings: SolverSettings, method: str = "auto", checkpoint_every: int | None = None,
+                  problem=None, controller=None) -> dict:
+    """``simulate_batch`` keyword arguments of the search's forward runs: the engine
+    :func:`~smcjax.batch.dispatch.plan_gradients` picks for ``settings`` and ``method`` (with
+    ``problem``/``controller`` concrete, the adaptive kernel's method from the step-stability guard,
+    as ``smcjax sweep``), and ``checkpoint_every``."""
+    kw = dict(plan_gradients(settings.simulate_kwargs(), problem, controller, engine=method).forward_kwargs)
     if checkpoint_every is not None:
         kw["checkpoint_every"] = int(checkpoint_every)
     return kw
 
 
-def gradient_kwargs(sim_kwargs: Mapping) -> dict:
-    """``sim_kwargs`` for reverse mode: on the fixed-step kernel its vmapped loop (``lower_linalg=False``)."""
-    kw = dict(sim_kwargs)
-    method = kw.get("method", "auto")
-    rest = {k: v for k, v in kw.items() if k != "method"}
-    if "lower_linalg" not in kw and (method == "fixed-step" or (method == "auto" and fixed_step_eligible(rest)[0])):
-        kw["lower_linalg"] = False
-    return kw
+def gradient_plan(sim_kwargs: Mapping, inputs: int | None = None) -> GradientPlan:
+    """How the search differentiates ``sim_kwargs`` (:func:`search_kwargs`) in ``inputs`` scalars per
+    point: :func:`~smcjax.batch.dispatch.plan_gradients` with the engine ``sim_kwargs`` names (on the
+    fixed-step kernel its vmapped loop, ``lower_linalg=False``; on the adaptive kernel forward mode
+    for few inputs, else its checkpointed reverse mode)."""
+    rest = {k: v for k, v in sim_kwargs.items() if k != "method"}
+    return plan_gradients(rest, engine=sim_kwargs.get("method", "auto"), inputs=inputs)
+
+
+def gradient_kwargs(sim_kwargs: Mapping, inputs: int | None = None) -> dict:
+    """``sim_kwargs`` for differentiation (:func:`gradient_plan`'s ``gradient_kwargs``)."""
+    return dict(gradient_plan(sim_kwargs, inputs).gradient_kwargs)
 
 
 def _strongly_typed(controller):
@@ -238,16 +247,21 @@ class WorstCaseObjective:
     ``sim_kwargs``: :func:`search_kwargs`.  On the fixed-step kernel the forward runs use its
     scalarised loop (the sweep's) and the gradients its vmapped loop (``lower_linalg=False``: the
     same numbers to round-off; measured as fast in reverse mode, 1.03 vs 1.09 s for 8 lanes x 5,000
-    steps, and quicker to compile, 23 vs 31-35 s, on the shared 2-core machine).
+    steps, and quicker to compile, 23 vs 31-35 s, on the shared 2-core machine).  ``plan``
+    (:func:`gradient_plan` for d inputs) says how ∂J/∂z is taken; in forward mode it is d
+    Jacobian-vector products, the j-th moving coordinate j of *every* point at once (the points
+    are independent lanes, so J_k depends on z_k only), whatever K.
     """
 
     def __init__(self, example: PaperExample, box: ParameterBox, metric: str, sim_kwargs: Mapping):
         self.example, self.box, self.metric = example, box, check_metric(metric)
         self.sim_kwargs = dict(sim_kwargs)
-        self.grad_kwargs = gradient_kwargs(self.sim_kwargs)
+        self.plan = gradient_plan(self.sim_kwargs, box.d)
+        self.grad_kwargs = dict(self.plan.gradient_kwargs)
         self.build = example_builder(example)
         self._forward = eqx.filter_jit(functools.partial(self._values, kwargs=self.sim_kwargs))
-        self._vg = eqx.filter_jit(jax.value_and_grad(self._scaled_total, has_aux=True))
+        self._vg = eqx.filter_jit(self._lanewise_forward if self.plan.gradients == "forward"
+                                  else jax.value_and_grad(self._scaled_total, has_aux=True))
         self.forward_s: list[float] = []
         self.gradient_s: list[float] = []
 
@@ -262,6 +276,17 @@ class WorstCaseObjective:
     def _scaled_total(self, z, controller, scale):
         v, diverged = self.values(z, controller)
         return jnp.sum(v) / scale, (v, diverged)
+
+    def _lanewise_forward(self, z, controller, scale):
+        """``value_and_grad(_scaled_total)`` in forward mode: d tangents, column j of every point."""
+        def total(zz):
+            v, diverged = self.values(zz, controller)
+            return v, (v, diverged)
+
+        tangents = jnp.broadcast_to(jnp.eye(z.shape[1], dtype=z.dtype)[:, None, :], (z.shape[1], *z.shape))
+        dv, (v, diverged) = jax.vmap(lambda t: jax.jvp(total, (z,), (t,), has_aux=True)[1:],
+                                     out_axes=(0, None))(tangents)
+        return (jnp.sum(v) / scale, (v, diverged)), dv.T / scale
 
     def forward(self, z, controller) -> tuple[np.ndarray, np.ndarray]:
         """(J, diverged) of a batch z (K, d), as NumPy; records the wall time."""
@@ -475,12 +500,12 @@ def make_worst_case_setup(example, controller=None, gains=None, *, metric, sprea
         raise ConfigError(f"--lr must be finite and > 0, got {lr!r}")
     if reference is not None and not isinstance(reference, SolverSettings):
         raise ConfigError(f"reference must be a SolverSettings, got {type(reference).__name__}")
-    if method not in METHODS:
-        raise ConfigError(f"--method must be one of {', '.join(METHODS)}, got {method!r}")
+    if method not in GRADIENT_ENGINES:
+        raise ConfigError(f"--method must be one of {', '.join(GRADIENT_ENGINES)}, got {method!r}")
     if checkpoint_every is not None:
         checkpoint_every = _positive_int("--checkpoint-every", checkpoint_every)
     ref = (reference or reference_settings(settings)) if verify else None
-    kw = search_kwargs(settings, method, checkpoint_every)
+    kw = search_kwargs(settings, method, checkpoint_every, ex.problem(), make_controller(name, all_gains))
     return WorstCaseSetup(ex, name, all_gains, metric, uset, box, settings, ref, kw, plan, check_seed(seed),
                           float(lr))
 
@@ -685,6 +710,7 @@ def _setup_report(setup: WorstCaseSetup, scale: float) -> dict:
         "parameter_units": {k: PARAM_UNITS.get(k, "-") for k in setup.box.names},
         "settings": {**setup.settings.to_dict(), "describe": setup.settings.describe(),
                      "method": setup.sim_kwargs.get("method"),
+                     "adaptive_method": setup.sim_kwargs.get("adaptive_method"),
                      "checkpoint_every": setup.sim_kwargs.get("checkpoint_every")},
         "search": {"starts": p.starts, "sweep_draws": p.sweep_draws, "sweep_starts": p.sweep_starts,
                    "random_starts": p.starts - p.sweep_starts, "steps_asked": p.steps_asked, "steps": p.steps,
@@ -750,6 +776,7 @@ def worst_case(example, controller: str | None = None, gains: Mapping | None = N
     report["starts"] = _start_paths(setup, run.path, run.origins)
     report["stopped_early"] = run.path.stopped_early
     report["timing"] = _timing(run.objective, *run.calls_before, setup.plan.starts, time.perf_counter() - t0)
+    report["engine"] = run.objective.plan.to_dict()  # how the runs were integrated and differentiated
     report["simulations"] = _simulations(setup, run.path, run.lanes, setup.reference is not None, report["timing"])
     if trajectory is not None:
         report["worst_trajectory"] = {"t": trajectory["t"].tolist(), "e": trajectory["e"].tolist(),
@@ -767,6 +794,9 @@ def print_worst_case(report: Mapping) -> None:
     params = ", ".join(f"{k}={v:.6g}" for k, v in w["params"].items())
     print(f"{report['system']} / {report['controller']}: worst {m} = {w['value']:.6g} at {params} "
           f"({w['location']}; found by the {w['source']})")
+    e = report.get("engine")
+    if e:
+        print(f"  integration: {e['engine']} ({e['method']}), gradients in {e['gradients']} mode")
     ref = report.get("reference")
     if ref:
         print(f"  reference re-simulation ({ref['describe']}): {ref['value']:.6g} "
@@ -798,5 +828,6 @@ def print_worst_case(report: Mapping) -> None:
 
 __all__ = ["BOUND_TOL", "FORMAT", "GRADIENT_COST", "MAX_CORNERS", "REFERENCE_STEP_FACTOR", "REFERENCE_TOL_FACTOR",
            "WORST_CASE_METRICS", "AscentPath", "ParameterBox", "SearchPlan", "WorstCaseObjective", "WorstCaseResult",
-           "WorstCaseSetup", "ascend", "check_metric", "make_worst_case_setup", "metric_value", "objective_for",
+           "WorstCaseSetup", "ascend", "check_metric", "gradient_kwargs", "gradient_plan", "make_worst_case_setup",
+           "metric_value", "objective_for",
            "plan_search", "print_worst_case", "reference_settings", "search_kwargs", "worst_case"]
