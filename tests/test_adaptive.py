@@ -165,6 +165,7 @@ def test_forward_mode_gradient_matches_finite_differences(sph):
     assert np.all(np.asarray(tan) < 0)  # a larger Γ reduces the error
 
 
+@pytest.mark.slow  # ~70 s cold on 2 cores (compiles the checkpointed reverse pass); forward mode vs FD stays quick
 def test_reverse_mode_gradient_equals_forward_mode(sph):
     """jax.grad through the checkpointed, max_steps-bounded loop = the jvp of the same discrete
     scheme (measured: 1e-12 relative) and central differences (≤ 1e-4, as above) — with the default

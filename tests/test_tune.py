@@ -104,6 +104,7 @@ def test_fixed_step_training_runs_on_the_kernel_and_matches_the_diffrax_gradient
 TRIPLE = "triple-pendulum"
 
 
+@pytest.mark.slow  # ~60 s cold: compiles the forward-mode Rodas5P training step of the triple pendulum
 def test_adaptive_training_gradient_matches_central_differences_without_recompiling(caplog):
     """The triple pendulum's tolerances go to the adaptive kernel with Rodas5P (stiff), forward mode
     for 4 gains; dL/dθ == central differences (h = 1e-3 in θ; tight tolerances keep the step-sequence

@@ -91,6 +91,7 @@ def test_report_is_complete_and_consistent(result):
     assert r["corners"]["count"] == 8 and r["worst"]["value"] >= r["corners"]["worst_value"]
     assert r["worst"]["location"] in ("corner", "face", "interior")
     assert r["worst"]["location"] == "corner" or not r["corners"]["worst_is_on_a_corner"]
+    assert r["engine"]["engine"] == "fixed-step" and r["engine"]["gradients"] == "reverse"  # a fixed-step set-up
     ref = r["reference"]
     assert ref["status"] == "successful" and ref["settings"]["dt"] == pytest.approx(2.5e-5)
     assert abs(ref["relative_difference"]) < 1e-3  # a 4x finer step agrees on the worst point
@@ -176,6 +177,7 @@ def test_new_gains_do_not_recompile(result, caplog):
     assert np.all(v_strong < v_base)  # a larger Γ gives smaller errors (Fig. 15)
 
 
+@pytest.mark.slow  # ~45 s cold: compiles the forward-mode Rodas5P objective of the triple pendulum
 def test_adaptive_setup_searches_on_the_adaptive_kernel_in_forward_mode():
     """Tolerances: the search runs on the adaptive kernel with the method the step-stability guard picks
     (Rodas5P for the paper gains, as ``smcjax sweep``); ∂J/∂z of the d = 3 inputs is taken in forward mode

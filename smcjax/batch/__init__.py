@@ -10,10 +10,13 @@ from smcjax.batch.adaptive import ADAPTIVE_METHODS as ADAPTIVE_METHODS
 from smcjax.batch.adaptive import choose_method as choose_method
 from smcjax.batch.adaptive import simulate_adaptive_batch as simulate_adaptive_batch
 from smcjax.batch.adaptive import simulate_adaptive_batch_from_params as simulate_adaptive_batch_from_params
+from smcjax.batch.dispatch import GRADIENT_ENGINES as GRADIENT_ENGINES
 from smcjax.batch.dispatch import METHODS as METHODS
+from smcjax.batch.dispatch import GradientPlan as GradientPlan
 from smcjax.batch.dispatch import adaptive_eligible as adaptive_eligible
 from smcjax.batch.dispatch import example_builder as example_builder
 from smcjax.batch.dispatch import fixed_step_eligible as fixed_step_eligible
+from smcjax.batch.dispatch import plan_gradients as plan_gradients
 from smcjax.batch.dispatch import simulate_batch as simulate_batch
 from smcjax.batch.fixed_step import build_batch as build_batch
 from smcjax.batch.fixed_step import simulate_fixed_step_batch as simulate_fixed_step_batch
