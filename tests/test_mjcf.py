@@ -60,10 +60,10 @@ MODELS = [
 ]
 
 
-def load(case) -> tuple[MjcfSystem, str, str]:
+def load(case, **extra) -> tuple[MjcfSystem, str, str]:
     _, package, path, options, point, q0 = case
     path = path if package is None else package_model(package, path)
-    return MjcfSystem.from_xml(path, q0=q0, **options), path, point
+    return MjcfSystem.from_xml(path, q0=q0, **options, **extra), path, point
 
 
 def random_states(system: MjcfSystem, k: int, seed: int = 0):
@@ -102,12 +102,15 @@ def rel(a, b):
     return float(np.max(np.abs(np.asarray(a) - np.asarray(b))) / max(np.max(np.abs(np.asarray(b))), 1e-300))
 
 
+@pytest.mark.parametrize("dynamics", ["tree", "mjx"])
 @pytest.mark.parametrize("case", MODELS, ids=[c[0] for c in MODELS])
-def test_mass_matrix_and_forces_match_mujoco_c(case):
+def test_mass_matrix_and_forces_match_mujoco_c(case, dynamics):
     """M(q) and Q(q, q̇) (Eq. (1)) vs mj_fullM and qfrc_passive − qfrc_bias to 1e-12 relative,
-    at 3 random states, nominal and with every parameter drawn; and the site/body pose of the
-    point (chain and MJX kinematics) vs MuJoCo's."""
-    system, path, point = load(case)
+    at 3 random states, nominal and with every parameter drawn, from the rigid-body tree (CRBA +
+    Newton–Euler) and from MJX; and the site/body pose of the point (chain and MJX kinematics)
+    vs MuJoCo's."""
+    system, path, point = load(case, dynamics=dynamics)
+    assert system.dynamics == dynamics
     rng = np.random.default_rng(1)
     drawn = {k: v * rng.uniform(0.7, 1.3) for k, v in system.parameters().items()}
     batch = jax.jit(jax.vmap(lambda s, q, qd: s.mass_matrix_and_forces(q, qd), in_axes=(None, 0, 0)))
@@ -127,6 +130,48 @@ def test_mass_matrix_and_forces_match_mujoco_c(case):
     p_mjx, R_mjx = point_kinematics(system, point, "mjx")(jnp.asarray(qs[0]))
     p, R = chain(jnp.asarray(qs[0]))
     assert np.allclose(p, p_mjx, atol=1e-12) and np.allclose(R, R_mjx, atol=1e-12)
+
+
+def test_tree_is_the_default_and_mjx_the_fallback():
+    """dynamics=None picks the tree; a model with gravity compensation (which the tree does not
+    compute) falls back to MJX with a note, and dynamics='tree' refuses it, naming the reason."""
+    assert MjcfSystem.from_xml(ARM).dynamics == "tree"
+    floating = _xml(f'<body gravcomp="1"><joint name="a"/>{LINK}</body>')
+    s = MjcfSystem.from_xml_string(floating)
+    assert s.dynamics == "mjx" and "gravity compensation" in s.describe()
+    with pytest.raises(ConfigError, match="dynamics='tree' cannot compute this model.*gravcomp"):
+        MjcfSystem.from_xml_string(floating, dynamics="tree")
+    with pytest.raises(ConfigError, match="dynamics must be one of tree, mjx"):
+        MjcfSystem.from_xml(ARM, dynamics="fast")
+    assert MjcfSystem.from_xml(ARM).with_dynamics("mjx").dynamics == "mjx"
+
+
+def test_tree_gradient_with_respect_to_a_mass():
+    """d M/d mass and d Q/d mass through the tree (forward mode, and reverse mode of a weighted sum)
+    vs central finite differences and vs MJX's derivatives, for the Jaco's third link (inertia
+    scaled with its mass), at a random state."""
+    system, _, _ = load(MODELS[-1])
+    name = "mass:b_3"
+    q, qd = (jnp.asarray(x[0]) for x in random_states(system, 1, seed=3))
+    m0 = system.parameters()[name]
+    W, w = (jnp.asarray(np.random.default_rng(4).normal(size=shape)) for shape in ((6, 6), (6,)))
+
+    def mq(s, m):
+        return s.with_parameters({name: m}).mass_matrix_and_forces(q, qd)
+
+    tree, mjx_ = system.with_dynamics("tree"), system.with_dynamics("mjx")
+    d_tree = jax.jit(jax.jacfwd(lambda m: mq(tree, m)))(m0)
+    d_mjx = jax.jit(jax.jacfwd(lambda m: mq(mjx_, m)))(m0)
+    h = 1e-5 * m0
+    f = jax.jit(lambda m: mq(tree, m))
+    (Mp, Qp), (Mm, Qm) = f(m0 + h), f(m0 - h)
+    for ad, fd, ref in zip(d_tree, ((Mp - Mm) / (2 * h), (Qp - Qm) / (2 * h)), d_mjx, strict=True):
+        scale = float(jnp.max(jnp.abs(ad)))
+        assert scale > 0
+        np.testing.assert_allclose(ad, fd, rtol=1e-6, atol=1e-8 * scale)
+        np.testing.assert_allclose(ad, ref, rtol=1e-10, atol=1e-12 * scale)
+    weighted = jax.jit(jax.grad(lambda m: jnp.sum(W * mq(tree, m)[0]) + w @ mq(tree, m)[1]))(m0)
+    np.testing.assert_allclose(weighted, jnp.sum(W * d_tree[0]) + w @ d_tree[1], rtol=1e-12)
 
 
 def test_parameters_named_and_traced():

@@ -5,12 +5,14 @@ committed without outputs, must be valid nbformat and ``ruff check notebooks/``-
 
 Each notebook reads ``SMCJAX_NB_SCALE`` in its first code cell; here it is ``small`` (short
 horizons, few draws).  A notebook whose imports fail (e.g. a missing ``smcjax.studies.sweep``) fails the
-test: nothing is skipped.  The notebooks end with ``assert`` cells, so a run that executes but
+test; only a notebook listed in ``NEEDS`` is skipped, naming the missing optional package (05 needs
+MuJoCo and dm-control's Jaco model).  The notebooks end with ``assert`` cells, so a run that executes but
 gives wrong numbers fails too.
 """
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import re
 import shutil
@@ -30,7 +32,13 @@ NOTEBOOKS = (
     "02_your_own_system.ipynb",
     "03_monte_carlo.ipynb",
     "04_gain_tuning.ipynb",
+    "05_robot_arm.ipynb",
 )
+#: notebooks that need optional packages: name -> (modules, reason shown when one is missing)
+NEEDS = {"05_robot_arm.ipynb": (("mujoco", "mujoco.mjx", "dm_control"),
+                                "the [mjx] extra (mujoco, mujoco-mjx) and dm-control (the Jaco model)")}
+#: notebooks that take more than a minute at small size (CI's quick tier deselects them)
+SLOW = {"05_robot_arm.ipynb"}
 CELL_TIMEOUT_S = 600
 _ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
 
@@ -110,8 +118,20 @@ def test_own_system_states_how_many_lines_the_user_writes():
     assert int(stated.group(1)) == counted, f"02 says {stated.group(1)} lines, its user-code cells hold {counted}"
 
 
-@pytest.mark.parametrize("name", NOTEBOOKS)
+def _skip_without_extras(name: str) -> None:
+    modules, reason = NEEDS.get(name, ((), ""))
+    for module in modules:
+        try:
+            found = importlib.util.find_spec(module) is not None
+        except ImportError:  # the parent package is missing
+            found = False
+        if not found:
+            pytest.skip(f"{name} needs {reason}: {module} is not installed")
+
+
+@pytest.mark.parametrize("name", [pytest.param(n, marks=pytest.mark.slow) if n in SLOW else n for n in NOTEBOOKS])
 def test_notebook_executes(name, monkeypatch):
+    _skip_without_extras(name)
     _kernel_env(monkeypatch)
     nb = nbformat.read(NB_DIR / name, as_version=4)
     code_cells = [c for c in nb.cells if c.cell_type == "code"]

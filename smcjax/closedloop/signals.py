@@ -73,17 +73,18 @@ def closed_loop_signals(problem: TrackingProblem, controller: Controller, t, y: 
     """Evaluate Eqs. (7), (8), (13), (16), (17) and (20) at (t, y)."""
     nom, act = problem.nominal, problem.actual
     q, qd, qc, qcd = y.q, y.qd, y.qc, y.qcd
-    M = nom.mass_matrix(q, t)
-    M_inv = nom.inverse_mass_matrix(q, t)
-    a = M_inv @ nom.forces(q, qd, t)
+    M, Q = nom.mass_matrix_and_forces(q, qd, t)  # one pass: a robot's kinematics are shared by M and Q
+    M_inv = nom.inverse_of_mass_matrix(M, q, t)
+    a = M_inv @ Q
     A, b = problem.constraint.matrices(q, qd, t)
     Qc = constraint_force(M_inv, a, A, b)
     qdd = a + M_inv @ Qc
     e, e_dot = qc - q, qcd - qd
     u, ctrl_dot = controller(e, e_dot, y.e_int, M, M_inv, y.ctrl)
     Qu = M @ u
-    Ma_inv = act.inverse_mass_matrix(qc, t)
-    a_a = Ma_inv @ act.forces(qc, qcd, t)
+    M_a, Q_a = act.mass_matrix_and_forces(qc, qcd, t)
+    Ma_inv = act.inverse_of_mass_matrix(M_a, qc, t)
+    a_a = Ma_inv @ Q_a
     qcdd = a_a + Ma_inv @ (Qc + Qu)
     dqdd = (a_a - a) + (Ma_inv - M_inv) @ Qc
     return Signals(qdd, qcdd, e, e_dot, u, ctrl_dot, Qc, Qu, dqdd)

@@ -41,13 +41,35 @@ class MechanicalSystem(eqx.Module):
 
     def inverse_mass_matrix(self, q: Vector, t: ArrayLike) -> Matrix:
         """``M⁻¹(q, t)`` via a Cholesky factorisation."""
-        M = self.mass_matrix(q, t)
-        n = M.shape[-1]
-        return jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(M), jnp.eye(n, dtype=M.dtype))
+        return cholesky_inverse(self.mass_matrix(q, t))
+
+    def mass_matrix_and_forces(self, q: Vector, qd: Vector, t: ArrayLike) -> tuple[Matrix, Vector]:
+        """``(M(q, t), Q(q, q̇, t))`` of Eq. (1) together.
+
+        Default: the two calls.  Systems whose M and Q share work (the kinematics of a robot)
+        override it to compute that work once; the closed loop calls this, not the two methods.
+        """
+        return self.mass_matrix(q, t), self.forces(q, qd, t)
+
+    def inverse_of_mass_matrix(self, M: Matrix, q: Vector, t: ArrayLike) -> Matrix:
+        """``M⁻¹`` given ``M = M(q, t)`` already evaluated (no second evaluation of M).
+
+        Cholesky inverse of ``M``, unless the class overrides :meth:`inverse_mass_matrix` (a cheap
+        closed form, e.g. a diagonal ``M``): then that override is used, so both routes agree.
+        """
+        if type(self).inverse_mass_matrix is not MechanicalSystem.inverse_mass_matrix:
+            return self.inverse_mass_matrix(q, t)
+        return cholesky_inverse(M)
 
     def acceleration(self, q: Vector, qd: Vector, t: ArrayLike) -> Vector:
         """Unconstrained acceleration ``a = M⁻¹ Q`` (Eq. (2))."""
         return self.inverse_mass_matrix(q, t) @ self.forces(q, qd, t)
+
+
+def cholesky_inverse(M: Matrix) -> Matrix:
+    """``M⁻¹`` of a symmetric positive-definite ``M`` via its Cholesky factor."""
+    n = M.shape[-1]
+    return jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(M), jnp.eye(n, dtype=M.dtype))
 
 
 class LagrangianSystem(MechanicalSystem):

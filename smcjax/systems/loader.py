@@ -244,7 +244,7 @@ def expand_patterns(values: Mapping[str, float] | None, names: Sequence[str], wh
 # MJCF examples
 # ----------------------------------------------------------------------------------------------
 
-_SYSTEM_KEYS = ("joints", "lock", "actuation", "contacts", "limits", "frictionloss", "keyframe")
+_SYSTEM_KEYS = ("joints", "lock", "actuation", "contacts", "limits", "frictionloss", "keyframe", "dynamics")
 _TASK_KEYS = ("point", "kind", "radius", "period", "plane", "center", "axes", "orientation", "alpha",
               "beta", "kinematics", "reference", "target")
 
@@ -260,7 +260,7 @@ def mjcf_example(path: str, *, name: str | None = None, system_options: Mapping[
     """An MJCF robot as an example (what ``smcjax run arm.xml`` simulates).
 
     * ``system_options``: :meth:`MjcfSystem.from_model`'s options (joints, lock, actuation,
-      contacts, limits, frictionloss, keyframe); ``q0``/``qd0``: the initial state (default: the
+      contacts, limits, frictionloss, keyframe, dynamics); ``q0``/``qd0``: the initial state (default: the
       keyframe ``home`` or ``qpos0``, at rest).
     * ``task``: a :class:`~smcjax.model.constraints.Constraint`, or a table (:func:`task_constraint`);
       default: the end effector draws a circle through its start (:func:`default_circle`).
@@ -422,7 +422,8 @@ def load_study(path: str) -> SystemExample:
         description = "..."
         [system]
         mjcf = "arm.xml"                     # relative to this file, or "package:path/arm.xml"
-        joints = ["shoulder", "elbow"]       # and lock, actuation, contacts, limits, frictionloss, keyframe
+        joints = ["shoulder", "elbow"]       # and lock, actuation, contacts, limits, frictionloss, keyframe,
+                                             # dynamics ("tree" | "mjx"; default: tree where it applies)
         [initial]
         q0 = [-0.3, 1.2]                     # qd0 = [...] (default: at rest)
         [task]                               # see task_constraint

@@ -1,11 +1,21 @@
 """Robots described in MJCF (MuJoCo's XML) as :class:`MechanicalSystem`\\ s, through MuJoCo MJX.
 
 For the n chosen joints q (hinge or slide; every other joint is held at its reference position),
-MJX's smooth pipeline (kinematics → com_pos → crb → com_vel → passive → rne) gives Eq. (1):
+MuJoCo's smooth dynamics give Eq. (1):
 
     M(q) q̈ = Q(q, q̇),   M = the joint-space inertia (``mjx.full_m``, armature included),
                          Q = qfrc_passive − qfrc_bias
                            = springs + joint damping + gravity compensation − (Coriolis/centrifugal + gravity).
+
+Two implementations compute them (``dynamics=``), both equal to MuJoCo's C library to rounding
+(tests/test_mjcf.py, ≤ 1e-12 relative):
+
+* ``"tree"`` (the default where it applies): :mod:`smcjax.systems.rigid_body` — the
+  composite-rigid-body algorithm for M and recursive Newton–Euler for the bias forces over the
+  chosen joints' bodies, unrolled at trace time; small programs, fast to compile;
+* ``"mjx"``: MJX's smooth pipeline (kinematics → com_pos → crb → com_vel → passive → rne), the
+  reference, and the route for what the tree does not implement (gravity compensation, fluid
+  forces: :func:`~smcjax.systems.rigid_body.unsupported`).
 
 The model's actuators only say which joints are driven: their gains, control ranges and
 dynamics are not used, since the controller's output is the generalised force itself (Eq. (15)).
@@ -27,6 +37,7 @@ batch of draws is a batch of models whose changed fields are traced leaves (``ja
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import io
 import os
 from collections.abc import Mapping, Sequence
@@ -40,6 +51,7 @@ from jaxtyping import Array
 
 from smcjax.errors import ConfigError
 from smcjax.model.mechanics import MechanicalSystem
+from smcjax.systems import rigid_body
 
 #: the uncertain-parameter kinds, in the order :meth:`MjcfSystem.parameter_names` lists them
 PARAMETER_KINDS: tuple[str, ...] = ("mass", "damping", "armature", "gravity")
@@ -48,6 +60,8 @@ CONTACT_OPTIONS = ("refuse", "disable")
 LIMIT_OPTIONS = ("check", "refuse", "ignore")
 FRICTIONLOSS_OPTIONS = ("refuse", "ignore")
 ACTUATION_OPTIONS = ("model", "all")
+#: how M and Q are computed (module docstring); None picks "tree" where it applies, else "mjx"
+DYNAMICS_OPTIONS = ("tree", "mjx")
 #: mjtJoint values of the joint types MjcfSystem admits (MuJoCo's enum, fixed in its C API)
 HINGE, SLIDE = 3, 2
 INSTALL_HINT = "MJCF systems need MuJoCo MJX: pip install 'smcjax[mjx]' (mujoco and mujoco-mjx 3.17)"
@@ -94,8 +108,9 @@ class FixedModel:
     1.7 s against 2.5 ms per call for gymnasium's pusher.)
     """
 
-    def __init__(self, model, qpos_ref: np.ndarray):
+    def __init__(self, model, qpos_ref: np.ndarray, mj=None):
         self.model = model
+        self.mj = mj  # the mujoco.MjModel it came from (host arrays)
         self.qpos_ref = np.asarray(qpos_ref, dtype=float)
         self.base_mass = np.asarray(model.body_mass)
         self.base_inertia = np.asarray(model.body_inertia)
@@ -110,7 +125,8 @@ class MjcfSystem(MechanicalSystem):
     Build it with :meth:`from_xml` (or :meth:`from_xml_string`, :meth:`from_model`).  Its pytree
     leaves are the uncertain fields of the ``mjx.Model`` (body masses and inertias, joint damping
     and armature, gravity), so a batch of uncertain arms is an ``MjcfSystem`` with batched leaves;
-    the rest of the model is a compile-time constant (:class:`FixedModel`).
+    the rest of the model is a compile-time constant (:class:`FixedModel`, and the
+    :class:`~smcjax.systems.rigid_body.RigidBodyTree` that ``dynamics="tree"`` evaluates).
     """
 
     body_mass: Array
@@ -131,6 +147,8 @@ class MjcfSystem(MechanicalSystem):
     limits: tuple[tuple[float, float] | None, ...] = eqx.field(static=True)  # per chosen joint
     notes: tuple[str, ...] = eqx.field(static=True)  # what was dropped or locked, for describe()
     source: str = eqx.field(static=True, default="")
+    dynamics: str = eqx.field(static=True, default="mjx")  # "tree" or "mjx" (module docstring)
+    tree: rigid_body.RigidBodyTree | None = eqx.field(static=True, default=None)  # None: the tree cannot
 
     @property
     def model(self):
@@ -173,7 +191,8 @@ class MjcfSystem(MechanicalSystem):
     def from_model(cls, mj, joints: Sequence[str] | None = None, *, lock: Sequence[str] = (),
                    actuation: str = "model", contacts: str = "refuse", limits: str = "check",
                    frictionloss: str = "refuse", keyframe: str | int | None = None,
-                   q0: Sequence[float] | None = None, source: str = "") -> MjcfSystem:
+                   q0: Sequence[float] | None = None, dynamics: str | None = None,
+                   source: str = "") -> MjcfSystem:
         """An :class:`MjcfSystem` from a ``mujoco.MjModel`` (copied; the argument is not changed).
 
         * ``joints``: the generalised coordinates q, in this order (default: the driven joints,
@@ -198,12 +217,18 @@ class MjcfSystem(MechanicalSystem):
           (default: the keyframe ``"home"`` if there is one, else ``qpos0``).
         * ``q0``: the chosen joints' reference values (overriding the keyframe's), e.g. a start
           inside every joint range; :attr:`q0` returns them.
+        * ``dynamics``: ``"tree"`` (composite-rigid-body + Newton–Euler, fast to compile),
+          ``"mjx"`` (MJX's pipeline) or None (default: ``"tree"`` unless the model has what it does
+          not implement — gravity compensation, fluid forces — then ``"mjx"``, said in
+          :meth:`describe`).  Both give MuJoCo's M and Q to rounding.
         """
         mujoco, mjx = import_mujoco()
         _check_option("actuation", actuation, ACTUATION_OPTIONS)
         _check_option("contacts", contacts, CONTACT_OPTIONS)
         _check_option("limits", limits, LIMIT_OPTIONS)
         _check_option("frictionloss", frictionloss, FRICTIONLOSS_OPTIONS)
+        if dynamics is not None:
+            _check_option("dynamics", dynamics, DYNAMICS_OPTIONS)
         mj = _copy_model(mujoco, mj)
         label = source or "MJCF model"
         info = _ModelInfo(mujoco, mj, label)
@@ -220,6 +245,8 @@ class MjcfSystem(MechanicalSystem):
         notes += info.check_contacts(chosen, contacts)
         notes += info.check_frictionloss(chosen, frictionloss)
         bounds = info.check_limits(chosen, qpos_ref, limits)
+        dynamics, tree, note = _choose_dynamics(mj, chosen, qpos_ref, dynamics, label)
+        notes += [note] if note else []
         # smcjax never calls MJX's collision code: switch every geom off so that put_model does not
         # refuse geom-type pairs it cannot collide (e.g. cylinder-mesh), whatever ``contacts`` says
         mj.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
@@ -240,7 +267,7 @@ class MjcfSystem(MechanicalSystem):
             dof_damping=leaf(model.dof_damping),
             dof_armature=leaf(model.dof_armature),
             gravity=leaf(model.opt.gravity),
-            fixed=FixedModel(model, qpos_ref),
+            fixed=FixedModel(model, qpos_ref, mj),
             joint_names=tuple(info.joint_name(j) for j in chosen),
             joint_ids=tuple(int(j) for j in chosen),
             moved_bodies=tuple(sorted(info.moved_bodies(chosen))),
@@ -254,6 +281,8 @@ class MjcfSystem(MechanicalSystem):
             limits=bounds,
             notes=tuple(notes),
             source=label,
+            dynamics=dynamics,
+            tree=tree,
         )
 
     # -- Eq. (1) ---------------------------------------------------------------------------------
@@ -282,16 +311,30 @@ class MjcfSystem(MechanicalSystem):
         return _kinematics(self, q)
 
     def mass_matrix(self, q, t=0.0):
-        """M(q) of Eq. (1): rows/columns of ``mjx.full_m`` for the chosen joints."""
+        """M(q) of Eq. (1) for the chosen joints (armature included)."""
+        if self.dynamics == "tree":
+            return _tree_mass_matrix(self, q)
         return _mass_matrix(self, q)
 
     def forces(self, q, qd, t=0.0):
         """Q(q, q̇) = qfrc_passive − qfrc_bias of Eq. (1) for the chosen joints."""
+        if self.dynamics == "tree":
+            return _tree_forces(self, q, qd)
         return _forces(self, q, qd)
 
     def mass_matrix_and_forces(self, q, qd, t=0.0):
-        """``(M, Q)`` from one pass of the smooth pipeline (the kinematics computed once)."""
+        """``(M, Q)`` from one pass (the kinematics computed once for both)."""
+        if self.dynamics == "tree":
+            return _tree_mass_matrix_and_forces(self, q, qd)
         return _mass_matrix_and_forces(self, q, qd)
+
+    def with_dynamics(self, dynamics: str) -> MjcfSystem:
+        """The same system with M and Q computed by ``"tree"`` or ``"mjx"`` (module docstring)."""
+        _check_option("dynamics", dynamics, DYNAMICS_OPTIONS)
+        if dynamics == "tree" and self.tree is None:
+            reason = rigid_body.unsupported(self.fixed.mj, self.joint_ids)
+            raise ConfigError(f"{self.source}: dynamics='tree' cannot compute this model ({reason}); use 'mjx'")
+        return dataclasses.replace(self, dynamics=dynamics)
 
     def acceleration(self, q, qd, t=0.0):
         """a = M⁻¹ Q (Eq. (2)) from one pass of the pipeline."""
@@ -377,10 +420,22 @@ class MjcfSystem(MechanicalSystem):
 
     def describe(self) -> str:
         """A few lines: source, coordinates, parameters, and what was locked or left out."""
-        lines = [f"{self.source}: {self.n} coordinates ({', '.join(self.joint_names)})",
+        lines = [f"{self.source}: {self.n} coordinates ({', '.join(self.joint_names)}), dynamics={self.dynamics!r}",
                  f"  uncertain parameters: {', '.join(self.parameter_names)}"]
         lines += [f"  note: {note}" for note in self.notes]
         return "\n".join(lines)
+
+
+def _choose_dynamics(mj, chosen, qpos_ref, dynamics, label: str):
+    """``(dynamics, tree or None, note)`` for from_model's ``dynamics`` option."""
+    reason = rigid_body.unsupported(mj, chosen)
+    if reason is not None and dynamics == "tree":
+        raise ConfigError(f"{label}: dynamics='tree' cannot compute this model: {reason}; use dynamics='mjx'")
+    tree = None if reason is not None else rigid_body.RigidBodyTree(mj, chosen, qpos_ref)
+    if dynamics is None:
+        dynamics = "tree" if tree is not None else "mjx"
+    note = f"M and Q by MJX (the rigid-body tree cannot: {reason})" if reason and dynamics == "mjx" else ""
+    return dynamics, tree, note
 
 
 def _check_option(name: str, value, allowed: tuple[str, ...]) -> None:
@@ -456,6 +511,27 @@ def _mass_matrix_and_forces(system: MjcfSystem, q, qd):
     m = system.model
     d = _positions(m, _data(system, m, q, qd))
     return _chosen_m(system, m, d), _chosen_q(system, m, d)
+
+
+def _tree_arrays(system: MjcfSystem):
+    return system.body_mass, system.body_inertia, system.dof_damping, system.dof_armature, system.gravity
+
+
+@eqx.filter_jit
+def _tree_mass_matrix(system: MjcfSystem, q):
+    return rigid_body.mass_matrix(system.tree, q, system.body_mass, system.body_inertia, system.dof_armature)
+
+
+@eqx.filter_jit
+def _tree_forces(system: MjcfSystem, q, qd):
+    tree = system.tree
+    bias = rigid_body.bias_forces(tree, q, qd, system.body_mass, system.body_inertia, system.gravity)
+    return rigid_body.passive_forces(tree, q, qd, system.dof_damping) - bias
+
+
+@eqx.filter_jit
+def _tree_mass_matrix_and_forces(system: MjcfSystem, q, qd):
+    return rigid_body.mass_matrix_and_forces(system.tree, q, qd, *_tree_arrays(system))
 
 
 # ----------------------------------------------------------------------------------------------
@@ -687,6 +763,5 @@ class _ModelInfo:
         return tuple(table)
 
 
-__all__ = ["ACTUATION_OPTIONS", "CONTACT_OPTIONS", "FRICTIONLOSS_OPTIONS", "HINGE", "LIMIT_OPTIONS", "PARAMETER_KINDS",
-           "SLIDE",
-           "MjcfSystem", "import_mujoco", "mujoco_available"]
+__all__ = ["ACTUATION_OPTIONS", "CONTACT_OPTIONS", "DYNAMICS_OPTIONS", "FRICTIONLOSS_OPTIONS", "HINGE",
+           "LIMIT_OPTIONS", "PARAMETER_KINDS", "SLIDE", "MjcfSystem", "import_mujoco", "mujoco_available"]

@@ -26,6 +26,7 @@ from jaxtyping import Array
 from smcjax.errors import ConfigError
 from smcjax.model.constraints import Gain, HolonomicConstraint
 from smcjax.systems.mjcf import HINGE, MjcfSystem
+from smcjax.systems.rigid_body import quat_to_mat
 
 AXES = "xyz"
 
@@ -74,15 +75,6 @@ def _orthonormal_pair(plane) -> tuple[Array, Array]:
     return jnp.asarray(u / nu), jnp.asarray(v / nv)
 
 
-def _quat_to_mat(quat) -> np.ndarray:
-    w, x, y, z = (float(c) for c in np.asarray(quat) / np.linalg.norm(quat))
-    return np.array([
-        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
-        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
-        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
-    ])
-
-
 def _as_tuple(a) -> tuple[float, ...]:
     return tuple(float(x) for x in np.asarray(a, dtype=float).ravel())
 
@@ -121,7 +113,7 @@ class KinematicChain(eqx.Module):
         chosen = {adr: k for k, adr in enumerate(system.qpos_index)}
         steps = []
         for b in reversed(path):
-            steps.append(("offset", _as_tuple(body_pos[b]), _as_tuple(_quat_to_mat(body_quat[b]))))
+            steps.append(("offset", _as_tuple(body_pos[b]), _as_tuple(quat_to_mat(body_quat[b]))))
             for j in np.flatnonzero(jnt_body == b):
                 adr = int(jnt_adr[j])
                 k = chosen.get(adr, -1)  # -1: a locked joint, held at its reference value
@@ -130,7 +122,7 @@ class KinematicChain(eqx.Module):
                 steps.append((name, k, _as_tuple(jnt_axis[j]), _as_tuple(jnt_pos[j]), shift))
         if kind == "site":
             steps.append(("offset", _as_tuple(np.asarray(m.site_pos)[i]),
-                          _as_tuple(_quat_to_mat(np.asarray(m.site_quat)[i]))))
+                          _as_tuple(quat_to_mat(np.asarray(m.site_quat)[i]))))
         return cls(steps=tuple(steps), point=point)
 
     def __call__(self, q):
