@@ -6,7 +6,7 @@ Rows (the closed loops of the paper, actual parameters as ``smcjax sweep SYSTEM 
 =============  ============================================================================
 ``W1-fixed``     spherical pendulum (Sect. 4.1), diag-smc with the paper's gains (Γ = 2;
                  ``--w1-gamma 20`` for the paper's second set), Dormand–Prince 5, h = 1e-4
-``W1-adaptive``  the same loop, DP5(4) with per-draw adaptive steps at the contract tolerance
+``W1-adaptive``  the same loop, per-draw adaptive steps at the contract tolerance
 ``W2``           triple pendulum (Sect. 4.2), matrix-smc, paper gains Γ = 40, λ_M = 30, adaptive
 ``W3``           the same with Γ = 400, λ_M = 50, adaptive
 ``W2-fixed``     (optional) W2 with fixed DP5 steps, h = 1e-5
@@ -18,13 +18,20 @@ The contract tolerance is ``smcjax.batch.adaptive.DEFAULT_RTOL/DEFAULT_ATOL`` wh
 defines them (else rtol = 1e-6, atol = 1e-9).  Engines:
 
 * ``smcjax-fixed``     ``simulate_batch(method="fixed-step")`` (fixed rows);
-* ``smcjax-adaptive``  ``simulate_batch(method="adaptive")`` (adaptive rows; skipped with a note
-                       while ``smcjax.batch.METHODS`` has no ``"adaptive"``);
+* ``smcjax-auto``      ``simulate_batch(method="adaptive", adaptive_method=M)`` with M the method
+                       :func:`smcjax.batch.adaptive.choose_method` picks for the row's first draw
+                       (Rodas5P for the paper's SMC loops; the choice and its reason are recorded);
+* ``smcjax-dp5``       ``simulate_batch(method="adaptive", adaptive_method="dopri5")``: the
+                       explicit pair with per-draw steps (the C peer's stepping);
 * ``diffrax``          ``simulate_batch(method="diffrax")``: ``jax.vmap`` of ``smcjax.simulate``
                        (``ConstantStepSize`` or ``PIDController``);
 * ``numba``            ``benchmarks/numba_peer.py`` (W1-fixed only; one core, serial loop);
 * ``cpeer``            ``benchmarks/c_peer``: the same closed loop in plain scalar C (``cc -O2``),
-                       one process per core (``--processes``, default all cores).
+                       one process per core (``--processes``, default all cores); adaptive rows
+                       with explicit DP5(4) (diffrax's controller).  Its cost per draw does not
+                       depend on N, so ``--cpeer-draws ROW=K`` times only the first K draws
+                       (defaults: W2 64, W3 16 — a W3 trajectory costs ~7 s of C); the run is
+                       made once per row and reused for every N ≥ K.
 
 The JAX engines run in a fresh worker process each (``XLA_FLAGS`` with ``--devices`` host
 devices, default all cores; the draws are sharded over them with ``shard_map``, each device's
@@ -41,7 +48,7 @@ max|u|, max‖δq̈‖∞) on the first ``--fine-draws`` draws against a converg
 
     python benchmarks/engine.py                                   # full: 4 rows x N = 64 1024 4096, t1 = 10 s
     python benchmarks/engine.py --rows W1-fixed W1-adaptive --sizes 64 --t1 1 --json /tmp/e.json
-    python benchmarks/engine.py --rows W2 --engines cpeer smcjax-adaptive --sizes 1024
+    python benchmarks/engine.py --rows W2 --engines cpeer smcjax-auto --sizes 1024
 
 Whole-process figures (compile, tracing, I/O included) are measured outside this script, e.g.
 ``/usr/bin/time -v smcjax sweep spherical-pendulum --draws 1024 --seed 0 --out /tmp/w1 --no-progress``
@@ -87,8 +94,11 @@ ROWS = {
                      adaptive=False, fine_dt=5e-7),
 }
 DEFAULT_ROWS = ("W1-fixed", "W1-adaptive", "W2", "W3")
-ENGINES = ("smcjax-fixed", "smcjax-adaptive", "diffrax", "numba", "cpeer")
-JAX_ENGINES = ("smcjax-fixed", "smcjax-adaptive", "diffrax")
+ENGINES = ("smcjax-fixed", "smcjax-auto", "smcjax-dp5", "diffrax", "numba", "cpeer")
+JAX_ENGINES = ("smcjax-fixed", "smcjax-auto", "smcjax-dp5", "diffrax")
+ADAPTIVE_ENGINES = ("smcjax-auto", "smcjax-dp5")
+#: draws the C peer times per row by default (its cost per draw does not depend on N)
+CPEER_DRAWS = {"W2": 64, "W3": 16}
 #: the eight per-run metrics compared against the C peer with the same stepping
 METRICS = ("max_abs_error", "max_abs_error_rate", "control_cost", "max_abs_control",
            "total_variation", "integral_squared_error", "final_abs_error", "max_uncertainty_inf_norm")
@@ -231,6 +241,7 @@ def jax_worker(spec_path: str, out_path: str) -> int:
     from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
     from smcjax.batch import example_builder, simulate_batch
+    from smcjax.batch.adaptive import choose_method
     from smcjax.control.controllers import make_controller
     from smcjax.systems import get_example
 
@@ -240,10 +251,17 @@ def jax_worker(spec_path: str, out_path: str) -> int:
     build = example_builder(ex)
     n, t1, engine = int(spec["n"]), float(spec["t1"]), spec["engine"]
     dt = spec.get("dt", row["dt"])
+    p = draws(row["system"], n)
+    choice = None
     if engine == "smcjax-fixed":
         kw = dict(method="fixed-step", t1=t1, dt=dt)
-    elif engine == "smcjax-adaptive":
-        kw = dict(method="adaptive", t1=t1, rtol=spec["rtol"], atol=spec["atol"], **spec.get("extra", {}))
+    elif engine in ADAPTIVE_ENGINES:
+        if engine == "smcjax-auto":
+            first = build({k: jax.numpy.asarray(v[0]) for k, v in p.items()})
+            choice = choose_method(first, ctrl, t1, spec["rtol"], spec["atol"])
+        name = choice[0] if choice else "dopri5"
+        kw = dict(method="adaptive", adaptive_method=name, t1=t1, rtol=spec["rtol"], atol=spec["atol"],
+                  **spec.get("extra", {}))
     elif row["adaptive"]:
         kw = dict(method="diffrax", t1=t1, dt=None, rtol=spec["rtol"], atol=spec["atol"])
     else:
@@ -261,7 +279,6 @@ def jax_worker(spec_path: str, out_path: str) -> int:
         return out
 
     fn = jax.jit(jax.shard_map(local, mesh=mesh, in_specs=pspec, out_specs=pspec, check_vma=False))
-    p = draws(row["system"], n)
     arrays = {k: jax.device_put(np.concatenate([v, np.repeat(v[-1:], size - n)]),
                                 NamedSharding(mesh, pspec)) for k, v in p.items()}
     t = time.perf_counter()
@@ -275,6 +292,8 @@ def jax_worker(spec_path: str, out_path: str) -> int:
     res = dict(compile_s=compile_s, runs_s=runs, draws_timed=n, devices=len(devices), lanes=size,
                steps=float(np.median(out["num_accepted_steps"])), diverged=int(out["diverged"].sum()),
                metrics={q: out[q].tolist() for q in METRICS})
+    if choice is not None:
+        res["method"], res["method_reason"] = choice
     with open(out_path, "w") as f:
         json.dump(res, f)
     return 0
@@ -318,8 +337,9 @@ def make_table(rows: list[dict]) -> str:
             lines.append((r["row"], str(r["N"]), r["engine"], f"{r['t1']:g}", "", "", "NOT MEASURED",
                           "", "", "", "", "", r["error"][:60]))
             continue
+        label = r["engine"] + (f" ({r['method']})" if r.get("method") else "")
         lines.append((
-            r["row"], str(r["N"]), r["engine"], f"{r['t1']:g}", str(r["draws_timed"]),
+            r["row"], str(r["N"]), label, f"{r['t1']:g}", str(r["draws_timed"]),
             _fmt(r.get("compile_s"), ".2f"), f"{r['run_s']:.3f}", f"{r['ms_per_traj']:.3g}",
             f"{r['ms_per_10s_traj']:.3g}" + ("*" if r["t1"] < 10 else ""),
             _fmt(r.get("x_cpeer"), ".2f"), _fmt(r.get("steps"), ".0f"),
@@ -357,6 +377,30 @@ def _finish(rec: dict, res: dict, t1: float) -> dict:
     return rec
 
 
+def speedup_notes(rows: list[dict]) -> list[str]:
+    """Issue 11's target ratios that the measured rows allow: W1 at the contract tolerance vs W1
+    fixed-step smcjax (goal >= 10x faster), and W1 fixed-step vs the C peer (goal >= 3x faster
+    at N >= 1,024, <= 2x slower at 64)."""
+    def cost(row, engine, n):
+        r = next((r for r in rows if r["row"] == row and r["engine"] == engine and r["N"] == n
+                  and "error" not in r), None)
+        return None if r is None else r["ms_per_10s_traj"]
+
+    out = []
+    for n in sorted({r["N"] for r in rows}):
+        fixed = cost("W1-fixed", "smcjax-fixed", n)
+        for engine in ADAPTIVE_ENGINES:
+            adaptive = cost("W1-adaptive", engine, n)
+            if fixed and adaptive:
+                out.append(f"N={n}: W1 {engine} at the contract tolerance is {fixed / adaptive:.2f}x faster "
+                           f"than W1 fixed-step smcjax (target >= 10x)")
+        c = cost("W1-fixed", "cpeer", n)
+        if fixed and c:
+            out.append(f"N={n}: W1 fixed-step smcjax is {c / fixed:.2f}x as fast as the C peer per trajectory "
+                       f"(target {'>= 3' if n >= 1024 else '>= 0.5'})")
+    return out
+
+
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -377,6 +421,9 @@ def parse_args(argv=None):
                    help="largest N measured for an engine, e.g. diffrax=1024")
     p.add_argument("--adaptive-kw", nargs="*", default=[], metavar="KEY=VALUE",
                    help="extra simulate_batch keywords for smcjax-adaptive (numbers or strings)")
+    p.add_argument("--cpeer-draws", nargs="*", default=[], metavar="ROW=K",
+                   help="draws the C peer times per row (defaults: "
+                        + ", ".join(f"{k} {v}" for k, v in CPEER_DRAWS.items()) + "; others: all N)")
     p.add_argument("--fine-draws", type=int, default=8, help="draws checked against the fine reference (0: none)")
     p.add_argument("--fine-dt", nargs="*", default=[], metavar="ROW=H",
                    help="fixed step of a row's converged reference (defaults: "
@@ -410,24 +457,29 @@ def parse_args(argv=None):
 
     a.max_n = pairs(a.max_n, "--max-n", int)
     a.adaptive_kw = pairs(a.adaptive_kw, "--adaptive-kw", num_or_str)
+    a.cpeer_draws = {**CPEER_DRAWS, **pairs(a.cpeer_draws, "--cpeer-draws", int)}
     a.fine_dt = {**{k: v["fine_dt"] for k, v in ROWS.items()}, **pairs(a.fine_dt, "--fine-dt", float)}
     return a
 
 
-def measure_cell(a, row_name, n, gains, p, rtol, atol, adaptive_ok, adaptive_why) -> list[dict]:
-    """Every engine on one (row, N); returns the records (errors as NOT MEASURED records)."""
+def measure_cell(a, row_name, n, gains, p, rtol, atol, adaptive_ok, adaptive_why, cpeer_cache) -> list[dict]:
+    """Every engine on one (row, N); returns the records (errors as NOT MEASURED records).
+
+    The C peer times the first ``a.cpeer_draws[row]`` draws only (when set), once per row:
+    ``cpeer_cache`` keeps that run for the row's other N."""
     row = ROWS[row_name]
     recs = []
     for engine in a.engines:
-        applies = {"smcjax-fixed": not row["adaptive"], "smcjax-adaptive": row["adaptive"],
-                   "diffrax": True, "numba": row_name == "W1-fixed", "cpeer": True}[engine]
+        applies = {"smcjax-fixed": not row["adaptive"], "smcjax-auto": row["adaptive"],
+                   "smcjax-dp5": row["adaptive"], "diffrax": True, "numba": row_name == "W1-fixed",
+                   "cpeer": True}[engine]
         if not applies or n > a.max_n.get(engine, n):
             continue
         rec = dict(row=row_name, N=n, engine=engine, t1=a.t1)
         if engine == "cpeer" and not c_peer.available():
             recs.append({**rec, "error": "no C compiler (neither $CC nor cc on PATH)"})
             continue
-        if engine == "smcjax-adaptive" and not adaptive_ok:
+        if engine in ADAPTIVE_ENGINES and not adaptive_ok:
             recs.append({**rec, "error": adaptive_why})
             continue
         if engine == "numba":
@@ -438,7 +490,14 @@ def measure_cell(a, row_name, n, gains, p, rtol, atol, adaptive_ok, adaptive_why
                 continue
         print(f"  {row_name} N={n} {engine} ...", flush=True)
         if engine == "cpeer":
-            res = run_cpeer(row, gains, p, a.t1, rtol, atol, a.repeats, a.processes)
+            k = min(n, a.cpeer_draws.get(row_name, n))
+            if k not in cpeer_cache:
+                res = run_cpeer(row, gains, {q: v[:k] for q, v in p.items()}, a.t1, rtol, atol,
+                                a.repeats, a.processes)
+                cpeer_cache[k] = res
+            else:
+                print(f"    (reusing the C run on the first {k} draws)", flush=True)
+            res = cpeer_cache[k]
         elif engine == "numba":
             res = run_numba(gains, p, a.t1, row["dt"], a.repeats, min(n, a.numba_draws))
         else:
@@ -450,7 +509,7 @@ def measure_cell(a, row_name, n, gains, p, rtol, atol, adaptive_ok, adaptive_why
             print(f"    NOT MEASURED: {res['error']}", flush=True)
             continue
         rec["_metrics"] = res["metrics"]
-        recs.append(_finish(rec, res, a.t1))
+        recs.append(_finish(rec, dict(res), a.t1))
         print(f"    {recs[-1]['ms_per_traj']:.3g} ms/traj (run {recs[-1]['run_s']:.3f} s)", flush=True)
     return recs
 
@@ -479,7 +538,8 @@ def main(argv=None) -> int:
     atol = a.atol if a.atol is not None else atol0
     adaptive_ok, adaptive_why = adaptive_method_available()
     load0, t_start = os.getloadavg(), time.perf_counter()
-    notes = [f"adaptive rows: DP5(4), rtol={rtol:g}, atol={atol:g} ({tol_source if a.rtol is None else 'user'})"]
+    notes = [f"adaptive rows: rtol={rtol:g}, atol={atol:g} ({tol_source if a.rtol is None else 'user'}); "
+             "smcjax-auto: choose_method's pick (in brackets), smcjax-dp5 and cpeer: explicit DP5(4)"]
     build = None
     if c_peer.available():
         with tempfile.TemporaryDirectory() as d:
@@ -498,7 +558,7 @@ def main(argv=None) -> int:
         row = ROWS[row_name]
         gains = row_gains(row_name, a.w1_gamma)
         p_all = draws(row["system"], max(a.sizes))
-        fine = None
+        fine, cpeer_cache = None, {}
         if a.fine_draws > 0:
             k = min(a.fine_draws, max(a.sizes))
             print(f"  {row_name}: fine reference on {k} draws ...", flush=True)
@@ -508,10 +568,14 @@ def main(argv=None) -> int:
                          + (f" ({fine['seconds']:.1f} s)" if "seconds" in fine else ""))
         for n in sorted(set(a.sizes)):
             p = {q: v[:n] for q, v in p_all.items()}
-            recs = measure_cell(a, row_name, n, gains, p, rtol, atol, adaptive_ok, adaptive_why)
+            recs = measure_cell(a, row_name, n, gains, p, rtol, atol, adaptive_ok, adaptive_why, cpeer_cache)
             check_cell(recs, fine)
             rows.extend(recs)
     load1, wall = os.getloadavg(), time.perf_counter() - t_start
+    notes += speedup_notes(rows)
+    for r in rows:
+        if r.get("method_reason") and r["method_reason"] not in " ".join(notes):
+            notes.append(f"{r['row']} smcjax-auto: {r['method_reason']}")
     notes += [
         "ms/traj: median wall time of one timed call / draws timed (all cores for JAX engines and "
         "cpeer; numba: one core); ms/10s-traj scales it to a 10-s trajectory (* = from t1 < 10 s; "

@@ -15,8 +15,13 @@ Writes ``DIR/SYSTEM/CONTROLLER/`` (a full sweep folder with figures), ``DIR/tabl
 ``DIR/table.csv``, ``DIR/results.json`` and ``DIR/SYSTEM_comparison.png``.
 
 Sizes: the defaults (``--draws 200 --t1 10``) are what a 2-core CPU finishes in reasonable time
-for the spherical pendulum; the triple pendulum needs h ≈ 1e-5 (ρ ≈ 1.2e5, stiff), i.e. 10× the
-steps, so pass ``--systems triple-pendulum --dt 1e-5`` with fewer draws or a shorter ``--t1``.
+for the spherical pendulum (fixed DP5, h = 1e-4: ~24 ms per 10-s draw on 2 quiet cores).  The
+triple pendulum runs adaptive (the paper's rtol 1e-8 / atol 1e-12) on the per-draw kernel, which
+picks Rodas5P for the stiff continuous SMCs (matrix-smc: 10,000 draws x 10 s in ~3 min) and
+Dopri5 for PID.  Sign SMC and super-twisting have no linear rate bound; on the adaptive explicit
+pair their switching u makes the step collapse (super-twisting: ``dt_min_reached`` on every
+draw; sign SMC: > 800 s for 32 draws x 0.2 s), so give them a fixed step (``--dt 1e-5``: ~5 s
+per 10-s draw on 2 loaded cores) and fewer draws.
 """
 
 from __future__ import annotations
@@ -33,11 +38,12 @@ PAPER_CONTROLLERS = ("pid", "sign-smc", "diag-smc", "matrix-smc", "boundary-laye
 SYSTEMS = ("spherical-pendulum", "triple-pendulum")
 COLUMNS = ("system", "controller", "draws", "diverged", "max_e_q50", "max_e_q95", "max_e_q99",
            "max_e_max", "max_e_cvar95", "dE_q50", "dE_q95", "tv_q50", "within_tol",
-           "assumptions_held", "draws_per_s")
+           "assumptions_held", "draws_per_s", "wall_s")
 
 
-def row_of(result, tol: float) -> dict:
-    """One table row: max_t‖e‖∞, ΔE = Σ_i ∫|u_i| dt (Eq. (58)), TV, tolerance and assumptions."""
+def row_of(result, tol: float, wall_s: float | None = None) -> dict:
+    """One table row: max_t‖e‖∞, ΔE = Σ_i ∫|u_i| dt (Eq. (58)), TV, tolerance, assumptions and the
+    wall time of this process's ``run_sweep`` call (``None`` when every chunk was resumed)."""
     import numpy as np
 
     from smcjax.studies.stats import describe, fraction_within
@@ -57,6 +63,7 @@ def row_of(result, tol: float) -> dict:
         "within_tol": fraction_within(a["max_abs_error"], ok, tol),
         "assumptions_held": None if held is None else held["fraction"],
         "draws_per_s": t.get("draws_per_s"),
+        "wall_s": wall_s,
     }
 
 
@@ -127,6 +134,7 @@ def main(argv=None) -> int:
             folder = os.path.join(args.out, system, ctrl)
             resume = args.resume and os.path.exists(os.path.join(folder, "sweep.json"))
             print(f"== {system} / {ctrl} -> {folder}", flush=True)
+            t_ctrl = time.perf_counter()
             r = run_sweep(system, ctrl, draws=args.draws, seed=args.seed, t1=args.t1, dt=args.dt,
                           chunk=args.chunk, trajectories=args.trajectories,
                           tolerances={"max_abs_error": args.tol}, out=folder, resume=resume)
@@ -134,8 +142,9 @@ def main(argv=None) -> int:
                 for k in r.params():
                     if not np.array_equal(r.params()[k], results[0].params()[k]):
                         raise RuntimeError(f"{ctrl}: parameter draws differ from {args.controllers[0]}'s")
+            wall = None if resume else time.perf_counter() - t_ctrl
             results.append(r)
-            rows.append(row_of(r, args.tol))
+            rows.append(row_of(r, args.tol, wall))
             print("   " + ", ".join(f"{k}={_fmt(v)}" for k, v in rows[-1].items()
                                     if k not in ("system", "controller")), flush=True)
             if not args.no_figures:

@@ -187,3 +187,11 @@ def test_engine_benchmark_helpers():
     assert engine.row_gains("W3", 20.0)["gamma"] == 400.0
     a = engine.parse_args(["--rows", "W1-fixed", "--max-n", "diffrax=64", "--fine-dt", "W2=1e-6"])
     assert a.max_n == {"diffrax": 64} and a.fine_dt["W2"] == 1e-6 and a.fine_dt["W1-fixed"] == 2.5e-5
+    assert a.cpeer_draws == engine.CPEER_DRAWS
+    assert engine.parse_args(["--cpeer-draws", "W3=2"]).cpeer_draws["W3"] == 2
+    rows = [dict(row="W1-fixed", engine="smcjax-fixed", N=64, ms_per_10s_traj=40.0),
+            dict(row="W1-fixed", engine="cpeer", N=64, ms_per_10s_traj=20.0),
+            dict(row="W1-adaptive", engine="smcjax-auto", N=64, ms_per_10s_traj=2.0),
+            dict(row="W1-adaptive", engine="smcjax-dp5", N=64, error="timed out")]
+    notes = engine.speedup_notes(rows)
+    assert len(notes) == 2 and "20.00x faster" in notes[0] and "0.50x as fast" in notes[1]
