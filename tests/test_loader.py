@@ -12,6 +12,8 @@ import numpy as np
 import pytest
 
 import smcjax
+from smcjax.cli import build_parser
+from smcjax.cli.tune import training_settings
 from smcjax.closedloop.settings import SolverSettings
 from smcjax.closedloop.signals import closed_loop_signals, initial_state
 from smcjax.errors import ConfigError
@@ -197,6 +199,12 @@ def test_study_file_round_trips_to_a_runnable_example(tmp_path):
     np.testing.assert_allclose(problem.constraint.residual(problem.q0, problem.qd0, 0.0), 0.0, atol=1e-15)
     shipped = resolve_system(os.path.join(MODELS, "two_link_arm.toml"))
     assert shipped.name == "two-link-arm" and shipped.actual_params["mass:forearm"] == pytest.approx(0.96)
+    # smcjax tune on a user's system trains on its own set-up (t1 capped at 1 s) unless told otherwise
+    for p, expect in ((path, dict(t1=0.25, dt=1e-4, rtol=None)),
+                      (os.path.join(MODELS, "two_link_arm.toml"),
+                       dict(t1=min(shipped.t1, 1.0), dt=None, rtol=shipped.rtol))):
+        s = training_settings(build_parser().parse_args(["tune", p]), resolve_system(p))
+        assert (s.t1, s.dt, s.rtol) == (expect["t1"], expect["dt"], expect["rtol"]), (p, s)
     assert shipped.gains_source["matrix-smc"].startswith("smcjax choice")
     assert package_file("smcjax", "systems/models/two_link_arm.xml") == os.path.join(MODELS, "two_link_arm.xml")
     bare = resolve_system("smcjax:systems/models/two_link_arm.xml")  # an MJCF file alone: the defaults

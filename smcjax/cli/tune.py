@@ -96,8 +96,9 @@ def _number_or_none(value, option: str) -> float | None:
 
 def training_settings(args, example) -> SolverSettings:
     """The training set-up from ``--t1/--dt/--rtol/--atol/--solver``, the system's training defaults
-    (:data:`~smcjax.studies.tune.TRAINING_DEFAULTS`) for the rest: their stepping (a fixed step, or
-    tolerances) only when none of ``--dt/--rtol/--atol`` is given.
+    (:data:`~smcjax.studies.tune.TRAINING_DEFAULTS`; for a user's system its own set-up, t1 capped at
+    1 s) for the rest: their stepping (a fixed step, or tolerances) only when none of
+    ``--dt/--rtol/--atol`` is given.
 
     ``--actual`` (the actual parameters are drawn) is refused; zero or negative values and
     ``--rtol`` without ``--atol`` are errors naming the option.
@@ -105,7 +106,10 @@ def training_settings(args, example) -> SolverSettings:
     if args.actual:
         raise ConfigError("tune: --actual is not used (actual parameters are drawn); "
                           "see --draws/--seed")
-    d = TRAINING_DEFAULTS.get(example.name, {})
+    d = TRAINING_DEFAULTS.get(example.name)
+    if d is None:  # a user's system (MJCF, module, study file): its own stepping, at most 1 s of it
+        d = {"t1": min(float(example.t1), 1.0), **({"dt": example.dt} if example.dt is not None else
+                                                   {"rtol": example.rtol, "atol": example.atol})}
     dt, rtol, atol = args.dt, args.rtol, args.atol
     if dt is None and rtol is None and atol is None:
         dt, rtol, atol = d.get("dt", None if "rtol" in d else 1e-4), d.get("rtol"), d.get("atol")
