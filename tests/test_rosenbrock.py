@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from smcjax.batch import linsolve
-from smcjax.batch.adaptive import hermite_absmax
+from smcjax.batch.adaptive import hermite_absmax, hermite_rate_absmax
 from smcjax.batch.rosenbrock import ROSENBROCK, rosenbrock_step
 from smcjax.batch.stepping import StepController, adapt, clip_floor, next_interval, scaled_error
 
@@ -134,6 +134,22 @@ def test_hermite_absmax_against_dense_sampling():
     assert np.all(got >= dense - 1e-12)
     # straight line: the max is at an end point
     np.testing.assert_allclose(hermite_absmax(1.0, -2.0, -1.0, -2.0, 1.0), 1.0)
+
+
+def test_hermite_rate_absmax_against_dense_sampling():
+    """max |dp/dt| of the same cubic (what the Rosenbrock methods use for max|ė|): the derivative
+    sampled densely, and the end-point rates when p is a straight line."""
+    rng = np.random.default_rng(3)
+    p0, m0, p1, m1 = (rng.normal(size=200) for _ in range(4))
+    h = 0.7
+    th = np.linspace(0, 1, 20001)[:, None]
+    rate = ((6 * th**2 - 6 * th) * p0 + (3 * th**2 - 4 * th + 1) * h * m0
+            + (6 * th - 6 * th**2) * p1 + (3 * th**2 - 2 * th) * h * m1) / h
+    dense = np.max(np.abs(rate), axis=0)
+    got = np.asarray(hermite_rate_absmax(*(jnp.asarray(v) for v in (p0, m0, p1, m1)), h))
+    np.testing.assert_allclose(got, dense, rtol=1e-7)
+    assert np.all(got >= dense - 1e-12)
+    np.testing.assert_allclose(hermite_rate_absmax(1.0, -2.0, -1.0, -2.0, 1.0), 2.0)
 
 
 @pytest.mark.parametrize("coeffs", [(0.0, 1.0), (0.4, 0.3)])

@@ -74,7 +74,9 @@ def test_gradient_matches_central_differences(result):
     fp, _, _ = obj.evaluate(plus, ctrl, s.plan.starts)
     fm, _, _ = obj.evaluate(minus, ctrl, s.plan.starts)
     fd = ((fp - fm) / (2 * h)).reshape(z0.shape)
-    np.testing.assert_allclose(g, fd, rtol=2e-4)
+    # atol: the central difference's own noise floor, ~1e-15 m round-off in J over 2h ≈ 5e-13 — it matters only
+    # for ∂J/∂C_D (≈ 2e-9: drag barely moves the error), the other components (~1e-6) are held to rtol
+    np.testing.assert_allclose(g, fd, rtol=2e-4, atol=2e-12)
     np.testing.assert_allclose(v, result.path.values[0], rtol=1e-12)
 
 

@@ -39,7 +39,11 @@ a peak coarsely — the max over end points is off by O(h²) (measured: 1.5 % on
 spherical pendulum, Rodas5P at rtol 1e-6, 0.1 s) — so by default (``extrema="hermite"``) max|e_i|
 and max|ė_i| are taken over each accepted step's cubic Hermite interpolant (e, ė at both ends
 for e; ė, ë for ė; :func:`hermite_absmax`, error O(h⁴)), and, for the Rosenbrock methods, whose
-Jacobian gives d(δq̈)/dt for free, max‖δq̈‖∞ too.  max|u_i| stays the max over end points: u̇
+Jacobian gives d(δq̈)/dt for free, max‖δq̈‖∞ too.  For the Rosenbrock methods max|ė_i| is the
+max of the rate of e's interpolant (:func:`hermite_rate_absmax`, O(h²), no ë): on a stiff loop
+ë at a step end carries the fast modes' residual × their rate, and the (ė, ë) cubic overshot
+(measured: max|ė| 5.9 % high at Γ = 40 and 200 % at Γ = 400/λ_M = 50 over 10 s).
+max|u_i| stays the max over end points: u̇
 of a high-gain u amplifies the state's error by the gain (measured, triple pendulum Γ = 40,
 1 s, Rodas5P at rtol 1e-6: a Hermite max|u| 1.6 % too high, the end-point max 0.12 % low).
 ``extrema="steps"`` reproduces ``MonitoredSolver``.
@@ -72,6 +76,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from typing import NamedTuple
 
 import diffrax
@@ -240,6 +245,18 @@ def hermite_absmax(p0, m0, p1, m1, h):
                        jnp.maximum(jnp.abs(p(r1)), jnp.abs(p(r2))))
 
 
+def hermite_rate_absmax(p0, m0, p1, m1, h):
+    """max_{θ∈[0,1]} |dp/dt| of the same cubic Hermite interpolant p (:func:`hermite_absmax`):
+    dp/dt = Aθ² + Bθ + C with A = (6(p0−p1) + 3h(m0+m1))/h, B = (6(p1−p0) − h(4m0 + 2m1))/h,
+    C = m0 (so dp/dt = m0, m1 at the ends); the max is at an end or at θ* = −B/(2A).  Error
+    O(h²), but it uses only p and its rate at the step ends, never the second derivative."""
+    a = (6 * (p0 - p1) + 3 * h * (m0 + m1)) / h
+    b = (6 * (p1 - p0) - h * (4 * m0 + 2 * m1)) / h
+    safe_a = jnp.where(a == 0, 1.0, a)
+    th = jnp.where(a == 0, 0.0, jnp.clip(-b / (2 * safe_a), 0.0, 1.0))
+    return jnp.maximum(jnp.maximum(jnp.abs(m0), jnp.abs(m1)), jnp.abs((a * th + b) * th + m0))
+
+
 def _edge(sig, dqdd_dot):
     """(e, ė, ë, δq̈, d(δq̈)/dt) at a step end (ë = q̈_c − q̈; d(δq̈)/dt is None for the explicit
     pairs, which have no Jacobian)."""
@@ -255,11 +272,16 @@ def _monitors_after(mon, sig, e0, e1, h, with_dqdd, extrema):
     if extrema == "steps":
         return new
     (e_0, ed0, edd0, d0, dd0), (e_1, ed1, edd1, d1, dd1) = e0, e1
+    # max|ė|: the explicit pairs interpolate ė with ë at the ends; the Rosenbrock methods
+    # (with_dqdd) take the rate of e's interpolant instead — at a stiff step's ends ë carries the
+    # fast modes' residual times their rate, and a cubic through it overshot max|ė| by up to 200 %
+    # (triple pendulum Γ = 400, 10 s; measured against a DP5 run at h = 5e-7)
+    rate = (hermite_rate_absmax(e_0, ed0, e_1, ed1, h) if with_dqdd
+            else hermite_absmax(ed0, edd0, ed1, edd1, h))
     new = dataclasses.replace(
         new,
         max_abs_error=jnp.maximum(new.max_abs_error, hermite_absmax(e_0, ed0, e_1, ed1, h)),
-        max_abs_error_rate=jnp.maximum(new.max_abs_error_rate,
-                                       hermite_absmax(ed0, edd0, ed1, edd1, h)))
+        max_abs_error_rate=jnp.maximum(new.max_abs_error_rate, rate))
     if with_dqdd:
         new = dataclasses.replace(
             new, max_uncertainty_inf_norm=jnp.maximum(
@@ -563,7 +585,7 @@ def simulate_adaptive_batch(
         raise ConfigError(f"max_steps must be a positive integer, got {max_steps!r}")
     if gradients not in ("forward", "reverse"):
         raise ConfigError(f"gradients must be 'forward' or 'reverse', got {gradients!r}")
-    if checkpoints is not None and (isinstance(checkpoints, bool) or int(checkpoints) != checkpoints
+    if checkpoints is not None and (isinstance(checkpoints, bool) or not isinstance(checkpoints, numbers.Integral)
                                     or checkpoints < 1):
         raise ConfigError(f"checkpoints must be a positive integer (or None), got {checkpoints!r}")
     if extrema not in ("hermite", "steps"):
@@ -645,6 +667,7 @@ __all__ = [
     "choose_method",
     "embedded_pair",
     "hermite_absmax",
+    "hermite_rate_absmax",
     "flat_rhs",
     "simulate_adaptive_batch",
     "simulate_adaptive_batch_from_params",

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from collections.abc import Callable, Mapping
 from typing import Any
 
@@ -278,12 +279,14 @@ def plan_gradients(
       ``checkpoints`` states kept); measured: see the constant's comment.
     """
     kw = {k: v for k, v in simulate_kwargs.items() if k != "method"}
+    if engine == "auto":  # a method already in the simulate keywords is the caller's choice
+        engine = simulate_kwargs.get("method", "auto")
     engine = str(engine).lower()
     if engine not in GRADIENT_ENGINES:
         raise ConfigError(f"method must be one of {', '.join(GRADIENT_ENGINES)}, got {engine!r}")
     if gradients not in ("auto", "forward", "reverse"):
         raise ConfigError(f"gradients must be 'auto', 'forward' or 'reverse', got {gradients!r}")
-    if checkpoints is not None and (isinstance(checkpoints, bool) or int(checkpoints) != checkpoints
+    if checkpoints is not None and (isinstance(checkpoints, bool) or not isinstance(checkpoints, numbers.Integral)
                                     or checkpoints < 1):
         raise ConfigError(f"checkpoints must be a positive integer (or None), got {checkpoints!r}")
     if engine in ADAPTIVE_METHODS and engine != "auto":  # a kernel method name forces the adaptive kernel
@@ -321,7 +324,9 @@ def plan_gradients(
 def _adaptive_plan(kw, problem, controller, given, inputs, gradients, checkpoints) -> GradientPlan:
     """:func:`plan_gradients` for the adaptive kernel: its method, then the AD mode."""
     name = kw.get("adaptive_method")
-    if name is None and problem is not None and controller is not None and kw.get("rtol") is not None:
+    name = None if name == "auto" else name
+    if (name is None and problem is not None and controller is not None and kw.get("rtol") is not None
+            and kw.get("atol") is not None):
         name, why = choose_method(problem, controller, float(kw.get("t1", 10.0)), kw["rtol"], kw["atol"])
         given = f"{given}; {why}"
     elif name is None:

@@ -122,16 +122,18 @@ def _fusion_barrier(pred, tree):
                         tree)
 
 
-def _lane_step(problem, controller, k, carry, *, tab: Tableau, n, t0, t1, dt, barrier=True):
+def _lane_step(problem, controller, k, carry, *, tab: Tableau, n, t0, t1, barrier=True):
     """One step of one draw: (dyn, monitors, k₁) at t_k -> the same at t_{k+1}; ``barrier``:
     a fusion barrier between stages (the scalarised body needs it, the vmapped one does not)."""
     dyn, mon, k1 = carry
     dtype = dyn[0].dtype
     kf, nf = k.astype(dtype), jnp.asarray(n, dtype)
-    h_grid = (t1 - t0) / n  # the uniform grid of module docstring; h_grid <= dt
-    tk = jnp.where(k == 0, t0, t0 + (t1 - t0) * (kf / nf))
-    tn = jnp.where(k == n - 1, jnp.asarray(t1, dtype),
-                   jnp.where(k == 0, t0 + h_grid, t0 + (t1 - t0) * ((kf + 1) / nf)))
+
+    def grid(j):  # diffrax 0.7's ConstantStepSize times for dt0 = (t1 - t0)/n: t0, t0 + dt0, t0 + (t1 - t0)(j/n), t1
+        return jnp.where(j == 0, jnp.asarray(t0, dtype), jnp.where(
+            j == 1, t0 + (t1 - t0) / n, jnp.where(j == n, jnp.asarray(t1, dtype), t0 + (t1 - t0) * (j / nf))))
+
+    tk, tn = grid(kf), grid(kf + 1)
     h = tn - tk
     ks = [k1]
     sig = None
@@ -304,7 +306,7 @@ def _kernel(problems, axes, controller, ctrl_axis, t1, dt, tab: Tableau, unroll,
     t0 = problems.t0
     n = fixed_grid_steps(t0, t1, dt)
     y0 = eqx.filter_vmap(initial_state, in_axes=(axes, ctrl_axis))(problems, controller)
-    step_kw = dict(tab=tab, n=n, t0=t0, t1=t1, dt=dt)
+    step_kw = dict(tab=tab, n=n, t0=t0, t1=t1)
     loop = _scalarised_loop if lower_linalg else _vmapped_loop
     step, carry, to_axis0 = loop(problems, axes, controller, ctrl_axis, y0, step_kw)
     dyn, mon, _ = to_axis0(_run_steps(step, carry, n, unroll, checkpoint_every))

@@ -28,6 +28,7 @@ from smcjax.closedloop.signals import (
     vector_field,
 )
 from smcjax.closedloop.stability import warn_if_unstable
+from smcjax.closedloop.tableau import fixed_grid_steps
 from smcjax.control.controllers import Controller
 from smcjax.errors import ConfigError
 from smcjax.model.problem import TrackingProblem
@@ -177,12 +178,10 @@ ADAPTIVE_MAX_STEPS: int = 10_000_000
 
 
 def _uniform_step(t0, t1, dt):
-    """h = (t₁ − t₀)/n, n = ⌊(t₁ − t₀ − 1e-10)/dt⌋ + 1 (:func:`fixed_grid_steps`): diffrax 0.7's
+    """h = (t₁ − t₀)/n with n = :func:`~smcjax.closedloop.tableau.fixed_grid_steps`: diffrax 0.7's
     ``ConstantStepSize`` takes a first step dt0 and then steps of (t₁ − t₀)/n, so a dt that does
     not divide t₁ − t₀ would give a non-uniform grid that the fixed-step kernel does not share."""
-    if all(isinstance(x, (int, float)) for x in (t0, t1, dt)):
-        return (t1 - t0) / (math.floor((t1 - t0 - 1e-10) / dt) + 1)
-    return (t1 - t0) / (jnp.floor((t1 - t0 - 1e-10) / dt) + 1)
+    return (t1 - t0) / fixed_grid_steps(float(t0), float(t1), float(dt))
 
 
 def _default_max_steps(t0, t1, dt, adaptive) -> int:
