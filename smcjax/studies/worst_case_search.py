@@ -222,8 +222,7 @@ def gradient_plan(sim_kwargs: Mapping, inputs: int | None = None) -> GradientPla
     point: :func:`~smcjax.batch.dispatch.plan_gradients` with the engine ``sim_kwargs`` names (on the
     fixed-step kernel its vmapped loop, ``lower_linalg=False``; on the adaptive kernel forward mode
     for few inputs, else its checkpointed reverse mode)."""
-    rest = {k: v for k, v in sim_kwargs.items() if k != "method"}
-    return plan_gradients(rest, engine=sim_kwargs.get("method", "auto"), inputs=inputs)
+    return plan_gradients(sim_kwargs, inputs=inputs)  # the engine: sim_kwargs' method (default auto)
 
 
 def gradient_kwargs(sim_kwargs: Mapping, inputs: int | None = None) -> dict:
