@@ -29,7 +29,7 @@ import jax
 
 from smcjax.plots.tuning import save_tuning_figures
 from smcjax.studies.tune import LossSpec
-from smcjax.studies.tuning_run import tune_and_evaluate
+from smcjax.studies.tune.evaluation import tune_and_evaluate
 
 SETTINGS = {
     "spherical-pendulum": dict(

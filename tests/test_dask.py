@@ -15,9 +15,9 @@ import numpy as np
 import pytest
 
 from smcjax import cli
-from smcjax.studies import sweep_store
 from smcjax.studies.sweep import load_results, run_sweep
-from smcjax.studies.sweep_dask import TASK_PREFIX, dask_client
+from smcjax.studies.sweep import store as sweep_store
+from smcjax.studies.sweep.distributed import TASK_PREFIX, dask_client
 from tests.test_sweep import CONTROLLER, SETUP, SYSTEM
 
 DASK_SETUP = {**SETUP, "draws": 24}

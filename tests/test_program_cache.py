@@ -1,7 +1,7 @@
 """The sweep's program cache (issue 15): a second process loads the traced chunk program instead of tracing.
 
 JAX's persistent compilation cache is keyed by the lowered program, so a hit still pays the
-trace; :class:`~smcjax.studies.sweep_eval.ChunkEvaluator` keeps the traced program as a
+trace; :class:`~smcjax.studies.sweep.evaluate.ChunkEvaluator` keeps the traced program as a
 ``jax.export`` artefact.  Loaded or traced, it must compute bitwise what the plain ``jax.jit``
 path computes.
 """
@@ -13,9 +13,9 @@ import jax
 import numpy as np
 import pytest
 
-from smcjax.studies import sweep_eval
-from smcjax.studies.sweep_config import make_setup
-from smcjax.studies.sweep_eval import ChunkEvaluator, compute_chunk, program_key, traced_sources
+from smcjax.studies.sweep import evaluate as sweep_eval
+from smcjax.studies.sweep.config import make_setup
+from smcjax.studies.sweep.evaluate import ChunkEvaluator, compute_chunk, program_key, traced_sources
 from tests.test_sweep import CONTROLLER, SETUP, SYSTEM
 
 

@@ -19,7 +19,7 @@ import pytest
 from smcjax import cli
 from smcjax.errors import ConfigError
 from smcjax.studies.sweep import load_results, merge_sweep, run_sweep, shard_chunks
-from smcjax.studies.sweep_store import IncompleteSweepError, SweepStore, chunk_ranges, create_json_exclusive
+from smcjax.studies.sweep.store import IncompleteSweepError, SweepStore, chunk_ranges, create_json_exclusive
 from tests.test_sweep import CONTROLLER, REPO, SETUP, SYSTEM
 
 ARGS = [SYSTEM, "--controller", CONTROLLER, "--draws", "10", "--chunk", "4", "--t1", "0.02", "--dt", "1e-4",

@@ -15,7 +15,7 @@ from smcjax.studies.stats import (
     regularized_incomplete_beta,
     resample_blocks,
 )
-from smcjax.studies.sweep_summary import summarize_sweep
+from smcjax.studies.sweep.summary import summarize_sweep
 
 scipy_stats = pytest.importorskip("scipy.stats", reason="scipy (the test extra) checks the exact intervals")
 scipy_special = pytest.importorskip("scipy.special")

@@ -21,7 +21,7 @@ import pytest
 from smcjax import cli
 from smcjax.errors import ConfigError
 from smcjax.studies.sweep import load_results, run_sweep
-from smcjax.studies.sweep_store import CHECK_KEYS, arrays_sha256
+from smcjax.studies.sweep.store import CHECK_KEYS, arrays_sha256
 from tests.test_sweep import CONTROLLER, REPO, SETUP, SYSTEM, assert_same
 
 FINAL_FILES = ("sweep.json", "results.npz", "metadata.json", "summary.json")
@@ -127,7 +127,7 @@ def test_kill_9_then_resume_is_bitwise_identical(finished, tmp_path):
         import jax
         jax.config.update("jax_enable_x64", True)
         jax.config.update("jax_compilation_cache_dir", sys.argv[2])
-        from smcjax.studies import sweep_store
+        from smcjax.studies.sweep import store as sweep_store
         from smcjax.studies.sweep import run_sweep
         save = sweep_store.SweepStore.save_chunk
 

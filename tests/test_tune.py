@@ -30,7 +30,7 @@ from smcjax.studies.tune import (
     training_plan,
     tune,
 )
-from smcjax.studies.tuning_run import heldout_settings, tune_and_evaluate
+from smcjax.studies.tune.evaluation import heldout_settings, tune_and_evaluate
 from smcjax.systems import get_example
 
 SYSTEM = "spherical-pendulum"
@@ -342,7 +342,7 @@ def test_heldout_settings_are_the_paper_setup_unless_overridden():
                                             (dict(dt=None), "dt"), (dict(solver="rk4"), "solver"),
                                             (dict(lr=0.0), "lr")])
 def test_tune_refuses_a_bad_training_setup_before_compiling(monkeypatch, kwargs, option):
-    monkeypatch.setattr("smcjax.studies.tune.reference_scales", _must_not_run)
+    monkeypatch.setattr("smcjax.studies.tune.training.reference_scales", _must_not_run)
     with pytest.raises(ConfigError, match=option):
         tune(SYSTEM, "diag-smc", draws=1, steps=1, **kwargs)
 
@@ -353,7 +353,7 @@ def _must_not_run(*args, **kwargs):
 
 @pytest.mark.parametrize("heldout_sim, option", [(dict(t1=0.0), "t1"), (dict(rtol=1e-6), "atol")])
 def test_heldout_setup_is_checked_before_training(tmp_path, monkeypatch, heldout_sim, option):
-    monkeypatch.setattr("smcjax.studies.tuning_run.tune", _must_not_run)
+    monkeypatch.setattr("smcjax.studies.tune.evaluation.tune", _must_not_run)
     with pytest.raises(ConfigError, match=option):
         tune_and_evaluate(SYSTEM, out=str(tmp_path / "t"), heldout_sim=heldout_sim, log=lambda *a: None)
 
@@ -387,7 +387,7 @@ def test_cli_tune_refuses_bad_options_up_front(tmp_path, monkeypatch, capsys, ex
                                             (dict(robust="worst-case", inner_steps=0), "inner_steps"),
                                             (dict(robust="worst-case", inner_starts=1.5), "inner_starts")])
 def test_tune_refuses_bad_robust_options_before_simulating(monkeypatch, kwargs, option):
-    monkeypatch.setattr("smcjax.studies.tune.reference_scales", _must_not_run)
+    monkeypatch.setattr("smcjax.studies.tune.training.reference_scales", _must_not_run)
     with pytest.raises(ConfigError, match=option):
         tune(SYSTEM, "diag-smc", draws=1, steps=1, t1=0.05, **kwargs)
 

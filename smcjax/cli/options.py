@@ -17,6 +17,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from smcjax.batch.adaptive import EXPLICIT
+from smcjax.batch.engine import Adaptive, select_engine
 from smcjax.closedloop.settings import SOLVERS as SOLVERS
 from smcjax.closedloop.settings import SolverSettings
 from smcjax.closedloop.settings import make_solver as make_solver
@@ -222,9 +224,11 @@ def check_run_length(args, settings: dict) -> float | None:
     """
     solver_settings: SolverSettings = settings["settings"]
     force = getattr(args, "force", False)
-    if solver_settings.adaptive and getattr(args, "draws", None) is not None and \
-            getattr(args, "method", None) in (None, "auto", "rodas5p", "rodas4", "ros3p"):
-        return None  # a sweep picks a Rosenbrock method for stiff loops (choose_method): no explicit-step bound
+    if solver_settings.adaptive and getattr(args, "draws", None) is not None:
+        engine, _ = select_engine(solver_settings, settings["problem"], settings["controller"],
+                                  method=getattr(args, "method", None) or "auto")
+        if isinstance(engine, Adaptive) and engine.method not in EXPLICIT:
+            return None  # the sweep's engine is a Rosenbrock method (L-stable): no explicit-step bound
     if solver_settings.adaptive:
         est = _adaptive_steps(settings)
         if est is None:

@@ -10,9 +10,9 @@ from smcjax.cli.options import add_problem_options, check_output_dir, parse_key_
 from smcjax.errors import ConfigError
 from smcjax.plots.sweep import save_sweep_figures
 from smcjax.studies.sweep import print_summary, run_sweep, use_cpu_devices
-from smcjax.studies.sweep_config import check_shard
-from smcjax.studies.sweep_dask import check_workers, dask_client, import_distributed
-from smcjax.studies.sweep_store import chunk_ranges
+from smcjax.studies.sweep.config import check_shard
+from smcjax.studies.sweep.distributed import check_workers, dask_client, import_distributed
+from smcjax.studies.sweep.store import chunk_ranges
 from smcjax.studies.uncertainty import DISTRIBUTIONS
 
 

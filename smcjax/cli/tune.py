@@ -9,7 +9,7 @@ from smcjax.closedloop.settings import SolverSettings
 from smcjax.errors import ConfigError
 from smcjax.plots.tuning import save_tuning_figures
 from smcjax.studies.tune import GRADIENT_ENGINES, LOSS_TERMS, TRAINING_DEFAULTS, LossSpec
-from smcjax.studies.tuning_run import heldout_settings, tune_and_evaluate
+from smcjax.studies.tune.evaluation import heldout_settings, tune_and_evaluate
 from smcjax.systems import resolve_system
 
 

@@ -6,4 +6,4 @@ worst-case search, gain tuning, the paper's reproduction.  Writes data files; fi
 module holds the rest of the search: the box, the objective, the ascent, the report).
 """
 
-from smcjax.studies.worst_case_search import worst_case as worst_case
+from smcjax.studies.worst_case_search.search import worst_case as worst_case

@@ -1,6 +1,9 @@
 """The paper's two examples (nominal/actual parameters, set-ups, gains) and any other system: MJCF robots
 through MuJoCo MJX, task-space requirements, and the SYSTEM resolver of the command line."""
 
+from smcjax.systems.identity import system_from_record as system_from_record
+from smcjax.systems.identity import system_key as system_key
+from smcjax.systems.identity import system_record as system_record
 from smcjax.systems.loader import SystemExample as SystemExample
 from smcjax.systems.loader import load_study as load_study
 from smcjax.systems.loader import make_example as make_example

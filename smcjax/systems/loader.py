@@ -110,7 +110,7 @@ def resolve_system(spec: str) -> PaperExample:
         if not os.path.isfile(spec):
             raise ConfigError(f"SYSTEM {spec!r}: no such file")
         path = os.path.abspath(spec)
-        key = ("file", path, os.path.getmtime(path), bool(jax.config.jax_enable_x64))
+        key = ("file", path, os.path.getmtime(path), os.path.getsize(path), bool(jax.config.jax_enable_x64))
         if key not in _BY_SPEC:
             _BY_SPEC[key] = load_study(path) if lower.endswith(".toml") else mjcf_example(path)
         return _remember(_BY_SPEC[key])
@@ -457,10 +457,7 @@ def load_study(path: str) -> SystemExample:
     mjcf = system.pop("mjcf", None)
     if not isinstance(mjcf, str):
         raise ConfigError(f"{label}: [system] needs mjcf = \"path/to/model.xml\"")
-    m = _PACKAGE_FILE.match(mjcf)
-    folder = os.path.dirname(os.path.abspath(path))
-    mjcf_path = package_file(m.group(1), m.group(2)) if m and not os.path.exists(
-        os.path.join(folder, mjcf)) else os.path.join(folder, mjcf)
+    mjcf_path = study_mjcf_path(path, mjcf)
     initial = _table(label, data, "initial")
     _check_keys(f"{label} [initial]", initial, ("q0", "qd0"))
     controller = dict(_table(label, data, "controller"))
@@ -476,6 +473,16 @@ def load_study(path: str) -> SystemExample:
         controller=controller.get("default", "matrix-smc"), gains=controller.get("gains"),
         t1=float(simulation.get("t1", 2.0)), description=str(data.get("description", "")),
         source=os.path.abspath(path), **stepping)
+
+
+def study_mjcf_path(path: str, mjcf: str) -> str:
+    """The MJCF file a study file at ``path`` names with ``mjcf`` (relative to the study file, or
+    ``package:path/model.xml``)."""
+    m = _PACKAGE_FILE.match(mjcf)
+    folder = os.path.dirname(os.path.abspath(path))
+    if m and not os.path.exists(os.path.join(folder, mjcf)):
+        return package_file(m.group(1), m.group(2))
+    return os.path.join(folder, mjcf)
 
 
 def _stepping(label: str, simulation: Mapping) -> dict:
@@ -508,4 +515,4 @@ def resolved_examples() -> dict[str, PaperExample]:
 __all__ = ["DEFAULT_MASS_ERROR", "DEFAULT_MJCF_SPREAD", "EXAMPLE_ATTRIBUTES", "MATRIX_SMC_GAINS_SOURCE",
            "SystemExample", "check_example", "example_from_module", "expand_patterns", "load_study",
            "make_example", "matrix_smc_gains", "mjcf_example", "package_file", "resolve_system",
-           "resolved_examples", "task_constraint"]
+           "resolved_examples", "study_mjcf_path", "task_constraint"]

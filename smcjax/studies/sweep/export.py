@@ -30,7 +30,7 @@ import numpy as np
 from smcjax.closedloop.divergence import DIVERGENCE_REASONS
 from smcjax.closedloop.metrics import METRIC_INFO
 from smcjax.errors import ConfigError
-from smcjax.studies.sweep_summary import EXTRA_INFO, PARAM_UNITS, metric_unit
+from smcjax.studies.sweep.summary import EXTRA_INFO, PARAM_UNITS, metric_unit
 
 EXTRA = "pip install 'smcjax[analysis]'"
 #: integer arrays that index a list of names: array -> where the names come from

@@ -75,15 +75,16 @@ import optax
 
 from smcjax._io import write_json
 from smcjax.batch import example_builder, simulate_batch
-from smcjax.batch.dispatch import GRADIENT_ENGINES, GradientPlan, plan_gradients
+from smcjax.batch.dispatch import GRADIENT_ENGINES, GradientPlan
+from smcjax.batch.engine import Engine, FixedStep, differentiated, engine_key, select_engine
 from smcjax.closedloop.settings import SolverSettings
 from smcjax.closedloop.simulate import STATUS_NAMES, simulate
 from smcjax.control.controllers import make_controller
 from smcjax.errors import ConfigError
-from smcjax.studies.sweep_config import resolve_draws, resolve_settings
-from smcjax.studies.sweep_summary import PARAM_UNITS, package_versions
+from smcjax.studies.sweep.config import resolve_draws, resolve_settings
+from smcjax.studies.sweep.summary import PARAM_UNITS, package_versions
 from smcjax.studies.uncertainty import UncertaintySet, check_seed, standard_draws
-from smcjax.systems import PaperExample, get_example
+from smcjax.systems import PaperExample, resolve_system, system_key
 
 FORMAT = "smcjax-worst-case/1"
 #: metric name -> (definition, what its gradient is)
@@ -205,29 +206,27 @@ class ParameterBox:
                 "coordinates": "z in [-1, 1]^d, p = (lo + hi)/2 + (hi - lo)/2 z"}
 
 
-def search_kwargs(settings: SolverSettings, method: str = "auto", checkpoint_every: int | None = None,
-                  problem=None, controller=None) -> dict:
-    """``simulate_batch`` keyword arguments of the search's forward runs: the engine
-    :func:`~smcjax.batch.dispatch.plan_gradients` picks for ``settings`` and ``method`` (with
-    ``problem``/``controller`` concrete, the adaptive kernel's method from the step-stability guard,
-    as ``smcjax sweep``), and ``checkpoint_every``."""
-    kw = dict(plan_gradients(settings.simulate_kwargs(), problem, controller, engine=method).forward_kwargs)
+def search_engine(settings: SolverSettings, method: str = "auto", checkpoint_every: int | None = None,
+                  problem=None, controller=None) -> Engine:
+    """The engine of the search's forward runs: :func:`~smcjax.batch.engine.select_engine` for
+    ``settings`` and ``method`` (with ``problem``/``controller`` concrete, the adaptive kernel's
+    method from the step-stability guard, as ``smcjax sweep``), with ``checkpoint_every`` (the
+    fixed-step kernel's steps per gradient checkpoint)."""
+    engine, _ = select_engine(settings, problem, controller, method=method)
     if checkpoint_every is not None:
-        kw["checkpoint_every"] = int(checkpoint_every)
-    return kw
+        if not isinstance(engine, FixedStep):
+            raise ConfigError(f"checkpoint_every applies to the fixed-step kernel, not the {engine.kind} engine")
+        engine = dataclasses.replace(engine, checkpoint_every=int(checkpoint_every))
+    return engine
 
 
-def gradient_plan(sim_kwargs: Mapping, inputs: int | None = None) -> GradientPlan:
-    """How the search differentiates ``sim_kwargs`` (:func:`search_kwargs`) in ``inputs`` scalars per
-    point: :func:`~smcjax.batch.dispatch.plan_gradients` with the engine ``sim_kwargs`` names (on the
-    fixed-step kernel its vmapped loop, ``lower_linalg=False``; on the adaptive kernel forward mode
-    for few inputs, else its checkpointed reverse mode)."""
-    return plan_gradients(sim_kwargs, inputs=inputs)  # the engine: sim_kwargs' method (default auto)
-
-
-def gradient_kwargs(sim_kwargs: Mapping, inputs: int | None = None) -> dict:
-    """``sim_kwargs`` for differentiation (:func:`gradient_plan`'s ``gradient_kwargs``)."""
-    return dict(gradient_plan(sim_kwargs, inputs).gradient_kwargs)
+def gradient_plan(engine: Engine, inputs: int | None = None) -> GradientPlan:
+    """How the search differentiates runs of ``engine`` (:func:`search_engine`) in ``inputs``
+    scalars per point: :func:`~smcjax.batch.engine.differentiated` (on the fixed-step kernel its
+    vmapped loop, ``lower_linalg=False``; on the adaptive kernel forward mode for few inputs, else
+    its checkpointed reverse mode)."""
+    grad, why = differentiated(engine, inputs=inputs)
+    return GradientPlan(engine, grad, why)
 
 
 def _strongly_typed(controller):
@@ -243,7 +242,7 @@ class WorstCaseObjective:
     ``values(z, controller)`` is the traced per-point metric (for use inside another ``jax.grad``,
     e.g. over the gains); :meth:`forward` and :meth:`value_and_grad` are compiled once per batch
     size K and take the controller as an argument (its gains are traced: new gains do not recompile).
-    ``sim_kwargs``: :func:`search_kwargs`.  On the fixed-step kernel the forward runs use its
+    ``engine``: :func:`search_engine`.  On the fixed-step kernel the forward runs use its
     scalarised loop (the sweep's) and the gradients its vmapped loop (``lower_linalg=False``: the
     same numbers to round-off; measured as fast in reverse mode, 1.03 vs 1.09 s for 8 lanes x 5,000
     steps, and quicker to compile, 23 vs 31-35 s, on the shared 2-core machine).  ``plan``
@@ -252,25 +251,24 @@ class WorstCaseObjective:
     are independent lanes, so J_k depends on z_k only), whatever K.
     """
 
-    def __init__(self, example: PaperExample, box: ParameterBox, metric: str, sim_kwargs: Mapping):
+    def __init__(self, example: PaperExample, box: ParameterBox, metric: str, engine: Engine):
         self.example, self.box, self.metric = example, box, check_metric(metric)
-        self.sim_kwargs = dict(sim_kwargs)
-        self.plan = gradient_plan(self.sim_kwargs, box.d)
-        self.grad_kwargs = dict(self.plan.gradient_kwargs)
+        self.engine = engine
+        self.plan = gradient_plan(engine, box.d)
         self.build = example_builder(example)
-        self._forward = eqx.filter_jit(functools.partial(self._values, kwargs=self.sim_kwargs))
+        self._forward = eqx.filter_jit(functools.partial(self._values, engine=engine))
         self._vg = eqx.filter_jit(self._lanewise_forward if self.plan.gradients == "forward"
                                   else jax.value_and_grad(self._scaled_total, has_aux=True))
         self.forward_s: list[float] = []
         self.gradient_s: list[float] = []
 
-    def _values(self, z, controller, kwargs):
-        res = simulate_batch(self.build, self.box.params(z), controller, **kwargs)
+    def _values(self, z, controller, engine):
+        res = simulate_batch(self.build, self.box.params(z), controller, engine)
         return metric_value(res.metrics, self.metric), res.diverged
 
     def values(self, z, controller):
         """(J (K,), diverged (K,)) of the points z — traced; differentiable in z and the gains."""
-        return self._values(z, controller, self.grad_kwargs)
+        return self._values(z, controller, self.plan.gradient)
 
     def _scaled_total(self, z, controller, scale):
         v, diverged = self.values(z, controller)
@@ -318,13 +316,13 @@ _OBJECTIVES: dict[str, WorstCaseObjective] = {}
 _MAX_OBJECTIVES = 8
 
 
-def objective_for(example: PaperExample, box: ParameterBox, metric: str, sim_kwargs: Mapping) -> WorstCaseObjective:
-    """A :class:`WorstCaseObjective`, reused (with its compiled programs) while the set-up is unchanged."""
-    key = repr((example.name, box, metric, sorted((k, repr(v)) for k, v in sim_kwargs.items()),
-                str(jnp.zeros(()).astype(float).dtype)))
+def objective_for(example: PaperExample, box: ParameterBox, metric: str, engine: Engine) -> WorstCaseObjective:
+    """A :class:`WorstCaseObjective`, reused (with its compiled programs) while the set-up is unchanged:
+    keyed by the system's content (:func:`~smcjax.systems.system_key`), not its name."""
+    key = repr((system_key(example), box, metric, engine_key(engine), str(jnp.zeros(()).astype(float).dtype)))
     obj = _OBJECTIVES.get(key)
     if obj is None:
-        obj = WorstCaseObjective(example, box, metric, sim_kwargs)
+        obj = WorstCaseObjective(example, box, metric, engine)
         if len(_OBJECTIVES) >= _MAX_OBJECTIVES:
             _OBJECTIVES.pop(next(iter(_OBJECTIVES)))
         _OBJECTIVES[key] = obj
@@ -469,7 +467,7 @@ class WorstCaseSetup:
     box: ParameterBox
     settings: SolverSettings
     reference: SolverSettings | None
-    sim_kwargs: dict
+    engine: Engine
     plan: SearchPlan
     seed: int
     lr: float
@@ -485,7 +483,7 @@ def make_worst_case_setup(example, controller=None, gains=None, *, metric, sprea
                           sweep_draws=64, lr=0.3, corners="auto", verify=True, reference=None,
                           settings=None, method="auto", checkpoint_every=None, **solver_options) -> WorstCaseSetup:
     """Validate :func:`worst_case`'s arguments (everything is checked before any simulation)."""
-    ex = get_example(example) if isinstance(example, str) else example
+    ex = resolve_system(example) if isinstance(example, str) else example
     metric = check_metric(metric)
     name = controller or ex.default_controller
     all_gains = {**ex.gains.get(name, {}), **dict(gains or {})}
@@ -504,8 +502,8 @@ def make_worst_case_setup(example, controller=None, gains=None, *, metric, sprea
     if checkpoint_every is not None:
         checkpoint_every = _positive_int("--checkpoint-every", checkpoint_every)
     ref = (reference or reference_settings(settings)) if verify else None
-    kw = search_kwargs(settings, method, checkpoint_every, ex.problem(), make_controller(name, all_gains))
-    return WorstCaseSetup(ex, name, all_gains, metric, uset, box, settings, ref, kw, plan, check_seed(seed),
+    engine = search_engine(settings, method, checkpoint_every, ex.problem(), make_controller(name, all_gains))
+    return WorstCaseSetup(ex, name, all_gains, metric, uset, box, settings, ref, engine, plan, check_seed(seed),
                           float(lr))
 
 
@@ -664,7 +662,7 @@ class _SearchRun:
 
 def _search(setup: WorstCaseSetup, callback) -> _SearchRun:
     """Run the sweep, the ascent from the K starts and the corners."""
-    objective = objective_for(setup.example, setup.box, setup.metric, setup.sim_kwargs)
+    objective = objective_for(setup.example, setup.box, setup.metric, setup.engine)
     before = (len(objective.forward_s), len(objective.gradient_s))
     controller = setup.controller()
     sweep_z, sweep_v, sweep_div, sweep_lanes = _initial_sweep(setup, objective, controller)
@@ -708,9 +706,7 @@ def _setup_report(setup: WorstCaseSetup, scale: float) -> dict:
         "uncertainty": setup.uncertainty.to_dict(), "bounds": setup.uncertainty.bounds(), "box": setup.box.to_dict(),
         "parameter_units": {k: PARAM_UNITS.get(k, "-") for k in setup.box.names},
         "settings": {**setup.settings.to_dict(), "describe": setup.settings.describe(),
-                     "method": setup.sim_kwargs.get("method"),
-                     "adaptive_method": setup.sim_kwargs.get("adaptive_method"),
-                     "checkpoint_every": setup.sim_kwargs.get("checkpoint_every")},
+                     "engine": setup.engine.to_dict()},
         "search": {"starts": p.starts, "sweep_draws": p.sweep_draws, "sweep_starts": p.sweep_starts,
                    "random_starts": p.starts - p.sweep_starts, "steps_asked": p.steps_asked, "steps": p.steps,
                    "lr": setup.lr, "optimizer": "optax.adam, cosine decay lr -> lr/10, projection z <- clip(z, -1, 1)",
@@ -827,6 +823,6 @@ def print_worst_case(report: Mapping) -> None:
 
 __all__ = ["BOUND_TOL", "FORMAT", "GRADIENT_COST", "MAX_CORNERS", "REFERENCE_STEP_FACTOR", "REFERENCE_TOL_FACTOR",
            "WORST_CASE_METRICS", "AscentPath", "ParameterBox", "SearchPlan", "WorstCaseObjective", "WorstCaseResult",
-           "WorstCaseSetup", "ascend", "check_metric", "gradient_kwargs", "gradient_plan", "make_worst_case_setup",
+           "WorstCaseSetup", "ascend", "check_metric", "gradient_plan", "make_worst_case_setup",
            "metric_value", "objective_for",
-           "plan_search", "print_worst_case", "reference_settings", "search_kwargs", "worst_case"]
+           "plan_search", "print_worst_case", "reference_settings", "search_engine", "worst_case"]

@@ -34,7 +34,7 @@ from smcjax.studies.stats import (
     fraction_with_interval,
     summarize,
 )
-from smcjax.studies.sweep_config import FORMAT, SweepSetup
+from smcjax.studies.sweep.config import FORMAT, SweepSetup
 
 #: relative size of the off-diagonal entries of M_a below which M_a counts as diagonal (Eq. (27))
 DIAGONAL_TOL = 1e-12

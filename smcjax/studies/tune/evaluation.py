@@ -30,7 +30,7 @@ import numpy as np
 from smcjax._io import write_json
 from smcjax.closedloop.settings import SolverSettings
 from smcjax.errors import ConfigError
-from smcjax.studies.tune import (
+from smcjax.studies.tune.training import (
     LOSS_TERMS,
     ROBUST_METRIC,
     LossSpec,
@@ -42,7 +42,7 @@ from smcjax.studies.tune import (
     sample_draws,
     tune,
 )
-from smcjax.studies.worst_case_search import worst_case
+from smcjax.studies.worst_case_search.search import worst_case
 from smcjax.systems import resolve_system
 
 

@@ -5,19 +5,19 @@ around the nominal ones (:mod:`smcjax.studies.uncertainty`), simulates each clos
 Eq. (13) + actual Eq. (16) with u of Eqs. (30)/(34)/(42)/(57) ...) with
 :func:`smcjax.batch.simulate_batch`, and records per draw the metrics of ``smcjax run``, the
 diverged / non-finite flags, the solver status and step count, and the paper's assumptions
-(Eqs. (21), (27), (29), (41); :mod:`smcjax.studies.sweep_summary`).
+(Eqs. (21), (27), (29), (41); :mod:`smcjax.studies.sweep.summary`).
 
 One job per module:
 
-* :mod:`~smcjax.studies.sweep_config`: validation, the
+* :mod:`~smcjax.studies.sweep.config`: validation, the
   :class:`~smcjax.closedloop.settings.SolverSettings`, the chunk layout (N draws in ⌈N/K⌉ equal
   chunks, each padded only to a multiple of LANES × devices) and the configuration hash;
-* :mod:`~smcjax.studies.sweep_store`: ``out/sweep.json``, the chunk files (atomic, each carrying
+* :mod:`~smcjax.studies.sweep.store`: ``out/sweep.json``, the chunk files (atomic, each carrying
   the configuration hash, its index and a checksum) and what ``resume=True`` may reuse;
-* :mod:`~smcjax.studies.sweep_eval`: the compiled, ``shard_map``-ped chunk over this process's
+* :mod:`~smcjax.studies.sweep.evaluate`: the compiled, ``shard_map``-ped chunk over this process's
   ``jax.local_devices()`` (kept in a program cache) and the chunk loop with its progress bar;
-* :mod:`~smcjax.studies.sweep_summary`: assumption flags, metadata and ``summary.json``;
-* :mod:`~smcjax.studies.sweep_dask`: chunks as tasks on a Dask cluster (``client=``).
+* :mod:`~smcjax.studies.sweep.summary`: assumption flags, metadata and ``summary.json``;
+* :mod:`~smcjax.studies.sweep.distributed`: chunks as tasks on a Dask cluster (``client=``).
 
 Results: ``out/results.npz`` (NumPy arrays + the metadata as JSON), ``out/metadata.json`` and
 ``out/summary.json`` (:mod:`smcjax.studies.stats`).
@@ -25,7 +25,7 @@ Results: ``out/results.npz`` (NumPy arrays + the metadata as JSON), ``out/metada
 Beyond one machine: ``shard=(K, N)`` computes only the chunks c ≡ K (mod N) into a shared
 ``out`` (one SLURM array task each; no results from a shard) and :func:`merge_sweep` assembles the
 results once every chunk is there; or ``client=`` a ``distributed.Client`` runs every chunk as a
-Dask task (:mod:`~smcjax.studies.sweep_dask`).  One SPMD program over several ``jax.distributed``
+Dask task (:mod:`~smcjax.studies.sweep.distributed`).  One SPMD program over several ``jax.distributed``
 processes is not supported (every chunk would be a collective that the slowest host gates and one
 lost process stops): :func:`run_sweep` refuses it unless each process is a shard.
 """
@@ -41,27 +41,27 @@ import numpy as np
 
 from smcjax.closedloop.settings import SolverSettings
 from smcjax.errors import ConfigError
-from smcjax.studies.sweep_config import FORMAT as FORMAT
-from smcjax.studies.sweep_config import LANES as LANES
-from smcjax.studies.sweep_config import ChunkLayout as ChunkLayout
-from smcjax.studies.sweep_config import SweepSetup, check_shard, check_tolerances, make_setup, setup_from_config
-from smcjax.studies.sweep_dask import DEFAULT_RETRIES, compute_trajectories_dask, evaluate_chunks_dask
-from smcjax.studies.sweep_eval import CHUNK_KEYS as CHUNK_KEYS
-from smcjax.studies.sweep_eval import CPU_SHARD_WARN as CPU_SHARD_WARN
-from smcjax.studies.sweep_eval import ChunkEvaluator as ChunkEvaluator
-from smcjax.studies.sweep_eval import ChunkRun, chunk_keys, compute_trajectories, evaluate_chunks, trajectory_draws
-from smcjax.studies.sweep_eval import shard_chunks as shard_chunks
-from smcjax.studies.sweep_eval import use_cpu_devices as use_cpu_devices
-from smcjax.studies.sweep_store import CONFIG_FILE, IncompleteSweepError, SweepStore, chunk_ranges, read_config
-from smcjax.studies.sweep_store import SweepResult as SweepResult
-from smcjax.studies.sweep_store import load_results as load_results
-from smcjax.studies.sweep_summary import DIAGONAL_TOL as DIAGONAL_TOL
-from smcjax.studies.sweep_summary import EXTRA_INFO as EXTRA_INFO
-from smcjax.studies.sweep_summary import assumption_flags as assumption_flags
-from smcjax.studies.sweep_summary import package_versions as package_versions
-from smcjax.studies.sweep_summary import print_summary as print_summary
-from smcjax.studies.sweep_summary import summarize_sweep as summarize_sweep
-from smcjax.studies.sweep_summary import sweep_metadata
+from smcjax.studies.sweep.config import FORMAT as FORMAT
+from smcjax.studies.sweep.config import LANES as LANES
+from smcjax.studies.sweep.config import ChunkLayout as ChunkLayout
+from smcjax.studies.sweep.config import SweepSetup, check_shard, check_tolerances, make_setup, setup_from_config
+from smcjax.studies.sweep.distributed import DEFAULT_RETRIES, compute_trajectories_dask, evaluate_chunks_dask
+from smcjax.studies.sweep.evaluate import CHUNK_KEYS as CHUNK_KEYS
+from smcjax.studies.sweep.evaluate import CPU_SHARD_WARN as CPU_SHARD_WARN
+from smcjax.studies.sweep.evaluate import ChunkEvaluator as ChunkEvaluator
+from smcjax.studies.sweep.evaluate import ChunkRun, chunk_keys, compute_trajectories, evaluate_chunks, trajectory_draws
+from smcjax.studies.sweep.evaluate import shard_chunks as shard_chunks
+from smcjax.studies.sweep.evaluate import use_cpu_devices as use_cpu_devices
+from smcjax.studies.sweep.store import CONFIG_FILE, IncompleteSweepError, SweepStore, chunk_ranges, read_config
+from smcjax.studies.sweep.store import SweepResult as SweepResult
+from smcjax.studies.sweep.store import load_results as load_results
+from smcjax.studies.sweep.summary import DIAGONAL_TOL as DIAGONAL_TOL
+from smcjax.studies.sweep.summary import EXTRA_INFO as EXTRA_INFO
+from smcjax.studies.sweep.summary import assumption_flags as assumption_flags
+from smcjax.studies.sweep.summary import package_versions as package_versions
+from smcjax.studies.sweep.summary import print_summary as print_summary
+from smcjax.studies.sweep.summary import summarize_sweep as summarize_sweep
+from smcjax.studies.sweep.summary import sweep_metadata
 
 
 def run_sweep(
@@ -113,7 +113,7 @@ def run_sweep(
       creates ``sweep.json``, the others must match it.  No results: :func:`merge_sweep` assembles
       them.  Shard 0 also computes the saved trajectories.  Returns ``complete=False``.
     * ``client``: a ``distributed.Client``; every chunk is a Dask task, tried ``retries`` more
-      times after an error (:mod:`~smcjax.studies.sweep_dask`).
+      times after an error (:mod:`~smcjax.studies.sweep.distributed`).
     """
     setup = make_setup(example, controller, gains, draws=draws, spread=spread, dist=dist, seed=seed,
                        fixed=fixed, params=params, chunk=chunk, settings=settings, method=method,

@@ -67,7 +67,7 @@ compiled program: the batch size never changes).  By Danskin's theorem ∂/∂θ
 ∂J/∂θ at the maximiser, which the gradient at the found points approximates.  The loss of a step
 is measured against that step's adversary (losses of different steps are not comparable), so the
 *last* accepted θ is returned, not the lowest loss; the inner search is approximate (a few ascent
-steps), hence the fresh worst-case check of :func:`smcjax.studies.tuning_run.tune_and_evaluate`.
+steps), hence the fresh worst-case check of :func:`smcjax.studies.tune.evaluation.tune_and_evaluate`.
 The scales (and the effort reference ΔE_ref of ``effort_limit``) stay those of the *training draws*;
 adversarial points usually need more effort (e.g. the heaviest m), so with ``effort_limit=1`` the
 penalty can dominate and the optimiser lowers the gains: give a larger limit or ``None``.
@@ -90,11 +90,12 @@ import optax
 
 from smcjax.batch import example_builder, simulate_batch
 from smcjax.batch.dispatch import GRADIENT_ENGINES, GradientPlan, plan_gradients
+from smcjax.batch.engine import Engine, select_engine
 from smcjax.closedloop.settings import SolverSettings
 from smcjax.control.controllers import controller_gain_keys, make_controller
 from smcjax.errors import ConfigError
 from smcjax.studies.uncertainty import DEFAULT_SPREADS, UncertaintySet, check_seed, default_spread
-from smcjax.studies.worst_case_search import MAX_CORNERS, ParameterBox, ascend, objective_for
+from smcjax.studies.worst_case_search.search import MAX_CORNERS, ParameterBox, ascend, objective_for
 from smcjax.systems import resolve_system
 
 #: Gains tuned by default for each controller (the issue's B, K, η, ε).
@@ -139,14 +140,16 @@ def _simulate_draws(build, params, controller, **simulate_kwargs):
     return simulate_batch(build, params, controller, method="diffrax", **simulate_kwargs)
 
 
-def _planned(sim_kwargs: Mapping, which: str) -> dict:
-    """``sim_kwargs`` as given when they name a ``method``; else the :func:`plan_gradients` choice
-    (``which``: ``"forward"`` or ``"gradient"`` keywords), so a bare set-up runs on the engine
-    ``smcjax tune`` trains on."""
-    if "method" in sim_kwargs:
-        return dict(sim_kwargs)
-    plan = plan_gradients(sim_kwargs)
-    return dict(plan.forward_kwargs if which == "forward" else plan.gradient_kwargs)
+def _engine(sim: Engine | Mapping, which: str) -> Engine:
+    """``sim`` when it is an :class:`~smcjax.batch.engine.Engine`; keywords naming a ``method`` on
+    that engine as given; else the :func:`plan_gradients` choice (``which``: ``"forward"`` or
+    ``"gradient"``), so a bare set-up runs on the engine ``smcjax tune`` trains on."""
+    if isinstance(sim, Engine):
+        return sim
+    if "method" in sim:
+        return select_engine(sim)[0]
+    plan = plan_gradients(sim)
+    return plan.forward if which == "forward" else plan.gradient
 
 
 def sample_draws(system: str, n: int, seed: int, spread: Mapping[str, float] | None = None,
@@ -379,10 +382,10 @@ def make_batch_loss(system: str, param: GainParametrisation, spec: LossSpec, sca
     the plan's :meth:`~smcjax.batch.dispatch.GradientPlan.value_and_grad` for forward mode).
     """
     build = example_builder(resolve_system(system))
-    sim_kwargs = _planned(sim_kwargs, "gradient")
+    engine = _engine(sim_kwargs, "gradient")
 
     def loss(theta, draws):
-        res = simulate_batch(build, draws, param.controller(theta), **sim_kwargs)
+        res = simulate_batch(build, draws, param.controller(theta), engine)
         terms = per_draw_terms(res.metrics)
         value, aux = combine_loss(terms, scales, spec)
         aux = {**aux, "terms": terms, "diverged": res.diverged}
@@ -395,7 +398,7 @@ def reference_scales(system: str, controller_name: str, gains, draws, sim_kwargs
     """Batch means of the loss terms for ``gains`` (the normalisation; also 'before' numbers);
     ``sim_kwargs`` as :func:`make_batch_loss` (forward keywords)."""
     res = simulate_batch(example_builder(resolve_system(system)), draws,
-                         make_controller(controller_name, gains), **_planned(sim_kwargs, "forward"))
+                         make_controller(controller_name, gains), _engine(sim_kwargs, "forward"))
     if bool(jnp.any(res.diverged)):
         raise ConfigError("tune: the initial gains diverge on some training draws; "
                          "choose a smaller dt or other initial gains")
@@ -659,11 +662,11 @@ def tune(
                                 inputs=sum(int(np.size(v)) for v in theta.values()))
     start_gains = {k: _to_py(v) for k, v in param.gains(theta).items()}
     draw_params = sample_draws(ex.name, draws, seed)
-    scales = reference_scales(ex.name, name, start_gains, draw_params, plan.forward_kwargs)
-    loss_fn = make_batch_loss(ex.name, param, spec, scales, sim_kwargs=plan.gradient_kwargs)
+    scales = reference_scales(ex.name, name, start_gains, draw_params, plan.forward)
+    loss_fn = make_batch_loss(ex.name, param, spec, scales, sim_kwargs=plan.gradient)
     adversary, batch = None, draw_params
     if robust == "worst-case":
-        adversary = WorstCaseAdversary.warm_started(ex, param, plan.forward_kwargs, seed, inner_starts,
+        adversary = WorstCaseAdversary.warm_started(ex, param, plan.forward, seed, inner_starts,
                                                     steps=inner_steps, corners=inner_corners,
                                                     scale=scales["max_error"] / ex.problem().n or 1.0)
         batch = {k: jnp.concatenate([draw_params[k], v]) for k, v in adversary.params().items()}
@@ -689,7 +692,7 @@ def tune(
 def _setup_record(setup: SolverSettings, plan: GradientPlan, method, gradients, checkpoints) -> dict:
     """The training set-up's keys of ``TuningResult.settings`` (and ``tuning.json``'s ``training``)."""
     return dict(t1=setup.t1, dt=setup.dt, rtol=setup.rtol, atol=setup.atol, checkpoints=checkpoints,
-                solver=type(plan.forward_kwargs["solver"]).__name__, method=method, gradients=gradients,
+                solver=setup.solver, method=method, gradients=gradients,
                 engine=plan.to_dict())
 
 

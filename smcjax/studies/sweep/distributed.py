@@ -3,15 +3,15 @@
 :func:`evaluate_chunks_dask` submits each chunk that a resume did not find as one task
 (:func:`run_chunk_task`) with ``retries``; the driver collects the results as they complete
 (:func:`distributed.as_completed`), checks that each holds its chunk's draws, saves it through
-the :class:`~smcjax.studies.sweep_store.SweepStore` (atomic, checksummed, as a local sweep) and
+the :class:`~smcjax.studies.sweep.store.SweepStore` (atomic, checksummed, as a local sweep) and
 advances its progress bar.  A worker that dies mid-chunk loses nothing: the scheduler runs the
 task again elsewhere, and the file is written once, by the driver, when a result arrives.
 
 A task carries only the sweep's ``sweep.json`` configuration (and an explicit parameter table,
 if any) in a :class:`WorkerSpec`; the worker rebuilds the set-up
-(:func:`~smcjax.studies.sweep_config.setup_from_config`, checked against the configuration) and
+(:func:`~smcjax.studies.sweep.config.setup_from_config`, checked against the configuration) and
 keeps it and its compiled evaluator between chunks (the per-process cache of
-:func:`~smcjax.studies.sweep_eval.chunk_evaluator`), with float64 and JAX's persistent
+:func:`~smcjax.studies.sweep.evaluate.chunk_evaluator`), with float64 and JAX's persistent
 compilation cache (plus the program cache) configured like the driver's.  Draw i depends only
 on (seed, i) and the chunk program is the one a local sweep runs, so a Dask sweep is bitwise
 the local sweep with the workers' device count.
@@ -32,8 +32,8 @@ import jax
 import numpy as np
 
 from smcjax.errors import ConfigError
-from smcjax.studies.sweep_config import SweepSetup, config_digest, setup_from_config
-from smcjax.studies.sweep_eval import (
+from smcjax.studies.sweep.config import SweepSetup, config_digest, setup_from_config
+from smcjax.studies.sweep.evaluate import (
     ChunkRun,
     chunk_evaluator,
     chunk_keys,
@@ -43,7 +43,7 @@ from smcjax.studies.sweep_eval import (
     trajectory_draws,
     use_cpu_devices,
 )
-from smcjax.studies.sweep_store import SweepStore
+from smcjax.studies.sweep.store import SweepStore
 
 #: how often a chunk task that raised is tried again (a worker's death is rescheduled by Dask itself,
 #: up to the scheduler's ``distributed.scheduler.allowed-failures``)
@@ -246,7 +246,7 @@ def evaluate_chunks_dask(setup: SweepSetup, store: SweepStore, client, *, max_ch
 
 def compute_trajectories_dask(setup: SweepSetup, store: SweepStore, client, *,
                               retries: int = DEFAULT_RETRIES) -> dict[str, np.ndarray]:
-    """The saved e(t), u(t) (as :func:`~smcjax.studies.sweep_eval.compute_trajectories`), computed by a worker."""
+    """The saved e(t), u(t) (as :func:`~smcjax.studies.sweep.evaluate.compute_trajectories`), computed by a worker."""
     old = store.load_trajectories(*trajectory_draws(setup))
     if old is not None:
         return old

@@ -18,12 +18,13 @@ from collections.abc import Mapping
 
 import numpy as np
 
+from smcjax.batch.engine import Engine, select_engine
 from smcjax.closedloop.metrics import METRIC_INFO
 from smcjax.closedloop.settings import SolverSettings
 from smcjax.control.controllers import Controller, make_controller
 from smcjax.errors import ConfigError
 from smcjax.studies.uncertainty import UncertaintySet, check_seed, default_spread
-from smcjax.systems import PaperExample, resolve_system
+from smcjax.systems import PaperExample, resolve_system, system_from_record, system_record
 
 #: version of the sweep folder's layout; /2: chunks sized from the work (:class:`ChunkLayout`),
 #: chunk files carrying the configuration hash, their index and a checksum of their arrays
@@ -89,6 +90,9 @@ class SweepSetup:
     controller: Controller
     settings: SolverSettings
     method: str | None
+    engine: Engine
+    engine_reason: str
+    trajectory_engine: Engine | None
     uncertainty: UncertaintySet
     table: dict[str, np.ndarray] | None
     seed: int
@@ -187,11 +191,15 @@ def resolve_draws(ex, *, draws, spread, dist, fixed, params):
 
 
 def sweep_config(ex, name, gains, settings, method, uset, table, seed, layout, trajectories,
-                 traj_points) -> dict:
-    """The JSON configuration of a sweep (``sweep.json``): what its results depend on."""
+                 traj_points, engine=None, trajectory_engine=None) -> dict:
+    """The JSON configuration of a sweep (``sweep.json``): what its results depend on, the engines
+    included (a resume or a shard computed with another engine is refused, never mixed)."""
     return json.loads(json.dumps({
         "format": FORMAT,
         "system": ex.name,
+        "system_source": system_record(ex),
+        "engine": None if engine is None else engine.to_dict(),
+        "trajectory_engine": None if trajectory_engine is None else trajectory_engine.to_dict(),
         "section": ex.section,
         "controller": name,
         "gains": {k: np.asarray(v).tolist() for k, v in gains.items()},
@@ -230,10 +238,12 @@ def make_setup(example, controller=None, gains=None, *, draws=None, spread=None,
     trajectories = int(min(max(int(trajectories), 0), layout.draws))
     if trajectories and int(traj_points) < 2:
         raise ConfigError(f"traj_points must be >= 2, got {traj_points}")
+    engine, why = select_engine(settings, ex.problem(), ctrl, method="auto" if method is None else method)
+    traj_engine = select_engine(settings, method="diffrax")[0] if trajectories else None
     config = sweep_config(ex, name, all_gains, settings, method, uset, table, seed, layout,
-                          trajectories, int(traj_points))
-    return SweepSetup(ex, name, all_gains, ctrl, settings, method, uset, table, seed, layout,
-                      trajectories, int(traj_points), config, config_digest(config))
+                          trajectories, int(traj_points), engine, traj_engine)
+    return SweepSetup(ex, name, all_gains, ctrl, settings, method, engine, why, traj_engine, uset, table, seed,
+                      layout, trajectories, int(traj_points), config, config_digest(config))
 
 
 def check_shard(shard) -> tuple[int, int] | None:
@@ -262,7 +272,9 @@ def config_differences(old: Mapping, new: Mapping) -> list[str]:
 def setup_from_config(config: Mapping, params: Mapping[str, np.ndarray] | None = None) -> SweepSetup:
     """The :class:`SweepSetup` that a ``sweep.json`` configuration describes (for merges and Dask workers).
 
-    Rebuilt with :func:`make_setup` from the recorded system, controller, gains, uncertainty set
+    Rebuilt with :func:`make_setup` from the recorded system (its source, rebuilt and checked by
+    :func:`~smcjax.systems.system_from_record`: a study file's sweep merges in a fresh process),
+    controller, gains, uncertainty set
     (its centre as ``fixed``), seed, chunk layout and solver settings, and checked: the rebuilt
     configuration must equal ``config`` (a different smcjax version, or an edited file, is
     refused naming the differing keys).  A sweep of explicit ``params`` needs them again.
@@ -273,8 +285,10 @@ def setup_from_config(config: Mapping, params: Mapping[str, np.ndarray] | None =
         raise ConfigError("this sweep was run on explicit params: give the same params again")
     unc, sim = config["uncertainty"], dict(config["simulation"])
     method = sim.pop("method", None)
+    source = config.get("system_source")
+    system = config["system"] if source is None else system_from_record(source)
     setup = make_setup(
-        config["system"], config["controller"], config["gains"], draws=config["draws"],
+        system, config["controller"], config["gains"], draws=config["draws"],
         spread=None if params is not None else unc["spread"], dist=unc["dist"], seed=config["seed"],
         fixed=unc["center"], params=params, chunk=config["chunk"], settings=SolverSettings(**sim),
         method=method, trajectories=config["trajectories"]["count"],

@@ -1,6 +1,6 @@
 """The files of a sweep folder, written so that a resume cannot mix sweeps.
 
-``out/sweep.json`` holds the configuration (:mod:`smcjax.studies.sweep_config`);
+``out/sweep.json`` holds the configuration (:mod:`smcjax.studies.sweep.config`);
 ``out/chunks/chunk_NNNNNN.npz`` one finished chunk each, written atomically (tmp file + rename);
 ``out/trajectories.npz`` the saved e(t), u(t); ``out/results.npz``, ``metadata.json`` and
 ``summary.json`` the finished sweep.  Every chunk file (and ``trajectories.npz``, index −1)
@@ -40,8 +40,8 @@ import numpy as np
 
 from smcjax._io import write_json
 from smcjax.errors import ConfigError
-from smcjax.studies import sweep_export
-from smcjax.studies.sweep_config import FORMAT, config_differences
+from smcjax.studies.sweep import export as sweep_export
+from smcjax.studies.sweep.config import FORMAT, config_differences
 
 CONFIG_FILE = "sweep.json"
 SHARD_DIR = "shards"
@@ -68,12 +68,12 @@ class SweepResult:
     def to_dataframe(self):
         """A pandas ``DataFrame``, one row per draw (index ``draw``): ``param_*``, every metric with one
         column per coordinate (``max_abs_error[x]``), the flags; units, descriptions and the config in
-        ``df.attrs`` (:func:`smcjax.studies.sweep_export.to_dataframe`; needs ``smcjax[analysis]``)."""
+        ``df.attrs`` (:func:`smcjax.studies.sweep.export.to_dataframe`; needs ``smcjax[analysis]``)."""
         return sweep_export.to_dataframe(self.arrays, self.metadata)
 
     def to_xarray(self):
         """An xarray ``Dataset`` with dimensions ``draw`` and ``coordinate``, units and long names per
-        variable, the sweep's set-up in its attrs (:func:`smcjax.studies.sweep_export.to_xarray`; needs
+        variable, the sweep's set-up in its attrs (:func:`smcjax.studies.sweep.export.to_xarray`; needs
         ``smcjax[analysis]``)."""
         return sweep_export.to_xarray(self.arrays, self.metadata)
 

@@ -5,9 +5,9 @@ loops, :func:`smcjax.batch.simulate_batch`) ``jax.shard_map``-ped over a 1-D
 :class:`jax.sharding.Mesh` of this process's ``jax.local_devices()``: each device integrates its
 own slice and nothing is reduced across draws, so a diverging draw cannot touch the others and
 the result does not depend on the device count.  :func:`evaluate_chunks` runs the chunks of a
-:class:`~smcjax.studies.sweep_config.ChunkLayout` (or of one shard of them) that a resume did not
+:class:`~smcjax.studies.sweep.config.ChunkLayout` (or of one shard of them) that a resume did not
 find, with a progress bar, saving each one through the
-:class:`~smcjax.studies.sweep_store.SweepStore` as it finishes.
+:class:`~smcjax.studies.sweep.store.SweepStore` as it finishes.
 
 **Program cache.**  JAX's persistent compilation cache keys on the lowered program, so even a
 cache hit pays the trace of the closed loop (~15 s here, most of a small sweep's start-up).
@@ -45,13 +45,12 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from smcjax.batch import example_builder, simulate_batch
-from smcjax.batch.adaptive import ADAPTIVE_METHODS, choose_method
+from smcjax.batch.engine import Diffrax, Engine, engine_key, select_engine
 from smcjax.closedloop.metrics import METRIC_INFO
-from smcjax.closedloop.settings import SolverSettings
 from smcjax.errors import ConfigError
-from smcjax.studies.sweep_config import LANES, SweepSetup
-from smcjax.studies.sweep_store import SweepStore, tmp_name
-from smcjax.systems import get_example
+from smcjax.studies.sweep.config import LANES, SweepSetup
+from smcjax.studies.sweep.store import SweepStore, tmp_name
+from smcjax.systems import system_key, system_record
 
 #: draws per CPU device above which a multi-device sweep warns (a stall was seen at 8192)
 CPU_SHARD_WARN = 4096
@@ -59,10 +58,6 @@ CHUNK_KEYS = ("draw_index", "diverged", "divergence_reason", "nonfinite", "statu
               "mass_inv_diag_max", "mass_norm2", "mass_offdiag_rel", *METRIC_INFO)
 #: sub-folder of JAX's compilation cache folder that holds the traced chunk programs
 PROGRAM_CACHE = "smcjax-programs"
-#: smcjax sub-packages and files (relative to the package) whose source the chunk program is traced from
-TRACED_PACKAGES = ("model", "control", "closedloop", "batch", "systems")
-TRACED_FILES = ("errors.py", "_validation.py", "_io.py", "_version.py", "studies/sweep_config.py",
-                "studies/sweep_eval.py")
 #: packages whose version changes what a trace produces
 TRACE_PACKAGES = ("jax", "jaxlib", "diffrax", "equinox", "lineax", "optimistix", "numpy")
 
@@ -89,21 +84,16 @@ def program_cache_dir() -> str | None:
 
 
 def traced_sources() -> list[pathlib.Path]:
-    """The smcjax files a chunk program is traced from: every layer below ``studies`` and this module.
-
-    Imports point down only (tests/test_architecture.py), so the chunk program (built here from
-    :func:`smcjax.batch.simulate_batch` and the systems) can use nothing else; studies, plots and
-    the command line above are left out so that editing them keeps the cached programs.
-    """
-    root = pathlib.Path(__file__).resolve().parents[1]
-    files = [p for name in TRACED_PACKAGES for p in (root / name).rglob("*.py")]
-    files += [root / name for name in TRACED_FILES]
-    return sorted(p for p in files if p.is_file())
+    """The files a chunk program may be traced from: every source file of the smcjax package (and
+    the model files it ships), so moving a helper between modules can never leave a stale program."""
+    root = pathlib.Path(__file__).resolve().parents[2]
+    return sorted(p for p in root.rglob("*") if p.is_file() and p.suffix in (".py", ".xml", ".toml")
+                  and "__pycache__" not in p.parts)
 
 
 def source_digest() -> str:
     """SHA-256 over :func:`traced_sources` (relative path and bytes) as they are now."""
-    root = pathlib.Path(__file__).resolve().parents[1]
+    root = pathlib.Path(__file__).resolve().parents[2]
     h = hashlib.sha256()
     for path in traced_sources():
         h.update(str(path.relative_to(root)).encode())
@@ -128,15 +118,15 @@ def _versions() -> dict[str, str | None]:
 def program_key(setup: SweepSetup, evaluator_key: str) -> str | None:
     """The program cache's key for a chunk program, or None when it must not be cached on disk.
 
-    Only examples of the registry qualify (a hand-made example of the same name could differ).
+    Only systems known by their content qualify (:func:`~smcjax.systems.system_record`: a paper
+    example, or a study file / MJCF file / module with a hash); one built in Python without a
+    source could differ under the same name.
     """
     ex = setup.example
-    try:
-        if get_example(ex.name) is not ex:
-            return None
-    except ConfigError:
+    record = system_record(ex)
+    if record["kind"] == "python" or (record["kind"] != "paper" and record["sha256"] is None):
         return None
-    text = json.dumps(["smcjax-program/1", evaluator_key, dict(ex.nominal_params), dict(ex.actual_params),
+    text = json.dumps(["smcjax-program/2", evaluator_key, record, dict(ex.nominal_params), dict(ex.actual_params),
                        IMPORT_SOURCE_DIGEST, _versions(), os.environ.get("EQX_ON_ERROR"),
                        [d.device_kind for d in jax.local_devices()],
                        str(jax.config.jax_default_matmul_precision)], sort_keys=True)
@@ -160,37 +150,17 @@ def _store_program(path: str, exported) -> str:
     return "stored"
 
 
-def integration_method(example, controller, kw: dict, method: str | None, saves: bool) -> dict:
-    """The batch engine of a sweep, and why (recorded in the sweep's timing metadata).
-
-    ``method``: ``None``/``"auto"`` — an adaptive request (rtol/atol) without saved trajectories
-    goes to the per-draw adaptive kernel with the method :func:`smcjax.batch.adaptive.choose_method`
-    picks from the step-stability guard on the nominal draw (Rosenbrock Rodas5P for stiff gains,
-    else the explicit pair); fixed steps go to the fixed-step kernel.  A kernel method name
-    (``"rodas5p"``, ``"dopri5"``, ...) forces the adaptive kernel with that method; ``"diffrax"``,
-    ``"fixed-step"``, ``"adaptive"`` are passed to ``simulate_batch`` unchanged.
-    """
-    if method in ADAPTIVE_METHODS and method != "auto":
-        return {"method": method, "reason": f"{method}: given by --method",
-                "simulate_batch": {"method": "adaptive", "adaptive_method": method}}
-    if method not in (None, "auto"):
-        return {"method": method, "reason": f"{method}: given by --method", "simulate_batch": {"method": method}}
-    if kw.get("rtol") is None or saves:
-        why = "fixed step" if kw.get("rtol") is None else "saved trajectories need diffrax"
-        return {"method": "auto", "reason": f"simulate_batch auto routing ({why})", "simulate_batch": {}}
-    name, reason = choose_method(example.problem(), controller, kw["t1"], kw["rtol"], kw["atol"])
-    return {"method": name, "reason": reason, "simulate_batch": {"method": "adaptive", "adaptive_method": name}}
-
-
 class ChunkEvaluator:
     """One compiled computation for a chunk of up to ``chunk`` draws, sharded over ``jax.local_devices()``.
 
     Every chunk is padded (with copies of its last draw) to ``size`` = n_devices × a multiple of
     :data:`LANES` ≥ ``chunk``, so all chunks of a sweep compile once and a draw's result does not
-    depend on the chunk size or on the device count.  ``sim``: a
-    :class:`~smcjax.closedloop.settings.SolverSettings` or ``simulate_batch`` keyword arguments;
-    ``save_ts`` adds e(t) and u(t) at those times.  ``program_key``: keep the traced program in
-    the program cache under this key (:func:`program_key`; None: trace every time).
+    depend on the chunk size or on the device count.  ``sim``: the
+    :class:`~smcjax.batch.engine.Engine` (or a :class:`~smcjax.closedloop.settings.SolverSettings`
+    / ``simulate_batch`` keywords, given to :func:`~smcjax.batch.engine.select_engine` with
+    ``method``); ``save_ts`` adds e(t) and u(t) at those times (a diffrax engine).
+    ``program_key``: keep the traced program in the program cache under this key
+    (:func:`program_key`; None: trace every time).
     """
 
     def __init__(self, example, controller, sim, chunk: int, names, *, save_ts=None,
@@ -209,15 +179,21 @@ class ChunkEvaluator:
         self.mesh = Mesh(np.array(self.devices), ("draws",))
         self.sharding = NamedSharding(self.mesh, PartitionSpec("draws"))
         build = example_builder(example)
-        kw = sim.simulate_kwargs() if isinstance(sim, SolverSettings) else dict(sim)
-        t1 = kw["t1"]
+        if isinstance(sim, Engine):
+            engine, why = sim, "given"
+        else:
+            engine, why = select_engine(sim, example.problem(), controller,
+                                        method="auto" if method is None else method)
         if save_ts is not None:
-            kw["save_ts"] = save_ts
-        self.integration = integration_method(example, controller, kw, method, save_ts is not None)
-        kw.update(self.integration["simulate_batch"])
+            if not isinstance(engine, Diffrax):
+                raise ConfigError(f"saved trajectories (save_ts) need the diffrax engine, not {engine.kind!r}")
+            engine = Diffrax(engine.t1, {**engine.options, "save_ts": save_ts})
+        self.engine = engine
+        self.integration = {"method": engine.to_dict()["method"], "engine": engine.to_dict(), "reason": why}
+        t1 = engine.t1
 
         def local(p):
-            res = simulate_batch(build, p, controller, **kw)
+            res = simulate_batch(build, p, controller, engine)
             out = {k: getattr(res.metrics, k) for k in METRIC_INFO}
             out["diverged"] = res.diverged
             out["nonfinite"] = ~jax.vmap(lambda m: m.all_finite())(res.metrics)
@@ -309,21 +285,23 @@ _MAX_EVALUATORS = 8
 def chunk_evaluator(setup: SweepSetup, chunk: int, ts=None) -> ChunkEvaluator:
     """A compiled evaluator for chunks of ``chunk`` draws, reused while the set-up is unchanged (same process).
 
-    The key holds what the compiled program depends on (not the seed or the number of draws); a
-    Dask worker process keeps its evaluators here between chunks.  The traced program goes to the
-    program cache (:func:`program_key`) when JAX's persistent cache is on.
+    The key holds what the compiled program depends on (the system's content, the engine; not the
+    seed or the number of draws); a Dask worker process keeps its evaluators here between chunks.
+    The traced program goes to the program cache (:func:`program_key`) when JAX's persistent cache is on.
     """
-    sim = setup.settings.simulate_kwargs()
-    key = json.dumps([setup.example.name, setup.controller_name,
+    engine = setup.engine if ts is None else setup.trajectory_engine or select_engine(setup.settings,
+                                                                                    method="diffrax")[0]
+    key = json.dumps([system_key(setup.example), setup.controller_name,
                       {k: np.asarray(v).tolist() for k, v in setup.gains.items()},
-                      {k: repr(v) for k, v in sorted(sim.items())}, int(chunk), list(setup.names),
-                      setup.method, None if ts is None else np.asarray(ts).tolist(),
+                      engine_key(engine), int(chunk), list(setup.names),
+                      None if ts is None else np.asarray(ts).tolist(),
                       [str(d) for d in jax.local_devices()], str(jnp.zeros(()).astype(float).dtype)])
     ev = _EVALUATORS.get(key)
     if ev is None:
         save_ts = None if ts is None else jnp.asarray(ts)
-        ev = ChunkEvaluator(setup.example, setup.controller, sim, chunk, setup.names, save_ts=save_ts,
-                            method=setup.method, program_key=program_key(setup, key))
+        ev = ChunkEvaluator(setup.example, setup.controller, engine, chunk, setup.names, save_ts=save_ts,
+                            program_key=program_key(setup, key))
+        ev.integration["reason"] = setup.engine_reason if ts is None else "saved trajectories need diffrax"
         if len(_EVALUATORS) >= _MAX_EVALUATORS:
             _EVALUATORS.pop(next(iter(_EVALUATORS)))
         _EVALUATORS[key] = ev

@@ -1,0 +1,443 @@
+"""Integration engines as values, and the one rule that chooses them (:func:`select_engine`).
+
+An engine says *how* a batch of closed loops (nominal Eq. (13) + actual Eq. (16)) is integrated,
+the way diffrax takes ``solver=``, ``stepsize_controller=`` and ``adjoint=`` values:
+
+* :class:`FixedStep` — the batched fixed-step explicit Runge–Kutta kernel
+  (:mod:`smcjax.batch.fixed_step`; the paper's Sect. 4.1 set-up, DP5 with h = 1e-4);
+* :class:`Adaptive` — the per-draw error-controlled kernel (:mod:`smcjax.batch.adaptive`):
+  explicit pairs (Dopri5, Tsit5) or the stiff Rosenbrock methods (Rodas5P, Rodas4, ROS3P),
+  differentiated in forward mode (``jax.jacfwd``) or by its checkpointed reverse-mode loop;
+* :class:`Diffrax` — ``jax.vmap`` of :func:`smcjax.closedloop.simulate.simulate` (any diffrax
+  solver, saved trajectories, diffrax adjoints): the escape hatch.
+
+Every engine has ``run(build, params, controller)`` (a batched
+:class:`~smcjax.closedloop.simulate.SimulationResult`), ``value_and_grad(fun)`` in its AD mode,
+``for_gradients()`` (the engine a differentiated function runs) and ``to_dict()`` (what studies
+record, and what a sweep's hashed configuration holds).
+
+:func:`select_engine` is the only place that applies the eligibility rules, the stiffness choice
+(:func:`~smcjax.batch.adaptive.choose_method`) and the forward/reverse gradient choice; sweeps,
+tuning, the worst-case search and the command line all ask it.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+import numbers
+from collections.abc import Callable, Mapping
+from typing import Any, ClassVar
+
+import diffrax
+import equinox as eqx
+import jax
+
+from smcjax.batch.adaptive import ADAPTIVE_METHODS, EXPLICIT, choose_method, simulate_adaptive_batch_from_params
+from smcjax.batch.fixed_step import simulate_fixed_step_batch_from_params
+from smcjax.closedloop.simulate import SimulationResult, simulate
+from smcjax.closedloop.tableau import fixed_grid_steps, tableau_of
+from smcjax.control.controllers import Controller
+from smcjax.errors import ConfigError
+from smcjax.model.problem import TrackingProblem
+
+#: the ``method`` values :func:`select_engine` accepts besides a kernel method name
+METHODS = ("auto", "diffrax", "fixed-step", "adaptive")
+#: every ``method`` value: an engine, or an adaptive-kernel method name (forces :class:`Adaptive`)
+ENGINE_METHODS = tuple(dict.fromkeys((*METHODS, *(m for m in ADAPTIVE_METHODS if m != "auto"))))
+#: what :func:`select_engine` is asked for: a plain (forward) run, or the run inside a differentiated function
+PURPOSES = ("simulate", "gradient")
+#: the adaptive kernel is differentiated in forward mode (``jax.jacfwd``, one tangent per
+#: differentiated scalar) when at most this many scalars are differentiated, else in reverse mode
+#: (benchmarks/gradient_adaptive.py and benchmarks/README.md give the measured costs)
+FORWARD_MODE_MAX_INPUTS = 8
+
+# options of each engine (simulate_batch keywords); anything else is diffrax-only
+_COMMON = frozenset({"t1", "dt", "solver", "max_steps"})
+_FIXED_ONLY = frozenset({"unroll", "chunk_size", "checkpoint_every", "lower_linalg"})
+_ADAPTIVE_ONLY = frozenset({"rtol", "atol", "adaptive_method", "pcoeff", "icoeff", "linsolve", "extrema",
+                            "stage_loop", "gradients", "checkpoints", "lower_linalg"})
+
+
+def _given(kw: Mapping) -> set[str]:
+    return {k for k, v in kw.items() if v is not None}
+
+
+def _pair_name(solver) -> str | None:
+    """The adaptive kernel's name for an explicit diffrax pair (``None``: not one it has)."""
+    if solver is None:
+        return "dopri5"
+    for name, cls in EXPLICIT.items():
+        if type(solver) is cls:
+            return name
+    return None
+
+
+def fixed_step_eligible(kw: Mapping) -> tuple[bool, str]:
+    """Whether the keywords ``kw`` can run on :class:`FixedStep`, and why not."""
+    extra = sorted(_given(kw) - _COMMON - _FIXED_ONLY)
+    if extra:
+        return False, f"options {', '.join(extra)} need diffrax"
+    dt = kw.get("dt", 1e-4)
+    if dt is None:
+        return False, "dt=None (adaptive step) needs diffrax"
+    solver = kw.get("solver")
+    if tableau_of(solver) is None:
+        return False, f"{type(solver).__name__} is not an explicit Runge-Kutta method"
+    max_steps = kw.get("max_steps")
+    if max_steps is not None:
+        try:
+            n = fixed_grid_steps(0.0, float(kw.get("t1", 10.0)), float(dt))
+        except ValueError:
+            return True, ""  # let the kernel raise the clear error
+        if max_steps < n:
+            return False, f"max_steps={max_steps} < {n} steps (diffrax reports max_steps_reached)"
+    return True, ""
+
+
+def adaptive_eligible(kw: Mapping) -> tuple[bool, str]:
+    """Whether the keywords ``kw`` can run on :class:`Adaptive`, and why not."""
+    extra = sorted(_given(kw) - _COMMON - _ADAPTIVE_ONLY)
+    if extra:
+        return False, f"options {', '.join(extra)} need diffrax"
+    if kw.get("rtol") is None or kw.get("atol") is None:
+        return False, "the adaptive kernel needs rtol and atol"
+    if kw.get("adaptive_method") is None and _pair_name(kw.get("solver")) is None:
+        return False, (f"{type(kw.get('solver')).__name__} is not one of the kernel's explicit pairs "
+                       f"({', '.join(EXPLICIT)}); give adaptive_method (e.g. 'rodas5p') for a stiff "
+                       "Rosenbrock method")
+    return True, ""
+
+
+def _solver_label(solver) -> str:
+    return "dopri5" if solver is None else type(solver).__name__.lower()
+
+
+class Engine(eqx.Module):
+    """How a batch of closed loops is integrated (abstract): see the module docstring."""
+
+    kind: ClassVar[str] = ""
+    t1: eqx.AbstractVar[float]
+
+    def run(self, build: Callable[[Any], TrackingProblem], params: Any, controller: Controller, *,
+            batch_controller: bool = False) -> SimulationResult:
+        raise NotImplementedError
+
+    def for_gradients(self) -> Engine:
+        """The engine a differentiated function runs (same numbers, the AD-friendly variant)."""
+        return self
+
+    @property
+    def gradients(self) -> str:
+        """The AD mode of :meth:`value_and_grad`: ``"reverse"`` or ``"forward"``."""
+        return "reverse"
+
+    def value_and_grad(self, fun: Callable, has_aux: bool = False) -> Callable:
+        """``jax.value_and_grad(fun, has_aux=has_aux)`` w.r.t. the first argument, in this engine's
+        AD mode (forward mode: ``jax.jacfwd``, one tangent per scalar of that argument)."""
+        if self.gradients == "reverse":
+            return jax.value_and_grad(fun, has_aux=has_aux)
+
+        def value_and_grad(x, *args):
+            def value(y):
+                out = fun(y, *args)
+                return (out[0] if has_aux else out), out
+
+            grad, out = jax.jacfwd(value, has_aux=True)(x)
+            return out, grad
+
+        return value_and_grad
+
+    def to_dict(self) -> dict:
+        raise NotImplementedError
+
+
+def _record(d: dict) -> dict:
+    return {k: v for k, v in d.items() if v is not None}
+
+
+class FixedStep(Engine):
+    """The batched fixed-step explicit Runge–Kutta kernel (:mod:`smcjax.batch.fixed_step`).
+
+    ``dt``: the step (the uniform grid h = (t1 − t0)/n ≤ dt); ``solver``: an explicit diffrax
+    Runge–Kutta solver (default Dormand–Prince 5); ``lower_linalg``: the scalarised loop body
+    (``False``: ``vmap`` of the per-draw step, what reverse mode differentiates);
+    ``checkpoint_every``: steps per gradient checkpoint; ``unroll``, ``chunk_size`` as the kernel.
+    """
+
+    kind: ClassVar[str] = "fixed-step"
+    t1: float = eqx.field(static=True)
+    dt: float = eqx.field(static=True)
+    solver: Any = eqx.field(static=True, default=None)
+    unroll: int | None = eqx.field(static=True, default=None)
+    chunk_size: int | None = eqx.field(static=True, default=None)
+    checkpoint_every: int | None = eqx.field(static=True, default=None)
+    lower_linalg: bool | None = eqx.field(static=True, default=None)
+
+    def _kw(self) -> dict:
+        return _record({"t1": self.t1, "dt": self.dt, "solver": self.solver, "unroll": self.unroll,
+                        "chunk_size": self.chunk_size, "checkpoint_every": self.checkpoint_every,
+                        "lower_linalg": self.lower_linalg})
+
+    def run(self, build, params, controller, *, batch_controller=False) -> SimulationResult:
+        return simulate_fixed_step_batch_from_params(build, params, controller, batch_controller=batch_controller,
+                                                     **self._kw())
+
+    def for_gradients(self) -> FixedStep:
+        return self if self.lower_linalg is not None else dataclasses.replace(self, lower_linalg=False)
+
+    def to_dict(self) -> dict:
+        return _record({"engine": self.kind, "method": _solver_label(self.solver), "t1": self.t1, "dt": self.dt,
+                        "gradients": self.gradients, "unroll": self.unroll, "chunk_size": self.chunk_size,
+                        "checkpoint_every": self.checkpoint_every, "lower_linalg": self.lower_linalg})
+
+
+class Adaptive(Engine):
+    """The per-draw adaptive kernel (:func:`smcjax.batch.adaptive.simulate_adaptive_batch`).
+
+    ``method``: ``"dopri5"``, ``"tsit5"``, ``"rodas5p"``, ``"rodas4"`` or ``"ros3p"``;
+    ``rtol``/``atol``: the error tolerances; ``dt0``: the first step (None: diffrax's estimate);
+    ``gradients``: ``"forward"`` (a ``lax.while_loop``, ``jax.jacfwd``) or ``"reverse"`` (the
+    loop bounded by ``max_steps`` with ``checkpoints`` stored states); the other fields as the kernel.
+    """
+
+    kind: ClassVar[str] = "adaptive"
+    t1: float = eqx.field(static=True)
+    rtol: float = eqx.field(static=True)
+    atol: float = eqx.field(static=True)
+    method: str = eqx.field(static=True, default="dopri5")
+    dt0: float | None = eqx.field(static=True, default=None)
+    max_steps: int | None = eqx.field(static=True, default=None)
+    mode: str = eqx.field(static=True, default="forward")
+    checkpoints: int | None = eqx.field(static=True, default=None)
+    options: tuple = eqx.field(static=True, default=())  # (name, value) pairs: pcoeff, icoeff, linsolve, ...
+
+    def __check_init__(self):
+        if self.method not in ADAPTIVE_METHODS or self.method == "auto":
+            raise ConfigError(f"Adaptive: method must be one of "
+                              f"{', '.join(m for m in ADAPTIVE_METHODS if m != 'auto')}, got {self.method!r}")
+        if self.mode not in ("forward", "reverse"):
+            raise ConfigError(f"Adaptive: gradients must be 'forward' or 'reverse', got {self.mode!r}")
+
+    @property
+    def gradients(self) -> str:
+        return self.mode
+
+    def run(self, build, params, controller, *, batch_controller=False) -> SimulationResult:
+        kw = _record({"t1": self.t1, "rtol": self.rtol, "atol": self.atol, "dt0": self.dt0,
+                      "max_steps": self.max_steps, "gradients": self.mode, "checkpoints": self.checkpoints})
+        return simulate_adaptive_batch_from_params(build, params, controller, batch_controller=batch_controller,
+                                                   method=self.method, **kw, **dict(self.options))
+
+    def to_dict(self) -> dict:
+        return _record({"engine": self.kind, "method": self.method, "t1": self.t1, "rtol": self.rtol,
+                        "atol": self.atol, "dt0": self.dt0, "max_steps": self.max_steps, "gradients": self.mode,
+                        "checkpoints": self.checkpoints, **dict(self.options)})
+
+
+class Diffrax(Engine):
+    """``jax.vmap`` of :func:`smcjax.closedloop.simulate.simulate` with ``options`` (its keywords:
+    ``dt``, ``solver``, ``rtol``/``atol``, ``max_steps``, ``save_ts``, ``stepsize_controller``,
+    ``adjoint``, ...): any diffrax solver, saved trajectories and diffrax adjoints."""
+
+    kind: ClassVar[str] = "diffrax"
+    t1: float = eqx.field(static=True)
+    options: dict = eqx.field(default_factory=dict)
+
+    def run(self, build, params, controller, *, batch_controller=False) -> SimulationResult:
+        def one(p, c):
+            return simulate(build(p), c, t1=self.t1, **self.options)
+
+        return eqx.filter_vmap(one, in_axes=(0, 0 if batch_controller else None))(params, controller)
+
+    def for_gradients(self) -> Diffrax:
+        if "adjoint" in self.options:
+            return self
+        return Diffrax(self.t1, {**self.options, "adjoint": diffrax.RecursiveCheckpointAdjoint()})
+
+    def to_dict(self) -> dict:
+        out = {"engine": self.kind, "method": _solver_label(self.options.get("solver")), "t1": self.t1,
+               "gradients": self.gradients}
+        for k, v in self.options.items():
+            if k in ("solver", "save_ts") or v is None:
+                continue
+            if isinstance(v, diffrax.RecursiveCheckpointAdjoint):
+                v = f"RecursiveCheckpointAdjoint(checkpoints={v.checkpoints})"
+            elif not isinstance(v, (int, float, str, bool)):
+                v = type(v).__name__
+            out[k] = v
+        if self.options.get("save_ts") is not None:
+            out["save_ts"] = len(self.options["save_ts"])
+        return out
+
+
+def engine_key(engine: Engine) -> str:
+    """A key of ``engine`` for in-process caches (its record, and for diffrax the options' reprs)."""
+    extra = sorted((k, repr(v)) for k, v in engine.options.items()) if isinstance(engine, Diffrax) else []
+    return json.dumps([engine.to_dict(), extra, repr(getattr(engine, "solver", None))], sort_keys=True, default=repr)
+
+
+def _keywords(settings) -> dict:
+    """``simulate_batch`` keywords of ``settings`` (a SolverSettings-like value or a mapping)."""
+    if hasattr(settings, "simulate_kwargs"):
+        return settings.simulate_kwargs()
+    if isinstance(settings, Mapping):
+        return dict(settings)
+    raise ConfigError(f"select_engine: settings must be a SolverSettings or a mapping of simulate keywords, "
+                      f"got {type(settings).__name__}")
+
+
+def _check_checkpoints(checkpoints) -> None:
+    if checkpoints is not None and (isinstance(checkpoints, bool) or not isinstance(checkpoints, numbers.Integral)
+                                    or checkpoints < 1):
+        raise ConfigError(f"checkpoints must be a positive integer (or None), got {checkpoints!r}")
+
+
+def select_engine(settings, problem: TrackingProblem | None = None, controller: Controller | None = None, *,
+                  method: str = "auto", purpose: str = "simulate", inputs: int | None = None,
+                  gradients: str = "auto", checkpoints: int | None = None) -> tuple[Engine, str]:
+    """The engine for ``settings`` and why: the one place that decides.
+
+    ``settings``: a :class:`~smcjax.closedloop.settings.SolverSettings` or ``simulate_batch``
+    keywords (``t1``, ``dt``, ``rtol``/``atol``, ``solver``, ``max_steps`` and engine options).
+
+    * ``method="auto"``: a fixed explicit step → :class:`FixedStep`; tolerances with no
+      diffrax-only option (``save_ts``, ``stepsize_controller``, ``adjoint``, ...) and an explicit
+      pair (or ``adaptive_method``) → :class:`Adaptive` with the method
+      :func:`~smcjax.batch.adaptive.choose_method` picks on the nominal ``problem`` and
+      ``controller`` (Rodas5P for stiff loops; without them the pair of ``solver``); anything
+      else → :class:`Diffrax`;
+    * ``"fixed-step"``, ``"adaptive"``, ``"diffrax"`` force that engine (a clear error when the
+      options do not fit it); a kernel method name (``"rodas5p"``, ``"dopri5"``, ...) forces
+      :class:`Adaptive` with it;
+    * ``purpose="gradient"``: the engine for a differentiated run — the fixed-step kernel's vmapped
+      loop (``lower_linalg=False``) with one checkpoint per ⌈n/``checkpoints``⌉ steps; the
+      adaptive kernel in forward mode when ``inputs`` (differentiated scalars) ≤
+      :data:`FORWARD_MODE_MAX_INPUTS`, else its checkpointed reverse mode (``gradients`` forces
+      one); diffrax with ``RecursiveCheckpointAdjoint(checkpoints)``.
+    """
+    kw = _keywords(settings)
+    given_mode = kw.get("gradients")
+    if "method" in kw:  # a method already in the keywords is the caller's choice
+        given_method = kw.pop("method")
+        method = given_method if method == "auto" else method
+    method = str(method).lower()
+    if method not in ENGINE_METHODS:
+        raise ConfigError(f"method must be one of {', '.join(ENGINE_METHODS)}, got {method!r}")
+    if purpose not in PURPOSES:
+        raise ConfigError(f"select_engine: purpose must be one of {', '.join(PURPOSES)}, got {purpose!r}")
+    if method in ADAPTIVE_METHODS and method != "auto":
+        kw["adaptive_method"], method, why = method, "adaptive", f"{method}: given as the method"
+    else:
+        why = f"{method}: given as the method"
+    if method == "auto":
+        if fixed_step_eligible(kw)[0]:
+            method, why = "fixed-step", "fixed step: the fixed-step kernel"
+        elif adaptive_eligible(kw)[0]:
+            method, why = "adaptive", "tolerances: the per-draw adaptive kernel"
+        else:
+            method, why = "diffrax", f"diffrax ({adaptive_eligible(kw)[1] or fixed_step_eligible(kw)[1]})"
+    if method == "adaptive":
+        engine, why = _adaptive(kw, problem, controller, why)
+    else:
+        bad = sorted(_given(kw) & (_ADAPTIVE_ONLY - _COMMON - {"rtol", "atol", "lower_linalg"}))
+        if bad:
+            raise ConfigError(f"method {method!r}: {', '.join(bad)} only apply to 'adaptive'")
+        if method == "fixed-step":
+            engine, why = _fixed(kw, why)
+        else:
+            bad = sorted(_given(kw) & _FIXED_ONLY)
+            if bad:
+                raise ConfigError(f"method 'diffrax': {', '.join(bad)} only apply to 'fixed-step'")
+            engine = Diffrax(float(kw.pop("t1", 10.0)), kw)
+    if purpose == "gradient":
+        if gradients == "auto" and isinstance(engine, Adaptive) and given_mode is not None:
+            gradients = given_mode  # simulate_batch(..., gradients="reverse") is the caller's choice
+        engine, mode = differentiated(engine, inputs=inputs, gradients=gradients, checkpoints=checkpoints)
+        why = f"{why}; {mode}"
+    return engine, why
+
+
+def _fixed(kw: dict, why: str) -> tuple[FixedStep, str]:
+    ok, no = fixed_step_eligible(kw)
+    if not ok:
+        raise ConfigError(f"method 'fixed-step': {no}")
+    kw = dict(kw)
+    kw.pop("max_steps", None)
+    return FixedStep(float(kw.pop("t1", 10.0)), float(kw.pop("dt", 1e-4)), **kw), why
+
+
+def _adaptive(kw, problem, controller, why) -> tuple[Adaptive, str]:
+    """:func:`select_engine` for the adaptive kernel: its method (given, by stiffness, or the pair)."""
+    kw = dict(kw)
+    name = kw.pop("adaptive_method", None)
+    name = None if name == "auto" else (None if name is None else str(name).lower())
+    solver = kw.pop("solver", None)
+    if name is None and problem is not None and controller is not None and kw.get("rtol") is not None \
+            and kw.get("atol") is not None:
+        name, reason = choose_method(problem, controller, float(kw.get("t1", 10.0)), kw["rtol"], kw["atol"])
+        why = f"{why}; {reason}"
+    elif name is None:
+        name = _pair_name(solver)
+        if name is None:
+            raise ConfigError(f"{type(solver).__name__} is not one of the adaptive kernel's explicit pairs "
+                              f"({', '.join(EXPLICIT)}); give a kernel method (e.g. 'rodas5p')")
+    if name not in ADAPTIVE_METHODS:
+        raise ConfigError(f"adaptive_method must be one of {', '.join(ADAPTIVE_METHODS)}, got {name!r}")
+    ok, no = adaptive_eligible({**kw, "adaptive_method": name})
+    if not ok:
+        raise ConfigError(f"method 'adaptive': {no}")
+    mode = kw.pop("gradients", None) or "forward"
+    engine = Adaptive(t1=float(kw.pop("t1", 10.0)), rtol=float(kw.pop("rtol")), atol=float(kw.pop("atol")),
+                      method=name, dt0=kw.pop("dt", None), max_steps=kw.pop("max_steps", None), mode=mode,
+                      checkpoints=kw.pop("checkpoints", None),
+                      options=tuple(sorted((k, v) for k, v in kw.items() if v is not None)))
+    return engine, why
+
+
+def differentiated(engine: Engine, *, inputs: int | None = None, gradients: str = "auto",
+                   checkpoints: int | None = None) -> tuple[Engine, str]:
+    """The engine a differentiated run of ``engine`` uses, and the AD mode's reason (the one rule).
+
+    :class:`FixedStep`: reverse mode through its vmapped loop (``lower_linalg=False``: the
+    scalarised loop's numbers to round-off, quicker to compile), one checkpoint per
+    ⌈n/``checkpoints``⌉ steps; :class:`Adaptive`: forward mode (``jax.jacfwd``) when ``inputs``
+    (the differentiated scalars) ≤ :data:`FORWARD_MODE_MAX_INPUTS`, else its checkpointed
+    reverse mode with ``checkpoints`` stored states (``gradients`` forces one); :class:`Diffrax`:
+    ``RecursiveCheckpointAdjoint(checkpoints)`` unless an adjoint is given.
+    """
+    if gradients not in ("auto", "forward", "reverse"):
+        raise ConfigError(f"gradients must be 'auto', 'forward' or 'reverse', got {gradients!r}")
+    _check_checkpoints(checkpoints)
+    if isinstance(engine, Adaptive):
+        if gradients == "auto":
+            few = inputs is not None and inputs <= FORWARD_MODE_MAX_INPUTS
+            mode = "forward" if few else "reverse"
+            why = (f"forward mode: {inputs} differentiated scalar(s) <= {FORWARD_MODE_MAX_INPUTS}" if few else
+                   "reverse mode: " + ("the number of differentiated scalars is unknown" if inputs is None else
+                                       f"{inputs} differentiated scalars > {FORWARD_MODE_MAX_INPUTS}"))
+        else:
+            mode, why = gradients, f"{gradients} mode: given"
+        ckpt = engine.checkpoints if engine.checkpoints is not None else checkpoints
+        return dataclasses.replace(engine, mode=mode, checkpoints=ckpt if mode == "reverse" else None), why
+    if gradients == "forward":
+        raise ConfigError(f"gradients='forward' needs the adaptive kernel, not {engine.kind!r}")
+    if isinstance(engine, FixedStep):
+        every = engine.checkpoint_every
+        if checkpoints is not None and every is None:
+            every = max(1, math.ceil(fixed_grid_steps(0.0, engine.t1, engine.dt) / int(checkpoints)))
+        out = dataclasses.replace(engine, lower_linalg=False if engine.lower_linalg is None else engine.lower_linalg,
+                                  checkpoint_every=every)
+        return out, "reverse mode through its loop"
+    if isinstance(engine, Diffrax):
+        if "adjoint" in engine.options:
+            return engine, "reverse mode by the given adjoint"
+        return (Diffrax(engine.t1, {**engine.options,
+                                    "adjoint": diffrax.RecursiveCheckpointAdjoint(checkpoints=checkpoints)}),
+                "reverse mode by RecursiveCheckpointAdjoint")
+    raise ConfigError(f"differentiated: unknown engine {type(engine).__name__}")
+
+
+__all__ = ["ENGINE_METHODS", "FORWARD_MODE_MAX_INPUTS", "METHODS", "PURPOSES", "Adaptive", "Diffrax", "Engine",
+           "FixedStep", "adaptive_eligible", "differentiated", "engine_key", "fixed_step_eligible", "select_engine"]
