@@ -160,8 +160,8 @@ def bench_tune_step(system, n, t1, repeats, triple_old_dt):
     rows, compiled = [], []
     for label, setup, method in (("old: diffrax", old_setup, "diffrax"), ("new: tune's engine", new_setup, "auto")):
         _, plan = training_plan(ex, ctrl, t1=t1, method=method, inputs=inputs, **setup)
-        scales = reference_scales(system, name, gains, p, plan.forward_kwargs)
-        loss = make_batch_loss(system, param, LossSpec(), scales, sim_kwargs=plan.gradient_kwargs)
+        scales = reference_scales(system, name, gains, p, plan.forward)
+        loss = make_batch_loss(system, param, LossSpec(), scales, sim_kwargs=plan.gradient)
         c, comp, out, temp = _compile(plan.value_and_grad(loss, has_aux=True), (theta, p))
         compiled.append(c)
         value, grad, div = _grad_of(out)

@@ -19,13 +19,15 @@ from smcjax.studies.sweep.evaluate import ChunkEvaluator, compute_chunk, program
 from tests.test_sweep import CONTROLLER, SETUP, SYSTEM
 
 
-def test_traced_sources_are_the_layers_below_studies():
+def test_traced_sources_are_the_whole_package():
+    """The digest covers every source file of the package (and the model files it ships), so moving
+    a helper between modules can never leave a stale traced program in use."""
     names = {str(p).split("smcjax/", 1)[-1] for p in traced_sources()}
-    for needed in ("closedloop/simulate.py", "batch/fixed_step.py", "control/controllers.py",
-                   "systems/spherical_pendulum.py", "model/problem.py", "studies/sweep_eval.py"):
-        assert needed in names
-    assert not any(n.startswith(("cli/", "plots/")) for n in names)
-    assert "studies/tune.py" not in names
+    for needed in ("closedloop/simulate.py", "batch/fixed_step.py", "batch/engine.py", "control/controllers.py",
+                   "systems/spherical_pendulum.py", "model/problem.py", "studies/sweep/evaluate.py",
+                   "studies/tune/training.py", "cli/main.py", "systems/models/two_link_arm.xml"):
+        assert needed in names, needed
+    assert not any("__pycache__" in n for n in names)
 
 
 def test_program_cache_stores_loads_and_matches_plain_jit(tmp_path, monkeypatch):

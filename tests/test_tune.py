@@ -121,8 +121,8 @@ def test_adaptive_training_gradient_matches_central_differences_without_recompil
     assert "stiff" in plan.reason and "forward mode" in plan.reason
     draws = sample_draws(TRIPLE, 2, 0)
     spec = LossSpec(weights={"ise": 1.0}, effort_limit=None)
-    scales = reference_scales(TRIPLE, "matrix-smc", gains, draws, plan.forward_kwargs)
-    loss = make_batch_loss(TRIPLE, param, spec, scales, sim_kwargs=plan.gradient_kwargs)
+    scales = reference_scales(TRIPLE, "matrix-smc", gains, draws, plan.forward)
+    loss = make_batch_loss(TRIPLE, param, spec, scales, sim_kwargs=plan.gradient)
     vg = jax.jit(plan.value_and_grad(loss, has_aux=True))
     (value, _), grad = vg(theta0, draws)
     assert float(value) == pytest.approx(1.0, rel=1e-9)  # normalised by the same engine's forward run
@@ -152,13 +152,13 @@ def test_one_engine_choice_for_tuning_and_the_worst_case_search():
     ctrl = make_controller("matrix-smc", ex.gains["matrix-smc"])
     p = plan_gradients(dict(t1=0.2, dt=1e-4), checkpoints=10)
     assert (p.engine, p.gradients) == ("fixed-step", "reverse")
-    assert p.gradient_kwargs["lower_linalg"] is False and p.gradient_kwargs["checkpoint_every"] == 200
-    assert "lower_linalg" not in p.forward_kwargs  # forward runs keep the scalarised loop
+    assert p.gradient.lower_linalg is False and p.gradient.checkpoint_every == 200
+    assert p.forward.lower_linalg is None  # forward runs keep the scalarised loop
     kw = dict(t1=1.0, dt=None, rtol=1e-7, atol=1e-10)
     few = plan_gradients(kw, ex.problem(), ctrl, inputs=FORWARD_MODE_MAX_INPUTS)
     many = plan_gradients(kw, ex.problem(), ctrl, inputs=FORWARD_MODE_MAX_INPUTS + 1, checkpoints=50)
     assert (few.method, few.gradients, many.gradients) == ("rodas5p", "forward", "reverse")
-    assert many.gradient_kwargs["checkpoints"] == 50 and few.forward_kwargs["adaptive_method"] == "rodas5p"
+    assert many.gradient.checkpoints == 50 and few.forward.method == "rodas5p"
     assert plan_gradients(kw, inputs=2).method == "dopri5"  # no problem to run the guard on: the pair
     assert plan_gradients(kw, engine="ros3p").method == "ros3p"
     d = plan_gradients(kw, engine="diffrax", checkpoints=7)
@@ -339,7 +339,7 @@ def test_heldout_settings_are_the_paper_setup_unless_overridden():
 
 
 @pytest.mark.parametrize("kwargs, option", [(dict(dt=0.0), "dt"), (dict(t1=-1.0), "t1"),
-                                            (dict(dt=None), "dt"), (dict(solver="rk4"), "solver"),
+                                            (dict(rtol=1e-6), "atol"), (dict(solver="rk4"), "solver"),
                                             (dict(lr=0.0), "lr")])
 def test_tune_refuses_a_bad_training_setup_before_compiling(monkeypatch, kwargs, option):
     monkeypatch.setattr("smcjax.studies.tune.training.reference_scales", _must_not_run)

@@ -61,7 +61,7 @@ def test_every_iterate_stays_in_the_box(result):
 def test_gradient_matches_central_differences(result):
     """∂J/∂z of the compiled value_and_grad == central differences of the forward runs (same batch size)."""
     s = make_worst_case_setup(SYSTEM, **{k: v for k, v in SETUP.items() if k not in ("traj_points",)})
-    obj = objective_for(s.example, s.box, s.metric, s.sim_kwargs)
+    obj = objective_for(s.example, s.box, s.metric, s.engine)
     ctrl = s.controller()
     z0 = result.path.z[0]  # the starts: interior points
     assert np.all(np.abs(z0) < 0.999)
@@ -162,7 +162,7 @@ def test_new_gains_do_not_recompile(result, caplog):
     import jax
 
     s = make_worst_case_setup(SYSTEM, **{k: v for k, v in SETUP.items() if k not in ("traj_points",)})
-    obj = objective_for(s.example, s.box, s.metric, s.sim_kwargs)
+    obj = objective_for(s.example, s.box, s.metric, s.engine)
     z = result.path.z[-1]
     base = s.controller()
     stronger = type(base)(**{**{k: getattr(base, k) for k in s.gains}, "gamma": jnp.asarray(4.0)})
@@ -187,8 +187,8 @@ def test_adaptive_setup_searches_on_the_adaptive_kernel_in_forward_mode():
     equals central differences of the forward runs."""
     s = make_worst_case_setup(SYSTEM, metric="control_cost", t1=0.02, rtol=1e-9, atol=1e-12, starts=2,
                               sweep_draws=2, steps=1, corners=False, verify=False, seed=3)
-    assert (s.sim_kwargs["method"], s.sim_kwargs["adaptive_method"]) == ("adaptive", "rodas5p")
-    obj = objective_for(s.example, s.box, s.metric, s.sim_kwargs)
+    assert (s.engine.kind, s.engine.method) == ("adaptive", "rodas5p")
+    obj = objective_for(s.example, s.box, s.metric, s.engine)
     assert (obj.plan.engine, obj.plan.gradients) == ("adaptive", "forward")
     ctrl = s.controller()
     z0 = np.array([[0.3, -0.2, 0.5], [-0.6, 0.4, -0.1]])

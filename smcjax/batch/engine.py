@@ -272,6 +272,11 @@ class Diffrax(Engine):
         return out
 
 
+def as_engine(engine) -> Engine:
+    """``engine`` itself, or the :func:`select_engine` choice for settings / ``simulate_batch`` keywords."""
+    return engine if isinstance(engine, Engine) else select_engine(engine)[0]
+
+
 def engine_key(engine: Engine) -> str:
     """A key of ``engine`` for in-process caches (its record, and for diffrax the options' reprs)."""
     extra = sorted((k, repr(v)) for k, v in engine.options.items()) if isinstance(engine, Diffrax) else []
@@ -440,4 +445,5 @@ def differentiated(engine: Engine, *, inputs: int | None = None, gradients: str 
 
 
 __all__ = ["ENGINE_METHODS", "FORWARD_MODE_MAX_INPUTS", "METHODS", "PURPOSES", "Adaptive", "Diffrax", "Engine",
-           "FixedStep", "adaptive_eligible", "differentiated", "engine_key", "fixed_step_eligible", "select_engine"]
+           "FixedStep", "adaptive_eligible", "as_engine", "differentiated", "engine_key", "fixed_step_eligible",
+           "select_engine"]

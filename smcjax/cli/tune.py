@@ -8,8 +8,10 @@ from smcjax.cli.options import add_problem_options, as_option_names, check_outpu
 from smcjax.closedloop.settings import SolverSettings
 from smcjax.errors import ConfigError
 from smcjax.plots.tuning import save_tuning_figures
-from smcjax.studies.tune import GRADIENT_ENGINES, LOSS_TERMS, TRAINING_DEFAULTS, LossSpec
+from smcjax.studies.tune import GRADIENT_ENGINES, LOSS_TERMS, LossSpec
+from smcjax.studies.tune import training_settings as library_training_settings
 from smcjax.studies.tune.evaluation import heldout_settings, tune_and_evaluate
+from smcjax.studies.uncertainty import check_spread
 from smcjax.systems import resolve_system
 
 
@@ -65,6 +67,9 @@ def add_cli(subparsers) -> None:
                    help="AD mode on the adaptive kernel (default auto: forward mode for few tuned gains)")
     p.add_argument("--checkpoints", type=int, default=None,
                    help="reverse mode's stored states (default: the engine's)")
+    p.add_argument("--spread", action="append", metavar="NAME=FRACTION", default=[],
+                   help="relative half-width of the uniform training (and held-out) draws of a parameter, "
+                        "repeatable (default: the system's own spread, as smcjax sweep)")
     p.add_argument("--seed", type=int, default=0, help="training-draw seed")
     p.add_argument("--heldout-draws", type=int, default=16)
     p.add_argument("--heldout-seed", type=int, default=None, help="default SEED + 1000")
@@ -95,27 +100,16 @@ def _number_or_none(value, option: str) -> float | None:
 
 
 def training_settings(args, example) -> SolverSettings:
-    """The training set-up from ``--t1/--dt/--rtol/--atol/--solver``, the system's training defaults
-    (:data:`~smcjax.studies.tune.TRAINING_DEFAULTS`; for a user's system its own set-up, t1 capped at
-    1 s) for the rest: their stepping (a fixed step, or tolerances) only when none of
-    ``--dt/--rtol/--atol`` is given.
-
-    ``--actual`` (the actual parameters are drawn) is refused; zero or negative values and
-    ``--rtol`` without ``--atol`` are errors naming the option.
-    """
+    """The training set-up from ``--t1/--dt/--rtol/--atol/--solver``, the rest from the library's
+    :func:`~smcjax.studies.tune.training_settings` (the system's training defaults, shared with
+    ``tune()`` from Python).  ``--actual`` (the actual parameters are drawn) is refused; errors
+    name the option."""
     if args.actual:
         raise ConfigError("tune: --actual is not used (actual parameters are drawn); "
-                          "see --draws/--seed")
-    d = TRAINING_DEFAULTS.get(example.name)
-    if d is None:  # a user's system (MJCF, module, study file): its own stepping, at most 1 s of it
-        d = {"t1": min(float(example.t1), 1.0), **({"dt": example.dt} if example.dt is not None else
-                                                   {"rtol": example.rtol, "atol": example.atol})}
-    dt, rtol, atol = args.dt, args.rtol, args.atol
-    if dt is None and rtol is None and atol is None:
-        dt, rtol, atol = d.get("dt", None if "rtol" in d else 1e-4), d.get("rtol"), d.get("atol")
+                          "see --draws/--seed and --spread")
     try:
-        return SolverSettings(t1=d.get("t1", 1.0) if args.t1 is None else args.t1, dt=dt, rtol=rtol, atol=atol,
-                              solver=args.solver)
+        return library_training_settings(example, t1=args.t1, dt=args.dt, rtol=args.rtol, atol=args.atol,
+                                         solver=args.solver)
     except ConfigError as err:
         raise ConfigError(f"tune: {as_option_names(str(err))}") from None
 
@@ -177,22 +171,25 @@ def tune_command(args) -> int:
     ex = resolve_system(args.system)
     name = args.controller or ex.default_controller
     training = training_settings(args, ex)
-    if args.max_s_gain is None:
-        cap = TRAINING_DEFAULTS.get(ex.name, {}).get("max_s_gain") if name in ("diag-smc", "matrix-smc") else None
-    else:
-        cap = _number_or_none(args.max_s_gain, "--max-s-gain")
+    cap = "auto" if args.max_s_gain is None else _number_or_none(args.max_s_gain, "--max-s-gain")
+    spread = parse_key_values(args.spread, "--spread") or None
+    if spread is not None:
+        try:
+            check_spread(ex, spread)
+        except ConfigError as err:
+            raise ConfigError(f"tune: {err}") from None
     robust = robust_options(args)
     engine = engine_options(args)
     out = args.out or f"tune-{ex.name}-{name}"
     check_output_dir(out, "--out")
     rep = tune_and_evaluate(
-        ex.name, name, out=out, draws=args.draws, heldout_draws=args.heldout_draws,
+        ex, name, out=out, draws=args.draws, heldout_draws=args.heldout_draws,
         seed=args.seed, heldout_seed=args.heldout_seed, heldout_sim=_heldout_sim(args, ex),
         steps=args.steps, optimizer=args.optimizer, lr=args.lr, loss=_loss_spec(args),
         tuned=None if args.tune is None else _names(args.tune),
         initial_gains=parse_key_values(args.gain, "--gain"), max_s_gain=cap, t1=training.t1,
         dt=training.dt, rtol=training.rtol, atol=training.atol, checkpoints=args.checkpoints,
-        per_coordinate=_names(args.per_coordinate), solver=training.solver, figures=save_tuning_figures,
+        per_coordinate=_names(args.per_coordinate), solver=training.solver, figures=save_tuning_figures, spread=spread,
         **robust, **engine)
     tr = rep["training"]
     print(f"{tr['seconds_per_step']:.2f} s per optimisation step (compile {tr['compile_seconds']:.1f} s), "

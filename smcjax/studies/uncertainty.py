@@ -42,6 +42,12 @@ def default_spread(example) -> dict[str, float]:
     return dict(DEFAULT_SPREADS.get(example.name) or getattr(example, "default_spread", None) or {})
 
 
+def check_spread(example, spread: Mapping[str, float], dist: str = "uniform") -> dict[str, float]:
+    """``spread`` checked against ``example``'s parameters (names, fractions in range), as a dict."""
+    UncertaintySet(example.actual_keys, dict(example.nominal_params), dict(spread), dist)
+    return {k: float(v) for k, v in spread.items()}
+
+
 def check_seed(seed) -> int:
     if isinstance(seed, bool) or int(seed) != seed or not 0 <= int(seed) <= MAX_SEED:
         raise ConfigError(f"seed must be an integer in [0, {MAX_SEED}], got {seed!r}")
@@ -147,5 +153,5 @@ def standard_draws(seed: int, indices, n_params: int, dist: str) -> np.ndarray:
     raise ConfigError(f"dist must be one of {', '.join(DISTRIBUTIONS)}, got {dist!r}")
 
 
-__all__ = ["DEFAULT_SPREADS", "DISTRIBUTIONS", "default_spread", "NORMAL_TRUNCATION", "UncertaintySet",
+__all__ = ["check_spread", "DEFAULT_SPREADS", "DISTRIBUTIONS", "default_spread", "NORMAL_TRUNCATION", "UncertaintySet",
            "standard_draws", "unit_uniforms"]

@@ -48,6 +48,7 @@ from smcjax.batch import example_builder, simulate_batch
 from smcjax.batch.engine import Diffrax, Engine, engine_key, select_engine
 from smcjax.closedloop.metrics import METRIC_INFO
 from smcjax.errors import ConfigError
+from smcjax.studies.cache import ProgramCache
 from smcjax.studies.sweep.config import LANES, SweepSetup
 from smcjax.studies.sweep.store import SweepStore, tmp_name
 from smcjax.systems import system_key, system_record
@@ -217,6 +218,7 @@ class ChunkEvaluator:
         self.last_run_s = 0.0
         self.program_key = program_key
         self.program_cache = "off"
+        self.log = None  # a callable taking one line: compile start/end (evaluate_chunks sets it)
 
     @property
     def compiled(self) -> bool:
@@ -266,9 +268,15 @@ class ChunkEvaluator:
             arrays[name] = jax.make_array_from_callback((self.size,), self.sharding,
                                                         lambda idx, v=v: v[idx])
         if self._compiled is None:
+            what = (f"the sweep program ({self.engine.kind} {self.integration['method']}, {self.size} draws "
+                    f"per chunk, {self.n_devices} device(s))")
+            if self.log is not None:
+                self.log(f"compiling {what} ...")
             t = time.perf_counter()
             self._compiled = self._compile(arrays)
             self.compile_s = time.perf_counter() - t
+            if self.log is not None:
+                self.log(f"compiled in {self.compile_s:.1f} s (program cache: {self.program_cache})")
         t = time.perf_counter()
         out = self._compiled(arrays)
         out = {name: np.asarray(v)[:k] for name, v in out.items()}
@@ -278,8 +286,7 @@ class ChunkEvaluator:
         return out
 
 
-_EVALUATORS: dict[str, ChunkEvaluator] = {}
-_MAX_EVALUATORS = 8
+_EVALUATORS = ProgramCache()
 
 
 def chunk_evaluator(setup: SweepSetup, chunk: int, ts=None) -> ChunkEvaluator:
@@ -296,16 +303,14 @@ def chunk_evaluator(setup: SweepSetup, chunk: int, ts=None) -> ChunkEvaluator:
                       engine_key(engine), int(chunk), list(setup.names),
                       None if ts is None else np.asarray(ts).tolist(),
                       [str(d) for d in jax.local_devices()], str(jnp.zeros(()).astype(float).dtype)])
-    ev = _EVALUATORS.get(key)
-    if ev is None:
-        save_ts = None if ts is None else jnp.asarray(ts)
-        ev = ChunkEvaluator(setup.example, setup.controller, engine, chunk, setup.names, save_ts=save_ts,
-                            program_key=program_key(setup, key))
+
+    def make() -> ChunkEvaluator:
+        ev = ChunkEvaluator(setup.example, setup.controller, engine, chunk, setup.names,
+                            save_ts=None if ts is None else jnp.asarray(ts), program_key=program_key(setup, key))
         ev.integration["reason"] = setup.engine_reason if ts is None else "saved trajectories need diffrax"
-        if len(_EVALUATORS) >= _MAX_EVALUATORS:
-            _EVALUATORS.pop(next(iter(_EVALUATORS)))
-        _EVALUATORS[key] = ev
-    return ev
+        return ev
+
+    return _EVALUATORS.get(key, make)
 
 
 @dataclasses.dataclass
@@ -411,6 +416,7 @@ def evaluate_chunks(setup: SweepSetup, store: SweepStore, *, max_chunks: int | N
                 break
             if ev is None:
                 ev = chunk_evaluator(setup, layout.per_chunk)
+                ev.log = bar.write if progress else None
             fresh = not ev.compiled
             idx = layout.indices(c)
             chunks[c] = compute_chunk(setup, ev, idx)

@@ -4,6 +4,7 @@ tune-then-evaluate study ``smcjax tune`` runs (``evaluation``).
 
 from smcjax.studies.tune.evaluation import heldout_settings as heldout_settings
 from smcjax.studies.tune.evaluation import tune_and_evaluate as tune_and_evaluate
+from smcjax.studies.tune.training import CAPPED_CONTROLLERS as CAPPED_CONTROLLERS
 from smcjax.studies.tune.training import DEFAULT_TUNED as DEFAULT_TUNED
 from smcjax.studies.tune.training import DRAW_SPREAD as DRAW_SPREAD
 from smcjax.studies.tune.training import GRADIENT_ENGINES as GRADIENT_ENGINES
@@ -25,5 +26,7 @@ from smcjax.studies.tune.training import reduce_draws as reduce_draws
 from smcjax.studies.tune.training import reference_scales as reference_scales
 from smcjax.studies.tune.training import s_gain as s_gain
 from smcjax.studies.tune.training import sample_draws as sample_draws
+from smcjax.studies.tune.training import training_defaults as training_defaults
 from smcjax.studies.tune.training import training_plan as training_plan
+from smcjax.studies.tune.training import training_settings as training_settings
 from smcjax.studies.tune.training import tune as tune

@@ -90,7 +90,7 @@ def _evaluate_heldout(ex, name: str, candidates: Mapping[str, Mapping], draws, s
     evals, scales = {}, None
     for label, gains in candidates.items():
         t0 = time.perf_counter()
-        terms, r = evaluate(ex.name, name, gains, draws, save_ts=ts, **sim.simulate_kwargs())
+        terms, r = evaluate(ex, name, gains, draws, save_ts=ts, **sim.simulate_kwargs())
         wall = time.perf_counter() - t0
         diverged = np.asarray(r.diverged)
         if scales is None:
@@ -115,7 +115,7 @@ def _fresh_worst_case(ex, name: str, candidates: Mapping[str, Mapping], sim: Sol
     """A fresh worst-case search of max_t ‖e‖∞ (seed ``seed``, set-up ``sim``) for each gain set."""
     out = {}
     for label, gains in candidates.items():
-        r = worst_case(ex.name, name, gains, metric=ROBUST_METRIC, seed=seed, starts=starts, steps=steps,
+        r = worst_case(ex, name, gains, metric=ROBUST_METRIC, seed=seed, starts=starts, steps=steps,
                        sweep_draws=sweep_draws, settings=sim)
         w, ref = r.report["worst"], r.report.get("reference")
         out[label] = {"value": w["value"], "params": w["params"], "location": w["location"],
@@ -151,7 +151,7 @@ def _tuning_report(ex, name: str, res: TuningResult, tune_wall: float, paper: di
     }
 
 
-def tune_and_evaluate(system: str, controller_name: str | None = None, *, out: str,
+def tune_and_evaluate(system, controller_name: str | None = None, *, out: str,
                       draws: int = 8, heldout_draws: int = 16, seed: int = 0,
                       heldout_seed: int | None = None, heldout_sim: Mapping | None = None,
                       band_points: int = 401, log=print, figures: Callable | None = None,
@@ -166,17 +166,17 @@ def tune_and_evaluate(system: str, controller_name: str | None = None, *, out: s
     line passes :func:`smcjax.plots.tuning.save_tuning_figures`).  ``robust="worst-case"`` (a
     :func:`tune` keyword) adds a fresh worst-case search on the held-out set-up (module docstring).
     """
-    ex = resolve_system(system)
+    ex = resolve_system(system) if isinstance(system, str) else system
     name = controller_name or ex.default_controller
     heldout_seed = seed + 1000 if heldout_seed is None else heldout_seed
     if heldout_seed == seed:
         raise ConfigError("tune: the held-out seed must differ from the training seed")
     sim = heldout_settings(ex, **(heldout_sim or {}))
-    hd = sample_draws(ex.name, heldout_draws, heldout_seed)
+    hd = sample_draws(ex, heldout_draws, heldout_seed, tune_kwargs.get("spread"))
     os.makedirs(out, exist_ok=True)
 
     t0 = time.perf_counter()
-    res = tune(system, name, draws=draws, seed=seed, callback=_progress(log), **tune_kwargs)
+    res = tune(ex, name, draws=draws, seed=seed, callback=_progress(log), log=log, **tune_kwargs)
     tune_wall = time.perf_counter() - t0
 
     spec = LossSpec(**res.settings["loss"])

@@ -94,9 +94,10 @@ from smcjax.batch.engine import Engine, select_engine
 from smcjax.closedloop.settings import SolverSettings
 from smcjax.control.controllers import controller_gain_keys, make_controller
 from smcjax.errors import ConfigError
-from smcjax.studies.uncertainty import DEFAULT_SPREADS, UncertaintySet, check_seed, default_spread
+from smcjax.studies.cache import timed_compile
+from smcjax.studies.uncertainty import DEFAULT_SPREADS, UncertaintySet, check_seed, check_spread, default_spread
 from smcjax.studies.worst_case_search.search import MAX_CORNERS, ParameterBox, ascend, objective_for
-from smcjax.systems import resolve_system
+from smcjax.systems import PAPER_EXAMPLES, PaperExample, resolve_system, system_record
 
 #: Gains tuned by default for each controller (the issue's B, K, η, ε).
 DEFAULT_TUNED: dict[str, tuple[str, ...]] = {
@@ -152,14 +153,19 @@ def _engine(sim: Engine | Mapping, which: str) -> Engine:
     return plan.forward if which == "forward" else plan.gradient
 
 
-def sample_draws(system: str, n: int, seed: int, spread: Mapping[str, float] | None = None,
+def _example(system: str | PaperExample) -> PaperExample:
+    """``system`` itself, or the example its ``SYSTEM`` string names (:func:`~smcjax.systems.resolve_system`)."""
+    return resolve_system(system) if isinstance(system, str) else system
+
+
+def sample_draws(system: str | PaperExample, n: int, seed: int, spread: Mapping[str, float] | None = None,
                  nominal: Mapping[str, float] | None = None) -> dict[str, jax.Array]:
     """``n`` actual-parameter draws p_j = c_j (1 + f_j ξ_j), ξ_j ~ U(−1, 1), c = nominal.
 
     The same draws as ``smcjax sweep SYSTEM --draws n --seed seed`` (uniform, default spreads):
     :class:`smcjax.studies.uncertainty.UncertaintySet` draw i depends on (seed, i, j) only.
     """
-    ex = resolve_system(system)
+    ex = _example(system)
     if n < 1:
         raise ConfigError(f"sample_draws: n (the number of draws) must be >= 1, got {n}")
     uset = UncertaintySet(
@@ -372,7 +378,7 @@ def _optimizer(name: str, lr: float):
     return table[name](lr)
 
 
-def make_batch_loss(system: str, param: GainParametrisation, spec: LossSpec, scales, *,
+def make_batch_loss(system: str | PaperExample, param: GainParametrisation, spec: LossSpec, scales, *,
                     sim_kwargs: Mapping):
     """``loss(θ, draws) -> (scalar, aux)``: simulate the batch (Eqs. (13), (16)) and combine terms.
 
@@ -381,7 +387,7 @@ def make_batch_loss(system: str, param: GainParametrisation, spec: LossSpec, sca
     fixed step).  Not jitted; wrap with ``jax.jit(jax.value_and_grad(loss, has_aux=True))`` (or
     the plan's :meth:`~smcjax.batch.dispatch.GradientPlan.value_and_grad` for forward mode).
     """
-    build = example_builder(resolve_system(system))
+    build = example_builder(_example(system))
     engine = _engine(sim_kwargs, "gradient")
 
     def loss(theta, draws):
@@ -394,10 +400,10 @@ def make_batch_loss(system: str, param: GainParametrisation, spec: LossSpec, sca
     return loss
 
 
-def reference_scales(system: str, controller_name: str, gains, draws, sim_kwargs) -> dict:
+def reference_scales(system: str | PaperExample, controller_name: str, gains, draws, sim_kwargs) -> dict:
     """Batch means of the loss terms for ``gains`` (the normalisation; also 'before' numbers);
     ``sim_kwargs`` as :func:`make_batch_loss` (forward keywords)."""
-    res = simulate_batch(example_builder(resolve_system(system)), draws,
+    res = simulate_batch(example_builder(_example(system)), draws,
                          make_controller(controller_name, gains), _engine(sim_kwargs, "forward"))
     if bool(jnp.any(res.diverged)):
         raise ConfigError("tune: the initial gains diverge on some training draws; "
@@ -438,13 +444,12 @@ def _initial_theta(param: GainParametrisation, init: Mapping, per_coordinate: Se
     return theta
 
 
-def _compile(loss_fn, theta, draws, plan: GradientPlan):
+def _compile(loss_fn, theta, draws, plan: GradientPlan, log=None):
     """``jax.jit`` of the plan's ``value_and_grad(loss)`` (reverse or forward mode) compiled ahead
     of time: (compiled, seconds, XLA temp MB)."""
     vg = jax.jit(plan.value_and_grad(loss_fn, has_aux=True))
-    t0 = time.perf_counter()
-    compiled = vg.lower(theta, draws).compile()
-    compile_s = time.perf_counter() - t0
+    compiled, compile_s = timed_compile(vg, theta, draws, log=log,
+                                        what=f"the training step ({plan.engine} {plan.method}, {plan.gradients} mode)")
     try:
         xla_temp_mb = compiled.memory_analysis().temp_size_in_bytes / 2**20
     except Exception:  # noqa: BLE001 - not every backend reports it
@@ -510,9 +515,11 @@ def _check_robust(robust, inner_steps, inner_starts) -> None:
             raise ConfigError(f"tune: {option} must be an integer >= 1, got {v!r}")
 
 
-def draw_box(ex) -> ParameterBox:
-    """The box of the training draws (:data:`DRAW_SPREAD` around the nominal parameters)."""
-    uset = UncertaintySet(ex.actual_keys, dict(ex.nominal_params), dict(DRAW_SPREAD.get(ex.name, {})))
+def draw_box(ex, spread: Mapping[str, float] | None = None) -> ParameterBox:
+    """The box of the training draws: ``spread`` (default: the system's own,
+    :func:`~smcjax.studies.uncertainty.default_spread`) around the nominal parameters."""
+    uset = UncertaintySet(ex.actual_keys, dict(ex.nominal_params), dict(default_spread(ex) if spread is None
+                                                                       else spread))
     return ParameterBox.from_uncertainty(uset)
 
 
@@ -520,10 +527,10 @@ class WorstCaseAdversary:
     """The inner max of robust tuning: K points z ∈ [−1, 1]^d of the draws' box, pushed towards the
     largest max_t ‖e(t)‖∞ for the current gains by projected Adam (:func:`ascend`).
 
-    ``sim_kwargs``: the training set-up's forward ``simulate_batch`` keywords (the engine of
-    :func:`training_plan`), so the inner search sees the same closed loop as the outer loss; its
-    gradients in z take the AD mode :func:`~smcjax.batch.dispatch.plan_gradients` picks for d
-    inputs.  ``scale``: J_ref of :func:`ascend` (Adam is nearly invariant to it).  ``corners``:
+    ``engine``: the training set-up's forward engine (:func:`training_plan`), so the inner search
+    sees the same closed loop as the outer loss; its gradients in z take the AD mode
+    :func:`~smcjax.batch.engine.differentiated` picks for d inputs.  ``scale``: J_ref of
+    :func:`ascend` (Adam is nearly invariant to it).  ``corners``:
     before each inner search, simulate the 2^d corners of the box with the current points (one
     forward pass of 2^d + K lanes, K at a time) and, when the worst corner beats the weakest
     point, restart that point from it (the local ascent alone never leaves the basin of the
@@ -531,10 +538,10 @@ class WorstCaseAdversary:
     Calling it with θ returns (the K points' actual parameters, a record).
     """
 
-    def __init__(self, ex, param: GainParametrisation, sim_kwargs: Mapping, z0, *, steps: int,
-                 scale: float, lr: float = ROBUST_INNER_LR, corners="auto"):
-        self.box = draw_box(ex)
-        self.objective = objective_for(ex, self.box, ROBUST_METRIC, dict(sim_kwargs))
+    def __init__(self, ex, param: GainParametrisation, engine: Engine, z0, *, steps: int,
+                 scale: float, lr: float = ROBUST_INNER_LR, corners="auto", spread=None):
+        self.box = draw_box(ex, spread)
+        self.objective = objective_for(ex, self.box, ROBUST_METRIC, engine)
         self.param, self.steps, self.scale, self.lr = param, int(steps), float(scale), float(lr)
         self.z = np.clip(np.asarray(z0, dtype=float), -1.0, 1.0)
         if corners not in (True, False, "auto"):
@@ -543,10 +550,10 @@ class WorstCaseAdversary:
             corners == "auto" and 2 ** self.box.d <= MAX_CORNERS)) else None
 
     @classmethod
-    def warm_started(cls, ex, param, sim_kwargs, seed: int, starts: int, **kwargs) -> WorstCaseAdversary:
+    def warm_started(cls, ex, param, engine, seed: int, starts: int, spread=None, **kwargs) -> WorstCaseAdversary:
         """Start at the first ``starts`` training draws of ``seed`` (draw i depends on (seed, i) only)."""
-        z0 = draw_box(ex).z_of({k: np.asarray(v) for k, v in sample_draws(ex.name, starts, seed).items()})
-        return cls(ex, param, sim_kwargs, z0, **kwargs)
+        z0 = draw_box(ex, spread).z_of({k: np.asarray(v) for k, v in sample_draws(ex, starts, seed, spread).items()})
+        return cls(ex, param, engine, z0, spread=spread, **kwargs)
 
     def params(self) -> dict:
         return self.box.params(jnp.asarray(self.z, jnp.result_type(float)))
@@ -609,11 +616,12 @@ def tune(
     seed: int = 0,
     tuned: Sequence[str] | None = None,
     initial_gains: Mapping[str, float] | None = None,
-    max_s_gain: float | None = None,
-    t1: float = 1.0,
-    dt: float | None = 2e-4,
+    max_s_gain: float | None | str = "auto",
+    t1: float | None = None,
+    dt: float | None = None,
     rtol: float | None = None,
     atol: float | None = None,
+    spread: Mapping[str, float] | None = None,
     method: str = "auto",
     gradients: str = "auto",
     checkpoints: int | None = None,
@@ -624,6 +632,7 @@ def tune(
     inner_steps: int = 3,
     inner_starts: int = 4,
     inner_corners="auto",
+    log: Callable[[str], None] | None = None,
 ) -> TuningResult:
     """Tune ``tuned`` gains of ``controller_name`` on ``draws`` draws (seed ``seed``) with optax.
 
@@ -641,11 +650,18 @@ def tune(
     ``robust="worst-case"``: min–max tuning, ``inner_steps`` ascent steps of ``inner_starts``
     adversarial points per outer step, seeded with the box's worst corner (``inner_corners``;
     module docstring, :class:`WorstCaseAdversary`); the returned gains are then the last accepted step's.
+    ``log``: a callable taking one line (the engine and its reason, compile start and end).
     (Over 80 lines: the signature alone, one keyword per ``smcjax tune`` option, takes 29.)
     """
-    ex = resolve_system(system)
+    ex = _example(system)
     name = controller_name or ex.default_controller
     spec = LossSpec() if loss is None else loss
+    setup = training_settings(ex, t1=t1, dt=dt, rtol=rtol, atol=atol, solver=solver)
+    if isinstance(max_s_gain, str):
+        if max_s_gain != "auto":
+            raise ConfigError(f"tune: max_s_gain must be a number, None (no cap) or 'auto', got {max_s_gain!r}")
+        max_s_gain = training_defaults(ex, name).get("max_s_gain")
+    spread = None if spread is None else check_spread(ex, spread)
     tuned = tuple(DEFAULT_TUNED.get(name, ()) if tuned is None else tuned)
     if not tuned:
         raise ConfigError(f"tune: nothing to tune for controller {name!r}")
@@ -657,20 +673,23 @@ def tune(
     param = GainParametrisation(name, tuned, {k: float(v) for k, v in init.items() if k not in tuned},
                                 max_s_gain)
     theta = _initial_theta(param, init, per_coordinate, ex.problem().n)
-    setup, plan = training_plan(ex, param.controller(theta), t1=t1, dt=dt, rtol=rtol, atol=atol, solver=solver,
+    setup, plan = training_plan(ex, param.controller(theta), t1=setup.t1, dt=setup.dt, rtol=setup.rtol,
+                                atol=setup.atol, solver=solver if solver is not None else setup.solver,
                                 method=method, gradients=gradients, checkpoints=checkpoints,
                                 inputs=sum(int(np.size(v)) for v in theta.values()))
     start_gains = {k: _to_py(v) for k, v in param.gains(theta).items()}
-    draw_params = sample_draws(ex.name, draws, seed)
-    scales = reference_scales(ex.name, name, start_gains, draw_params, plan.forward)
-    loss_fn = make_batch_loss(ex.name, param, spec, scales, sim_kwargs=plan.gradient)
+    draw_params = sample_draws(ex, draws, seed, spread)
+    scales = reference_scales(ex, name, start_gains, draw_params, plan.forward)
+    loss_fn = make_batch_loss(ex, param, spec, scales, sim_kwargs=plan.gradient)
     adversary, batch = None, draw_params
     if robust == "worst-case":
-        adversary = WorstCaseAdversary.warm_started(ex, param, plan.forward, seed, inner_starts,
+        adversary = WorstCaseAdversary.warm_started(ex, param, plan.forward, seed, inner_starts, spread=spread,
                                                     steps=inner_steps, corners=inner_corners,
                                                     scale=scales["max_error"] / ex.problem().n or 1.0)
         batch = {k: jnp.concatenate([draw_params[k], v]) for k, v in adversary.params().items()}
-    compiled, compile_s, xla_temp_mb = _compile(loss_fn, theta, batch, plan)
+    if log is not None:
+        log(f"engine: {plan.reason}")
+    compiled, compile_s, xla_temp_mb = _compile(loss_fn, theta, batch, plan, log)
     history, best, step_times = _optimise(compiled, theta, draw_params, opt, steps, param, callback, adversary)
     return TuningResult(
         controller=name, tuned=tuned, initial_gains=start_gains,
@@ -679,7 +698,9 @@ def tune(
         compile_seconds=compile_s,
         peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
         xla_temp_mb=xla_temp_mb,
-        settings=dict(system=ex.name, draws=draws, steps=steps, optimizer=optimizer, lr=lr, seed=seed,
+        settings=dict(system=ex.name, system_source=system_record(ex),
+                      spread=dict(default_spread(ex) if spread is None else spread), draws=draws, steps=steps,
+                      optimizer=optimizer, lr=lr, seed=seed,
                       **_setup_record(setup, plan, method, gradients, checkpoints), max_s_gain=max_s_gain,
                       per_coordinate=list(per_coordinate),
                       loss=dataclasses.asdict(spec) | {"weights": dict(spec.weights)},
@@ -696,10 +717,10 @@ def _setup_record(setup: SolverSettings, plan: GradientPlan, method, gradients, 
                 engine=plan.to_dict())
 
 
-def evaluate(system: str, controller_name: str, gains: Mapping, draws, *, save_ts=None,
+def evaluate(system: str | PaperExample, controller_name: str, gains: Mapping, draws, *, save_ts=None,
              **sim_kwargs):
     """Forward-only batch simulation for held-out evaluation: (per-draw terms, result)."""
-    res = _simulate_draws(example_builder(resolve_system(system)), draws,
+    res = _simulate_draws(example_builder(_example(system)), draws,
                           make_controller(controller_name, dict(gains)), save_ts=save_ts,
                           **sim_kwargs)
     return {k: np.asarray(v) for k, v in per_draw_terms(res.metrics).items()}, res
@@ -724,11 +745,39 @@ TRAINING_DEFAULTS: dict[str, dict] = {
     "spherical-pendulum": dict(t1=1.0, dt=2e-4, max_s_gain=5e4),
     "triple-pendulum": dict(t1=1.0, rtol=1e-7, atol=1e-10, max_s_gain=1.5e5),
 }
+#: controllers whose s-gain cap (``max_s_gain``) the training defaults set
+CAPPED_CONTROLLERS = ("diag-smc", "matrix-smc")
+
+
+def training_defaults(example: PaperExample, controller_name: str | None = None) -> dict:
+    """The system's training set-up: ``t1``, its stepping (``dt``, or ``rtol``/``atol``) and, for the
+    continuous SMCs, the s-gain cap ``max_s_gain`` — :data:`TRAINING_DEFAULTS` for the paper's
+    examples, else the system's own stepping over at most 1 s (no cap).  Used by :func:`tune` and
+    ``smcjax tune`` alike (the one home of this rule)."""
+    paper = PAPER_EXAMPLES.get(example.name)
+    d = dict(TRAINING_DEFAULTS[example.name]) if paper is example else {
+        "t1": min(float(example.t1), 1.0),
+        **({"dt": example.dt} if example.dt is not None else {"rtol": example.rtol, "atol": example.atol})}
+    if (controller_name or example.default_controller) not in CAPPED_CONTROLLERS:
+        d.pop("max_s_gain", None)
+    return d
+
+
+def training_settings(example: PaperExample, *, t1=None, dt=None, rtol=None, atol=None, solver=None) -> SolverSettings:
+    """The validated training set-up: the given values, :func:`training_defaults` for the rest (its
+    stepping only when none of ``dt``/``rtol``/``atol`` is given); errors name the parameter."""
+    d = training_defaults(example)
+    if dt is None and rtol is None and atol is None:
+        dt, rtol, atol = d.get("dt"), d.get("rtol"), d.get("atol")
+    return SolverSettings(t1=d["t1"] if t1 is None else t1, dt=dt, rtol=rtol, atol=atol,
+                          solver="dopri5" if solver is None or not isinstance(solver, str) else solver)
 
 
 __all__ = [
-    "DEFAULT_TUNED", "DRAW_SPREAD", "LOSS_TERMS", "ROBUST_METRIC", "ROBUST_MODES", "TRAINING_DEFAULTS",
+    "CAPPED_CONTROLLERS", "DEFAULT_TUNED", "DRAW_SPREAD", "LOSS_TERMS", "ROBUST_METRIC", "ROBUST_MODES",
+    "TRAINING_DEFAULTS",
     "GRADIENT_ENGINES", "GainParametrisation", "LossSpec", "TuningResult", "WorstCaseAdversary", "combine_loss",
     "draw_box", "evaluate", "gains_command", "make_batch_loss", "per_draw_terms",
-    "reduce_draws", "reference_scales", "s_gain", "sample_draws", "training_plan", "tune",
+    "reduce_draws", "reference_scales", "s_gain", "sample_draws", "training_defaults", "training_plan",
+    "training_settings", "tune",
 ]

@@ -76,11 +76,12 @@ import optax
 from smcjax._io import write_json
 from smcjax.batch import example_builder, simulate_batch
 from smcjax.batch.dispatch import GRADIENT_ENGINES, GradientPlan
-from smcjax.batch.engine import Engine, FixedStep, differentiated, engine_key, select_engine
+from smcjax.batch.engine import Engine, FixedStep, as_engine, differentiated, engine_key, select_engine
 from smcjax.closedloop.settings import SolverSettings
 from smcjax.closedloop.simulate import STATUS_NAMES, simulate
 from smcjax.control.controllers import make_controller
 from smcjax.errors import ConfigError
+from smcjax.studies.cache import ProgramCache
 from smcjax.studies.sweep.config import resolve_draws, resolve_settings
 from smcjax.studies.sweep.summary import PARAM_UNITS, package_versions
 from smcjax.studies.uncertainty import UncertaintySet, check_seed, standard_draws
@@ -312,21 +313,16 @@ class WorstCaseObjective:
         return v, div, n_batches * lanes
 
 
-_OBJECTIVES: dict[str, WorstCaseObjective] = {}
-_MAX_OBJECTIVES = 8
+_OBJECTIVES = ProgramCache()
 
 
 def objective_for(example: PaperExample, box: ParameterBox, metric: str, engine: Engine) -> WorstCaseObjective:
     """A :class:`WorstCaseObjective`, reused (with its compiled programs) while the set-up is unchanged:
-    keyed by the system's content (:func:`~smcjax.systems.system_key`), not its name."""
+    keyed by the system's content (:func:`~smcjax.systems.system_key`), not its name.  ``engine``: an
+    :class:`~smcjax.batch.engine.Engine` (or ``simulate_batch`` keywords, given to ``select_engine``)."""
+    engine = as_engine(engine)
     key = repr((system_key(example), box, metric, engine_key(engine), str(jnp.zeros(()).astype(float).dtype)))
-    obj = _OBJECTIVES.get(key)
-    if obj is None:
-        obj = WorstCaseObjective(example, box, metric, engine)
-        if len(_OBJECTIVES) >= _MAX_OBJECTIVES:
-            _OBJECTIVES.pop(next(iter(_OBJECTIVES)))
-        _OBJECTIVES[key] = obj
-    return obj
+    return _OBJECTIVES.get(key, lambda: WorstCaseObjective(example, box, metric, engine))
 
 
 @dataclasses.dataclass
