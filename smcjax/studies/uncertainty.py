@@ -16,6 +16,7 @@ resuming can never change a draw.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import statistics
 from collections.abc import Mapping, Sequence
 
@@ -34,6 +35,8 @@ DEFAULT_SPREADS: dict[str, dict[str, float]] = {
     "triple-pendulum": {"m1": 0.1, "m2": 0.1, "m3": 0.1, "g": 0.05},
 }
 MAX_SEED = 2**31 - 1
+#: |z_j| ≥ 1 − this counts as "on the bound" of a :class:`ParameterBox`
+BOUND_TOL = 1e-9
 
 
 def default_spread(example) -> dict[str, float]:
@@ -153,5 +156,77 @@ def standard_draws(seed: int, indices, n_params: int, dist: str) -> np.ndarray:
     raise ConfigError(f"dist must be one of {', '.join(DISTRIBUTIONS)}, got {dist!r}")
 
 
-__all__ = ["check_spread", "DEFAULT_SPREADS", "DISTRIBUTIONS", "default_spread", "NORMAL_TRUNCATION", "UncertaintySet",
-           "standard_draws", "unit_uniforms"]
+@dataclasses.dataclass(frozen=True)
+class ParameterBox:
+    """The searched box: ``drawn`` parameters in [lo, hi], the other ``names`` fixed at ``fixed``.
+
+    Normalised coordinates z ∈ [−1, 1]^d: p_j = mid_j + half_j z_j.
+    """
+
+    names: tuple[str, ...]
+    drawn: tuple[str, ...]
+    lo: tuple[float, ...]
+    hi: tuple[float, ...]
+    fixed: Mapping[str, float]
+
+    @classmethod
+    def from_uncertainty(cls, uset: UncertaintySet) -> ParameterBox:
+        drawn = uset.drawn
+        if not drawn:
+            raise ConfigError("worst case: no parameter has a spread > 0; give --spread NAME=FRACTION "
+                              f"for some of {', '.join(uset.names)}")
+        b = uset.bounds()
+        return cls(uset.names, drawn, tuple(b[k][0] for k in drawn), tuple(b[k][1] for k in drawn),
+                   {k: uset.center[k] for k in uset.names if k not in drawn})
+
+    @property
+    def d(self) -> int:
+        return len(self.drawn)
+
+    @property
+    def mid(self) -> np.ndarray:
+        return 0.5 * (np.asarray(self.lo) + np.asarray(self.hi))
+
+    @property
+    def half(self) -> np.ndarray:
+        return 0.5 * (np.asarray(self.hi) - np.asarray(self.lo))
+
+    def params(self, z) -> dict:
+        """Actual parameters of the K points z (K, d): JAX arrays (traced or not), shape (K,) each."""
+        z = jnp.asarray(z)
+        p = jnp.asarray(self.mid, z.dtype) + jnp.asarray(self.half, z.dtype) * z
+        cols = {k: p[:, j] for j, k in enumerate(self.drawn)}
+        return {k: cols[k] if k in cols else jnp.full(z.shape[:1], self.fixed[k], z.dtype) for k in self.names}
+
+    def params_np(self, z) -> dict[str, np.ndarray]:
+        """As :meth:`params`, float64 NumPy."""
+        z = np.asarray(z, dtype=float)
+        p = self.mid + self.half * z
+        return {k: (p[..., self.drawn.index(k)] if k in self.drawn else np.full(z.shape[:-1], self.fixed[k]))
+                for k in self.names}
+
+    def z_of(self, params: Mapping[str, np.ndarray]) -> np.ndarray:
+        """z (K, d) of parameter arrays (the inverse of :meth:`params_np`)."""
+        p = np.stack([np.asarray(params[k], dtype=float) for k in self.drawn], axis=-1)
+        return (p - self.mid) / self.half
+
+    def corners(self) -> np.ndarray:
+        """The 2^d vertices, (2^d, d) of ±1 (lexicographic: the first parameter varies slowest)."""
+        return np.array(list(itertools.product((-1.0, 1.0), repeat=self.d)))
+
+    def location(self, z) -> tuple[str, dict[str, str | None]]:
+        """``("corner" | "face" | "interior", {name: "lo" | "hi" | None})`` of one point z (d,)."""
+        z = np.asarray(z, dtype=float)
+        at = {k: ("hi" if z[j] >= 1 - BOUND_TOL else "lo" if z[j] <= -1 + BOUND_TOL else None)
+              for j, k in enumerate(self.drawn)}
+        n_at = sum(v is not None for v in at.values())
+        return ("corner" if n_at == self.d else "face" if n_at else "interior"), at
+
+    def to_dict(self) -> dict:
+        return {"searched": list(self.drawn), "lo": dict(zip(self.drawn, self.lo, strict=True)),
+                "hi": dict(zip(self.drawn, self.hi, strict=True)), "fixed": dict(self.fixed),
+                "coordinates": "z in [-1, 1]^d, p = (lo + hi)/2 + (hi - lo)/2 z"}
+
+
+__all__ = ["BOUND_TOL", "DEFAULT_SPREADS", "DISTRIBUTIONS", "NORMAL_TRUNCATION", "ParameterBox", "UncertaintySet",
+           "check_spread", "default_spread", "standard_draws", "unit_uniforms"]

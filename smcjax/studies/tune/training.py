@@ -95,8 +95,17 @@ from smcjax.closedloop.settings import SolverSettings
 from smcjax.control.controllers import controller_gain_keys, make_controller
 from smcjax.errors import ConfigError
 from smcjax.studies.cache import timed_compile
-from smcjax.studies.uncertainty import DEFAULT_SPREADS, UncertaintySet, check_seed, check_spread, default_spread
-from smcjax.studies.worst_case_search.search import MAX_CORNERS, ParameterBox, ascend, objective_for
+from smcjax.studies.uncertainty import (
+    DEFAULT_SPREADS,
+    ParameterBox,
+    UncertaintySet,
+    check_seed,
+    check_spread,
+    default_spread,
+)
+from smcjax.studies.worst_case_search.ascent import ascend
+from smcjax.studies.worst_case_search.objective import objective_for
+from smcjax.studies.worst_case_search.search import MAX_CORNERS
 from smcjax.systems import PAPER_EXAMPLES, PaperExample, resolve_system, system_record
 
 #: Gains tuned by default for each controller (the issue's B, K, η, ε).
@@ -651,7 +660,8 @@ def tune(
     adversarial points per outer step, seeded with the box's worst corner (``inner_corners``;
     module docstring, :class:`WorstCaseAdversary`); the returned gains are then the last accepted step's.
     ``log``: a callable taking one line (the engine and its reason, compile start and end).
-    (Over 80 lines: the signature alone, one keyword per ``smcjax tune`` option, takes 29.)
+
+    Long: the signature alone, one keyword per ``smcjax tune`` option, takes 32 lines.
     """
     ex = _example(system)
     name = controller_name or ex.default_controller

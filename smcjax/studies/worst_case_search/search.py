@@ -61,44 +61,35 @@ gradient of max_z J(z, θ) is ∂J/∂θ at the maximiser).
 from __future__ import annotations
 
 import dataclasses
-import functools
-import itertools
 import math
 import time
 from collections.abc import Callable, Mapping
 
-import equinox as eqx
-import jax
 import jax.numpy as jnp
 import numpy as np
-import optax
 
 from smcjax._io import write_json
-from smcjax.batch import example_builder, simulate_batch
-from smcjax.batch.dispatch import GRADIENT_ENGINES, GradientPlan
-from smcjax.batch.engine import Engine, FixedStep, as_engine, differentiated, engine_key, select_engine
+from smcjax.batch.dispatch import GRADIENT_ENGINES
+from smcjax.batch.engine import Engine
 from smcjax.closedloop.settings import SolverSettings
 from smcjax.closedloop.simulate import STATUS_NAMES, simulate
 from smcjax.control.controllers import make_controller
 from smcjax.errors import ConfigError
-from smcjax.studies.cache import ProgramCache
 from smcjax.studies.sweep.config import resolve_draws, resolve_settings
 from smcjax.studies.sweep.summary import PARAM_UNITS, package_versions
-from smcjax.studies.uncertainty import UncertaintySet, check_seed, standard_draws
-from smcjax.systems import PaperExample, resolve_system, system_key
+from smcjax.studies.uncertainty import ParameterBox, UncertaintySet, check_seed, standard_draws
+from smcjax.studies.worst_case_search.ascent import AscentPath, ascend
+from smcjax.studies.worst_case_search.objective import (
+    WORST_CASE_METRICS,
+    WorstCaseObjective,
+    check_metric,
+    metric_value,
+    objective_for,
+    search_engine,
+)
+from smcjax.systems import PaperExample, resolve_system
 
 FORMAT = "smcjax-worst-case/1"
-#: metric name -> (definition, what its gradient is)
-WORST_CASE_METRICS: dict[str, tuple[str, str]] = {
-    "max_abs_error": ("max_t ||e(t)||_inf = max_i max_t |e_i(t)| over the solver steps (coordinate units)",
-                      "d|e_i(t*)|/dp at the step t* and coordinate i of the maximum (a subgradient)"),
-    "control_cost": ("Delta E = sum_i int |u_i| dt (Eq. (58)), summed over the coordinates",
-                     "the derivative of the quadrature (kinks where some u_i crosses 0)"),
-    "max_abs_control": ("max_t ||u(t)||_inf = max_i max_t |u_i(t)| over the solver steps",
-                        "d|u_i(t*)|/dp at the step and coordinate of the maximum (a subgradient)"),
-    "max_uncertainty_inf_norm": ("max_t ||delta qdd(t)||_inf (Eq. (20)); the paper assumes it < Gamma (Eq. (21))",
-                                 "d|delta qdd_i(t*)|/dp at the step and coordinate of the maximum"),
-}
 #: simulations counted for one value_and_grad of one draw (forward + reverse sweep): the wall time
 #: of a gradient batch over that of a forward batch of the same K lanes, measured on a 2-core CPU
 #: shared with other jobs (medians of interleaved calls): spherical pendulum (diag-smc, DP5
@@ -111,276 +102,8 @@ MAX_CORNERS = 64
 #: reference re-simulation: fixed step divided by this, or tolerances divided by REFERENCE_TOL_FACTOR
 REFERENCE_STEP_FACTOR = 4
 REFERENCE_TOL_FACTOR = 100.0
-#: |z_j| ≥ 1 − this counts as "on the bound"
-BOUND_TOL = 1e-9
 
 
-def check_metric(name: str) -> str:
-    """``name`` if it is a worst-case metric, else a :class:`ConfigError` naming the allowed ones."""
-    if name not in WORST_CASE_METRICS:
-        raise ConfigError(f"--metric: unknown metric {name!r}; choose one of: {', '.join(WORST_CASE_METRICS)}")
-    return name
-
-
-def metric_value(metrics, name: str):
-    """The scalar J of (batched) :class:`~smcjax.closedloop.metrics.Metrics` (see :data:`WORST_CASE_METRICS`)."""
-    if name == "max_abs_error":
-        return jnp.max(metrics.max_abs_error, axis=-1)
-    if name == "control_cost":
-        return jnp.sum(metrics.control_cost, axis=-1)
-    if name == "max_abs_control":
-        return jnp.max(metrics.max_abs_control, axis=-1)
-    if name == "max_uncertainty_inf_norm":
-        return metrics.max_uncertainty_inf_norm
-    raise ConfigError(f"--metric: unknown metric {name!r}; choose one of: {', '.join(WORST_CASE_METRICS)}")
-
-
-@dataclasses.dataclass(frozen=True)
-class ParameterBox:
-    """The searched box: ``drawn`` parameters in [lo, hi], the other ``names`` fixed at ``fixed``.
-
-    Normalised coordinates z ∈ [−1, 1]^d: p_j = mid_j + half_j z_j.
-    """
-
-    names: tuple[str, ...]
-    drawn: tuple[str, ...]
-    lo: tuple[float, ...]
-    hi: tuple[float, ...]
-    fixed: Mapping[str, float]
-
-    @classmethod
-    def from_uncertainty(cls, uset: UncertaintySet) -> ParameterBox:
-        drawn = uset.drawn
-        if not drawn:
-            raise ConfigError("worst case: no parameter has a spread > 0; give --spread NAME=FRACTION "
-                              f"for some of {', '.join(uset.names)}")
-        b = uset.bounds()
-        return cls(uset.names, drawn, tuple(b[k][0] for k in drawn), tuple(b[k][1] for k in drawn),
-                   {k: uset.center[k] for k in uset.names if k not in drawn})
-
-    @property
-    def d(self) -> int:
-        return len(self.drawn)
-
-    @property
-    def mid(self) -> np.ndarray:
-        return 0.5 * (np.asarray(self.lo) + np.asarray(self.hi))
-
-    @property
-    def half(self) -> np.ndarray:
-        return 0.5 * (np.asarray(self.hi) - np.asarray(self.lo))
-
-    def params(self, z) -> dict:
-        """Actual parameters of the K points z (K, d): JAX arrays (traced or not), shape (K,) each."""
-        z = jnp.asarray(z)
-        p = jnp.asarray(self.mid, z.dtype) + jnp.asarray(self.half, z.dtype) * z
-        cols = {k: p[:, j] for j, k in enumerate(self.drawn)}
-        return {k: cols[k] if k in cols else jnp.full(z.shape[:1], self.fixed[k], z.dtype) for k in self.names}
-
-    def params_np(self, z) -> dict[str, np.ndarray]:
-        """As :meth:`params`, float64 NumPy."""
-        z = np.asarray(z, dtype=float)
-        p = self.mid + self.half * z
-        return {k: (p[..., self.drawn.index(k)] if k in self.drawn else np.full(z.shape[:-1], self.fixed[k]))
-                for k in self.names}
-
-    def z_of(self, params: Mapping[str, np.ndarray]) -> np.ndarray:
-        """z (K, d) of parameter arrays (the inverse of :meth:`params_np`)."""
-        p = np.stack([np.asarray(params[k], dtype=float) for k in self.drawn], axis=-1)
-        return (p - self.mid) / self.half
-
-    def corners(self) -> np.ndarray:
-        """The 2^d vertices, (2^d, d) of ±1 (lexicographic: the first parameter varies slowest)."""
-        return np.array(list(itertools.product((-1.0, 1.0), repeat=self.d)))
-
-    def location(self, z) -> tuple[str, dict[str, str | None]]:
-        """``("corner" | "face" | "interior", {name: "lo" | "hi" | None})`` of one point z (d,)."""
-        z = np.asarray(z, dtype=float)
-        at = {k: ("hi" if z[j] >= 1 - BOUND_TOL else "lo" if z[j] <= -1 + BOUND_TOL else None)
-              for j, k in enumerate(self.drawn)}
-        n_at = sum(v is not None for v in at.values())
-        return ("corner" if n_at == self.d else "face" if n_at else "interior"), at
-
-    def to_dict(self) -> dict:
-        return {"searched": list(self.drawn), "lo": dict(zip(self.drawn, self.lo, strict=True)),
-                "hi": dict(zip(self.drawn, self.hi, strict=True)), "fixed": dict(self.fixed),
-                "coordinates": "z in [-1, 1]^d, p = (lo + hi)/2 + (hi - lo)/2 z"}
-
-
-def search_engine(settings: SolverSettings, method: str = "auto", checkpoint_every: int | None = None,
-                  problem=None, controller=None) -> Engine:
-    """The engine of the search's forward runs: :func:`~smcjax.batch.engine.select_engine` for
-    ``settings`` and ``method`` (with ``problem``/``controller`` concrete, the adaptive kernel's
-    method from the step-stability guard, as ``smcjax sweep``), with ``checkpoint_every`` (the
-    fixed-step kernel's steps per gradient checkpoint)."""
-    engine, _ = select_engine(settings, problem, controller, method=method)
-    if checkpoint_every is not None:
-        if not isinstance(engine, FixedStep):
-            raise ConfigError(f"checkpoint_every applies to the fixed-step kernel, not the {engine.kind} engine")
-        engine = dataclasses.replace(engine, checkpoint_every=int(checkpoint_every))
-    return engine
-
-
-def gradient_plan(engine: Engine, inputs: int | None = None) -> GradientPlan:
-    """How the search differentiates runs of ``engine`` (:func:`search_engine`) in ``inputs``
-    scalars per point: :func:`~smcjax.batch.engine.differentiated` (on the fixed-step kernel its
-    vmapped loop, ``lower_linalg=False``; on the adaptive kernel forward mode for few inputs, else
-    its checkpointed reverse mode)."""
-    grad, why = differentiated(engine, inputs=inputs)
-    return GradientPlan(engine, grad, why)
-
-
-def _strongly_typed(controller):
-    """The controller with every float array leaf at the default float dtype, not weakly typed
-    (``jnp.asarray(4.0)`` is weak: it would make a new signature and recompile)."""
-    dtype = jnp.result_type(float)
-    return jax.tree_util.tree_map(lambda x: jnp.asarray(x, dtype) if eqx.is_inexact_array(x) else x, controller)
-
-
-class WorstCaseObjective:
-    """J(z_k) of K points z (K, d) of a :class:`ParameterBox` for one controller, and its gradient.
-
-    ``values(z, controller)`` is the traced per-point metric (for use inside another ``jax.grad``,
-    e.g. over the gains); :meth:`forward` and :meth:`value_and_grad` are compiled once per batch
-    size K and take the controller as an argument (its gains are traced: new gains do not recompile).
-    ``engine``: :func:`search_engine`.  On the fixed-step kernel the forward runs use its
-    scalarised loop (the sweep's) and the gradients its vmapped loop (``lower_linalg=False``: the
-    same numbers to round-off; measured as fast in reverse mode, 1.03 vs 1.09 s for 8 lanes x 5,000
-    steps, and quicker to compile, 23 vs 31-35 s, on the shared 2-core machine).  ``plan``
-    (:func:`gradient_plan` for d inputs) says how ∂J/∂z is taken; in forward mode it is d
-    Jacobian-vector products, the j-th moving coordinate j of *every* point at once (the points
-    are independent lanes, so J_k depends on z_k only), whatever K.
-    """
-
-    def __init__(self, example: PaperExample, box: ParameterBox, metric: str, engine: Engine):
-        self.example, self.box, self.metric = example, box, check_metric(metric)
-        self.engine = engine
-        self.plan = gradient_plan(engine, box.d)
-        self.build = example_builder(example)
-        self._forward = eqx.filter_jit(functools.partial(self._values, engine=engine))
-        self._vg = eqx.filter_jit(self._lanewise_forward if self.plan.gradients == "forward"
-                                  else jax.value_and_grad(self._scaled_total, has_aux=True))
-        self.forward_s: list[float] = []
-        self.gradient_s: list[float] = []
-
-    def _values(self, z, controller, engine):
-        res = simulate_batch(self.build, self.box.params(z), controller, engine)
-        return metric_value(res.metrics, self.metric), res.diverged
-
-    def values(self, z, controller):
-        """(J (K,), diverged (K,)) of the points z — traced; differentiable in z and the gains."""
-        return self._values(z, controller, self.plan.gradient)
-
-    def _scaled_total(self, z, controller, scale):
-        v, diverged = self.values(z, controller)
-        return jnp.sum(v) / scale, (v, diverged)
-
-    def _lanewise_forward(self, z, controller, scale):
-        """``value_and_grad(_scaled_total)`` in forward mode: d tangents, column j of every point."""
-        def total(zz):
-            v, diverged = self.values(zz, controller)
-            return v, (v, diverged)
-
-        tangents = jnp.broadcast_to(jnp.eye(z.shape[1], dtype=z.dtype)[:, None, :], (z.shape[1], *z.shape))
-        dv, (v, diverged) = jax.vmap(lambda t: jax.jvp(total, (z,), (t,), has_aux=True)[1:],
-                                     out_axes=(0, None))(tangents)
-        return (jnp.sum(v) / scale, (v, diverged)), dv.T / scale
-
-    def forward(self, z, controller) -> tuple[np.ndarray, np.ndarray]:
-        """(J, diverged) of a batch z (K, d), as NumPy; records the wall time."""
-        t = time.perf_counter()
-        v, div = jax.block_until_ready(self._forward(jnp.asarray(z), _strongly_typed(controller)))
-        self.forward_s.append(time.perf_counter() - t)
-        return np.asarray(v, dtype=float), np.asarray(div, dtype=bool)
-
-    def value_and_grad(self, z, controller, scale: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(J (K,), ∂J/∂z (K, d), diverged (K,)): one compiled forward + reverse sweep of the batch."""
-        t = time.perf_counter()
-        (_, (v, div)), g = jax.block_until_ready(
-            self._vg(jnp.asarray(z), _strongly_typed(controller), jnp.asarray(scale, jnp.result_type(float))))
-        self.gradient_s.append(time.perf_counter() - t)
-        return np.asarray(v, dtype=float), np.asarray(g, dtype=float) * scale, np.asarray(div, dtype=bool)
-
-    def evaluate(self, z, controller, lanes: int) -> tuple[np.ndarray, np.ndarray, int]:
-        """(J, diverged, lanes computed) of any number of points, ``lanes`` at a time (last batch padded)."""
-        z = np.asarray(z, dtype=float)
-        m = z.shape[0]
-        n_batches = math.ceil(m / lanes)
-        zp = np.concatenate([z, np.repeat(z[-1:], n_batches * lanes - m, axis=0)])
-        parts = [self.forward(zp[i * lanes:(i + 1) * lanes], controller) for i in range(n_batches)]
-        v = np.concatenate([p[0] for p in parts])[:m]
-        div = np.concatenate([p[1] for p in parts])[:m]
-        return v, div, n_batches * lanes
-
-
-_OBJECTIVES = ProgramCache()
-
-
-def objective_for(example: PaperExample, box: ParameterBox, metric: str, engine: Engine) -> WorstCaseObjective:
-    """A :class:`WorstCaseObjective`, reused (with its compiled programs) while the set-up is unchanged:
-    keyed by the system's content (:func:`~smcjax.systems.system_key`), not its name.  ``engine``: an
-    :class:`~smcjax.batch.engine.Engine` (or ``simulate_batch`` keywords, given to ``select_engine``)."""
-    engine = as_engine(engine)
-    key = repr((system_key(example), box, metric, engine_key(engine), str(jnp.zeros(()).astype(float).dtype)))
-    return _OBJECTIVES.get(key, lambda: WorstCaseObjective(example, box, metric, engine))
-
-
-@dataclasses.dataclass
-class AscentPath:
-    """Iterates of :func:`ascend`: z (T+1, K, d), J (T+1, K), diverged (T+1, K); row T is the final point."""
-
-    z: np.ndarray
-    values: np.ndarray
-    diverged: np.ndarray
-    gradient_evaluations: int  # value_and_grad calls (each of K lanes)
-    final_forward: bool  # whether row T needed its own forward batch (False: stopped, row T = row T−1)
-    stopped_early: bool
-
-
-def _adam(lr: float, steps: int):
-    if not (lr > 0 and math.isfinite(lr)):
-        raise ConfigError(f"worst case: lr must be finite and > 0, got {lr}")
-    return optax.adam(optax.cosine_decay_schedule(lr, max(int(steps), 1), alpha=0.1))
-
-
-def ascend(objective: WorstCaseObjective, controller, z0, *, steps: int, lr: float, scale: float,
-           callback: Callable[[int, np.ndarray], None] | None = None) -> AscentPath:
-    """Projected Adam ascent of all K starts at once: z ← Π_[−1,1](z + Adam(∂J/∂z / J_ref)).
-
-    A start whose value or gradient is not finite (or whose run diverged) stays where it is from
-    then on.  Stops early when no start moves any more (all held at the box's bounds by the
-    projection).  ``scale`` = J_ref > 0.
-    """
-    z = np.clip(np.asarray(z0, dtype=float), -1.0, 1.0)
-    opt = _adam(lr, steps)
-    state = opt.init(jnp.asarray(z))
-    active = np.ones(z.shape[0], dtype=bool)
-    zs, vals, divs = [z], [], []
-    stopped = False
-    for t in range(int(steps)):
-        v, g, div = objective.value_and_grad(z, controller, scale)
-        vals.append(v)
-        divs.append(div)
-        if callback is not None:
-            callback(t, v)
-        active &= np.isfinite(v) & ~div & np.all(np.isfinite(g), axis=1)
-        g = np.where(active[:, None], g, 0.0) / scale
-        updates, state = opt.update(jnp.asarray(-g), state, jnp.asarray(z))
-        z_new = np.where(active[:, None], np.clip(z + np.asarray(updates), -1.0, 1.0), z)
-        moved = float(np.max(np.abs(z_new - z))) if z.size else 0.0
-        z = z_new
-        zs.append(z)
-        if moved == 0.0:
-            stopped = True
-            break
-    if stopped:
-        vals.append(vals[-1])
-        divs.append(divs[-1])
-    else:
-        v, div = objective.forward(z, controller)
-        vals.append(v)
-        divs.append(div)
-    return AscentPath(np.stack(zs), np.stack(vals), np.stack(divs), len(vals) - 1, not stopped, stopped)
 
 
 def reference_settings(settings: SolverSettings) -> SolverSettings:
@@ -778,47 +501,6 @@ def worst_case(example, controller: str | None = None, gains: Mapping | None = N
     return result
 
 
-def print_worst_case(report: Mapping) -> None:
-    """Print the worst point, its reference check, the sweep's and the corners' worst, and the cost."""
-    w, m = report["worst"], report["metric"]["name"]
-    sims = report["simulations"]
-    params = ", ".join(f"{k}={v:.6g}" for k, v in w["params"].items())
-    print(f"{report['system']} / {report['controller']}: worst {m} = {w['value']:.6g} at {params} "
-          f"({w['location']}; found by the {w['source']})")
-    e = report.get("engine")
-    if e:
-        print(f"  integration: {e['engine']} ({e['method']}), gradients in {e['gradients']} mode")
-    ref = report.get("reference")
-    if ref:
-        print(f"  reference re-simulation ({ref['describe']}): {ref['value']:.6g} "
-              f"(relative difference {ref['relative_difference']:+.2e}, status {ref['status']})")
-    if report.get("ascent_best"):
-        print(f"  best ascent iterate {report['ascent_best']['value']:.6g}")
-    sw = report["sweep"].get("worst")
-    if sw:
-        print(f"  worst of the {report['sweep']['draws']}-draw sweep {sw['value']:.6g}")
-    c = report.get("corners")
-    if c and "worst_value" in c:
-        print(f"  worst of the {c['count']} corners {c['worst_value']:.6g}; the worst point is "
-              f"{'on a corner' if c['worst_is_on_a_corner'] else 'not on a corner'}")
-    g = report.get("gamma")
-    if g and "worst_over_gamma" in g:
-        print(f"  Gamma = {g['gamma']:g}: worst / Gamma = {g['worst_over_gamma']:.4f} "
-              f"(Eq. (21) {'holds' if g['eq21_holds_at_worst'] else 'VIOLATED'} at the worst point)")
-    if report["diverged_points"]:
-        print(f"  the closed loop DIVERGED at {len(report['diverged_points'])} simulated point(s), first at "
-              f"{report['diverged_points'][0]['params']}")
-    print(f"  simulations: {sims['total']} (sweep {sims['sweep']}, ascent {sims['ascent']} = "
-          f"{sims['ascent_gradient_evaluations']} gradient evaluations x {sims['gradient_cost']}, final "
-          f"{sims['final_iterates']}, corners {sims['corners']})"
-          + (f" of a budget of {sims['budget']}" if sims["budget"] else ""))
-    if sims.get("measured_equivalent") is not None:
-        print(f"  with this run's measured gradient/forward time ratio "
-              f"{report['timing']['measured_gradient_cost']:.1f}: {sims['measured_equivalent']:.0f} simulations")
-
-
-__all__ = ["BOUND_TOL", "FORMAT", "GRADIENT_COST", "MAX_CORNERS", "REFERENCE_STEP_FACTOR", "REFERENCE_TOL_FACTOR",
-           "WORST_CASE_METRICS", "AscentPath", "ParameterBox", "SearchPlan", "WorstCaseObjective", "WorstCaseResult",
-           "WorstCaseSetup", "ascend", "check_metric", "gradient_plan", "make_worst_case_setup",
-           "metric_value", "objective_for",
-           "plan_search", "print_worst_case", "reference_settings", "search_engine", "worst_case"]
+__all__ = ["FORMAT", "GRADIENT_COST", "MAX_CORNERS", "REFERENCE_STEP_FACTOR", "REFERENCE_TOL_FACTOR",
+           "SearchPlan", "WorstCaseResult", "WorstCaseSetup", "make_worst_case_setup", "plan_search",
+           "reference_settings", "worst_case"]
