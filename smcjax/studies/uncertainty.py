@@ -37,6 +37,8 @@ DEFAULT_SPREADS: dict[str, dict[str, float]] = {
 MAX_SEED = 2**31 - 1
 #: |z_j| ≥ 1 − this counts as "on the bound" of a :class:`ParameterBox`
 BOUND_TOL = 1e-9
+#: a search simulates the 2^d corners of its box when 2^d is at most this (``corners="auto"``)
+MAX_CORNERS = 64
 
 
 def default_spread(example) -> dict[str, float]:
@@ -156,6 +158,15 @@ def standard_draws(seed: int, indices, n_params: int, dist: str) -> np.ndarray:
     raise ConfigError(f"dist must be one of {', '.join(DISTRIBUTIONS)}, got {dist!r}")
 
 
+def uses_corners(corners, d: int) -> bool:
+    """Whether a search of a d-dimensional box simulates its 2^d corners: ``True``/``False`` as given,
+    ``"auto"`` when 2^d ≤ :data:`MAX_CORNERS` (the one home of this rule: the worst-case search and
+    robust tuning's inner search)."""
+    if corners not in (True, False, "auto"):
+        raise ConfigError(f"corners must be True, False or 'auto', got {corners!r}")
+    return bool(corners) if corners != "auto" else 2 ** int(d) <= MAX_CORNERS
+
+
 @dataclasses.dataclass(frozen=True)
 class ParameterBox:
     """The searched box: ``drawn`` parameters in [lo, hi], the other ``names`` fixed at ``fixed``.
@@ -228,5 +239,5 @@ class ParameterBox:
                 "coordinates": "z in [-1, 1]^d, p = (lo + hi)/2 + (hi - lo)/2 z"}
 
 
-__all__ = ["BOUND_TOL", "DEFAULT_SPREADS", "DISTRIBUTIONS", "NORMAL_TRUNCATION", "ParameterBox", "UncertaintySet",
-           "check_spread", "default_spread", "standard_draws", "unit_uniforms"]
+__all__ = ["BOUND_TOL", "DEFAULT_SPREADS", "DISTRIBUTIONS", "MAX_CORNERS", "NORMAL_TRUNCATION", "ParameterBox",
+           "UncertaintySet", "check_spread", "default_spread", "standard_draws", "unit_uniforms", "uses_corners"]

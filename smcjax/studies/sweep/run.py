@@ -34,6 +34,7 @@ from __future__ import annotations
 
 import os
 import platform
+import sys
 from collections.abc import Mapping
 
 import jax
@@ -122,6 +123,10 @@ def run_sweep(
     tolerances = check_tolerances(tolerances)
     shard = _check_engine(shard, client, out)
     store = SweepStore.open(out, setup.config, setup.config_sha256, resume=resume, join=shard is not None)
+    if progress:
+        e = setup.engine.to_dict()
+        print(f"sweep {setup.example.name}/{setup.controller_name}: engine {e['engine']} {e['method']} "
+              f"({setup.engine_reason})", file=sys.stderr, flush=True)
     if client is not None:
         run = evaluate_chunks_dask(setup, store, client, max_chunks=max_chunks, progress=progress, retries=retries)
     else:

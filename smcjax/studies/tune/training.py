@@ -102,10 +102,10 @@ from smcjax.studies.uncertainty import (
     check_seed,
     check_spread,
     default_spread,
+    uses_corners,
 )
 from smcjax.studies.worst_case_search.ascent import ascend
 from smcjax.studies.worst_case_search.objective import objective_for
-from smcjax.studies.worst_case_search.search import MAX_CORNERS
 from smcjax.systems import PAPER_EXAMPLES, PaperExample, resolve_system, system_record
 
 #: Gains tuned by default for each controller (the issue's B, K, η, ε).
@@ -555,8 +555,7 @@ class WorstCaseAdversary:
         self.z = np.clip(np.asarray(z0, dtype=float), -1.0, 1.0)
         if corners not in (True, False, "auto"):
             raise ConfigError(f"tune: inner_corners must be True, False or 'auto', got {corners!r}")
-        self.corners = self.box.corners() if (corners is True or (
-            corners == "auto" and 2 ** self.box.d <= MAX_CORNERS)) else None
+        self.corners = self.box.corners() if uses_corners(corners, self.box.d) else None
 
     @classmethod
     def warm_started(cls, ex, param, engine, seed: int, starts: int, spread=None, **kwargs) -> WorstCaseAdversary:

@@ -77,7 +77,14 @@ from smcjax.control.controllers import make_controller
 from smcjax.errors import ConfigError
 from smcjax.studies.sweep.config import resolve_draws, resolve_settings
 from smcjax.studies.sweep.summary import PARAM_UNITS, package_versions
-from smcjax.studies.uncertainty import ParameterBox, UncertaintySet, check_seed, standard_draws
+from smcjax.studies.uncertainty import (
+    MAX_CORNERS,
+    ParameterBox,
+    UncertaintySet,
+    check_seed,
+    standard_draws,
+    uses_corners,
+)
 from smcjax.studies.worst_case_search.ascent import AscentPath, ascend
 from smcjax.studies.worst_case_search.objective import (
     WORST_CASE_METRICS,
@@ -97,8 +104,6 @@ FORMAT = "smcjax-worst-case/1"
 #: t1 = 0.1 s) 11.3 at K = 8.  Every run also reports its own ratio (timing.measured_gradient_cost)
 #: and the count with it (simulations.measured_equivalent).
 GRADIENT_COST = 10
-#: the corners are simulated when 2^d is at most this
-MAX_CORNERS = 64
 #: reference re-simulation: fixed step divided by this, or tolerances divided by REFERENCE_TOL_FACTOR
 REFERENCE_STEP_FACTOR = 4
 REFERENCE_TOL_FACTOR = 100.0
@@ -156,10 +161,8 @@ def plan_search(d: int, *, starts: int, sweep_draws: int, sweep_starts: int | No
     steps = _positive_int("--steps", steps, 0)
     ks = min(starts // 2 if sweep_starts is None else _positive_int("sweep_starts", sweep_starts, 0),
              starts, sweep_draws)
-    if corners not in (True, False, "auto"):
-        raise ConfigError(f"corners must be True, False or 'auto', got {corners!r}")
     n_corners = 2 ** d
-    use_corners = bool(corners) if corners != "auto" else n_corners <= MAX_CORNERS
+    use_corners = uses_corners(corners, d)
     plan = SearchPlan(starts, sweep_draws, ks, steps, steps, use_corners, n_corners, None)
     if budget is None:
         return plan
