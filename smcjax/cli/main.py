@@ -1,42 +1,28 @@
 """The ``smcjax`` command: argument parsing, the exit-status rules, float64.
 
-Each subcommand lives in its own module of this package (``run``, ``sweep``, ``tune``,
-``reproduce``) with ``add_cli(subparsers)``; it turns the parsed options into plain settings,
-calls the library and prints.  Input errors of the library (:class:`smcjax.errors.SmcjaxError`)
+Every parser is defined in :mod:`smcjax.cli.parsers`, which imports no JAX: the command line is
+parsed (and ``--help`` answered) before JAX loads.  Each subcommand's implementation lives in its
+own module of this package (``run``, ``sweep``, ``merge``, ``reproduce``, ``tune``, ``worst_case``,
+``describe``), imported only when that command runs; it turns the parsed options into plain
+settings, calls the library and prints.  Input errors of the library (:class:`smcjax.errors.SmcjaxError`)
 exit with status 2 and a one-line message; anything else is a bug and shows its traceback.
 """
 
 from __future__ import annotations
 
-import argparse
 import os
 import sys
 from collections.abc import Sequence
 
-import jax
-
-from smcjax.cli import merge, reproduce, run, sweep, tune, worst_case
+from smcjax.cli.parsers import SUBCOMMANDS as SUBCOMMANDS
+from smcjax.cli.parsers import build_parser as build_parser
 from smcjax.errors import SmcjaxError
-
-#: the subcommand modules, in the order of ``smcjax --help``
-SUBCOMMANDS = (run, sweep, merge, reproduce, tune, worst_case)
-
-
-def build_parser() -> argparse.ArgumentParser:
-    """The ``smcjax`` parser with one subparser per module of :data:`SUBCOMMANDS`."""
-    parser = argparse.ArgumentParser(
-        prog="smcjax",
-        description="FECM reference control + continuous sliding-mode compensators (Cho et al. 2018)",
-    )
-    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
-    sub.required = True
-    for mod in SUBCOMMANDS:
-        mod.add_cli(sub)
-    return parser
 
 
 def enable_x64() -> None:
     """The command always computes in float64 (the paper's tolerances need it)."""
+    import jax  # jax loads after parsing, so that smcjax --help answers at once
+
     jax.config.update("jax_enable_x64", True)
 
 
@@ -58,6 +44,8 @@ def compilation_cache_dir() -> str | None:
 
 def enable_compilation_cache() -> str | None:
     """Turn JAX's persistent compilation cache on for this process (see :func:`compilation_cache_dir`)."""
+    import jax  # jax loads after parsing, so that smcjax --help answers at once
+
     path = compilation_cache_dir()
     if path is not None:
         jax.config.update("jax_compilation_cache_dir", os.path.abspath(path))

@@ -8,7 +8,6 @@ options (:func:`parse_key_values`), checks output paths before any compute
 
 from __future__ import annotations
 
-import argparse
 import math
 import os
 import re
@@ -17,15 +16,16 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from smcjax.cli.parsers import add_problem_options as add_problem_options
 from smcjax.closedloop.settings import SOLVERS as SOLVERS
 from smcjax.closedloop.settings import SolverSettings
 from smcjax.closedloop.settings import make_solver as make_solver
 from smcjax.closedloop.simulate import ADAPTIVE_MAX_STEPS
 from smcjax.closedloop.stability import StabilityReport, check_step
-from smcjax.control.controllers import CONTROLLERS, make_controller
+from smcjax.control.controllers import make_controller
 from smcjax.errors import ConfigError
 from smcjax.studies.uncertainty import UncertaintySet, default_spread
-from smcjax.systems import PAPER_EXAMPLES, resolve_system
+from smcjax.systems import resolve_system
 
 
 def parse_key_values(pairs: Sequence[str] | None, option: str) -> dict[str, float]:
@@ -96,35 +96,6 @@ _OPTION_OF = {"t1": "--t1", "dt": "--dt", "rtol": "--rtol", "atol": "--atol", "m
 def as_option_names(message: str) -> str:
     """A :class:`SolverSettings` message with its field names as options (``dt`` -> ``--dt``)."""
     return re.sub(r"(?<![\w-])(t1|dt|rtol|atol|max_steps)\b", lambda m: _OPTION_OF[m.group(1)], message)
-
-
-def add_problem_options(p: argparse.ArgumentParser, *, with_controller: bool = True) -> None:
-    """Options shared by every subcommand that simulates a system."""
-    # resolved by resolve_run_settings (after float64 is on: MJX models take the width in force)
-    p.add_argument("system", metavar="SYSTEM",
-                   help=f"one of: {', '.join(PAPER_EXAMPLES)}; or an MJCF file (.xml), package:path/model.xml, "
-                        "a study file (.toml) or package.module:attribute (README: Your own robot)")
-    if with_controller:
-        p.add_argument("--controller", choices=list(CONTROLLERS), metavar="NAME", default=None,
-                       help=f"one of: {', '.join(CONTROLLERS)} (default: the paper's for SYSTEM)")
-        p.add_argument("--gain", action="append", metavar="KEY=VALUE", default=[],
-                       help="override a gain (b, k, eps, gamma, eta, mu_min, mu_max, lambda_max, "
-                            "kp, ki, kd, ...); repeatable, each key once")
-    p.add_argument("--actual", action="append", metavar="KEY=VALUE", default=[],
-                   help="actual-system parameter (spherical: m, g, cd; triple: m1, m2, m3, g)")
-    p.add_argument("--t1", type=float, default=None, help="final time in s (default: the paper's)")
-    p.add_argument("--dt", type=float, default=None,
-                   help="fixed step in s; with --rtol/--atol the adaptive initial step instead "
-                        "(default: the paper's set-up, spherical 1e-4 fixed, triple adaptive)")
-    p.add_argument("--rtol", type=float, default=None,
-                   help="adaptive relative tolerance (give --atol too)")
-    p.add_argument("--atol", type=float, default=None,
-                   help="adaptive absolute tolerance (give --rtol too)")
-    p.add_argument("--solver", default="dopri5",
-                   help=f"diffrax solver: {', '.join(SOLVERS)} (default dopri5)")
-    p.add_argument("--force", action="store_true",
-                   help="run even when the step-stability guard finds a fixed explicit step "
-                        "outside the solver's stability region (smcjax.closedloop.stability)")
 
 
 def resolve_run_settings(args) -> dict:

@@ -10,23 +10,12 @@ import warnings
 import jax
 
 from smcjax._io import write_json
-from smcjax.cli.options import add_problem_options, check_output_file, resolve_run_settings
+from smcjax.cli.options import check_output_file, resolve_run_settings
 from smcjax.closedloop.divergence import describe_divergence
 from smcjax.closedloop.metrics import design_assumptions
 from smcjax.closedloop.settings import SolverSettings
 from smcjax.closedloop.simulate import simulate
 from smcjax.closedloop.stability import StepStabilityWarning
-
-
-def add_cli(subparsers) -> None:
-    """``smcjax run``: its parser and options."""
-    p = subparsers.add_parser("run", help="simulate one paper system with one controller")
-    add_problem_options(p)
-    p.add_argument("--max-steps", type=int, default=None, metavar="N",
-                   help="cap on the solver's steps (default: t1/dt for a fixed step, 1e7 adaptive); a run "
-                        "that reaches it is reported as diverged (status max_steps_reached)")
-    p.add_argument("--json", metavar="PATH", default=None, help="write the metrics as JSON (checked before the run)")
-    p.set_defaults(func=run_command)
 
 
 def _fmt(v) -> str:

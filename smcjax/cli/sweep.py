@@ -6,60 +6,13 @@ import contextlib
 import os
 import time
 
-from smcjax.cli.options import add_problem_options, check_output_dir, parse_key_values, resolve_run_settings
+from smcjax.cli.options import check_output_dir, parse_key_values, resolve_run_settings
 from smcjax.errors import ConfigError
 from smcjax.plots.sweep import save_sweep_figures
 from smcjax.studies.sweep import print_summary, run_sweep, use_cpu_devices
 from smcjax.studies.sweep_config import check_shard
 from smcjax.studies.sweep_dask import check_workers, dask_client, import_distributed
 from smcjax.studies.sweep_store import chunk_ranges
-from smcjax.studies.uncertainty import DISTRIBUTIONS
-
-
-def add_cli(subparsers) -> None:
-    p = subparsers.add_parser(
-        "sweep", help="Monte-Carlo robustness sweep over uncertain actual parameters",
-        description="Simulate N draws of the actual system's parameters around nominal with one "
-                    "controller; chunked, sharded over all JAX devices, resumable.  Writes "
-                    "results.npz, metadata.json and summary.json into --out.",
-    )
-    add_problem_options(p)
-    p.add_argument("--draws", type=int, required=True, metavar="N", help="number of draws")
-    p.add_argument("--spread", action="append", metavar="NAME=FRACTION", default=[],
-                   help="relative spread of a parameter (uniform: half-width; normal: std, cut at "
-                        "3 std); repeatable.  Default: spherical m=0.2 g=0.1 cd=0.25; triple "
-                        "m1=m2=m3=0.1 g=0.05 (the paper's ±10 %% masses, ±5 %% g)")
-    p.add_argument("--dist", choices=DISTRIBUTIONS, default="uniform")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--chunk", type=int, default=1000, metavar="K",
-                   help="draws per compiled chunk (memory grows with K, not N; default 1000)")
-    p.add_argument("--out", default=None, metavar="DIR",
-                   help="output folder (default sweep-SYSTEM-CONTROLLER)")
-    p.add_argument("--resume", action="store_true", help="continue a sweep in --out")
-    p.add_argument("--tol", action="append", metavar="METRIC=VALUE", default=[],
-                   help="report the fraction of draws with max_i |METRIC_i| <= VALUE; repeatable")
-    p.add_argument("--plot", action="store_true", help="write figures into DIR/figures")
-    p.add_argument("--trajectories", type=int, default=None, metavar="N",
-                   help="save e(t), u(t) of the first N draws (default 64 with --plot, else 0)")
-    p.add_argument("--traj-points", type=int, default=201)
-    p.add_argument("--max-steps", type=int, default=None, help="solver step cap per draw")
-    p.add_argument("--method", default=None, help="simulate_batch method (when available)")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--cpu-devices", default="auto", metavar="N",
-                   help="on a CPU-only machine, split the host into N JAX devices so the draws are "
-                        "sharded over N cores ('auto' = all cores, the default; 1 = one device). "
-                        "Results do not depend on N.  GPUs/TPUs are always all used.")
-    c = p.add_argument_group("beyond one machine (README: Sweeps on a cluster)")
-    c.add_argument("--shard", default=None, metavar="K/N",
-                   help="compute only the chunks c = K (mod N) into the shared --out, on this process's "
-                        "devices (one SLURM array task each); writes chunk files only: run "
-                        "'smcjax merge DIR' when every shard has finished")
-    c.add_argument("--scheduler", default=None, metavar="ADDRESS",
-                   help="run every chunk as a task on the Dask cluster at ADDRESS (tcp://host:8786); "
-                        "needs the dask extra: pip install 'smcjax[dask]'")
-    c.add_argument("--dask-workers", type=int, default=None, metavar="N",
-                   help="run the chunks on a local Dask cluster of N single-threaded worker processes")
-    p.set_defaults(func=sweep_command)
 
 
 def check_engine_options(args) -> None:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
-from smcjax.cli.options import add_problem_options, as_option_names, check_output_dir, parse_key_values
+from smcjax.cli.options import as_option_names, check_output_dir, parse_key_values
 from smcjax.closedloop.settings import SolverSettings
 from smcjax.errors import ConfigError
 from smcjax.plots.tuning import save_tuning_figures
@@ -26,62 +26,6 @@ def parse_loss_option(items: Sequence[str] | None) -> dict[str, float]:
             except ValueError:
                 raise ConfigError(f"--loss {key}: {val!r} is not a number") from None
     return out or {"ise": 1.0}
-
-
-def add_cli(subparsers) -> None:
-    """``smcjax tune SYSTEM [--controller NAME] [--draws N] [--steps K] [--optimizer adam --lr X]
-    [--loss TERM[=W] ...] [--seed S] [--out DIR]``."""
-    p = subparsers.add_parser(
-        "tune", help="tune controller gains by gradients over uncertain draws (optax)",
-        description="Tune B, K, eta, eps (Eqs. (23), (32), (37)) by jax.grad through the closed "
-                    "loop over a batch of uncertain draws; compare with the paper's gains on "
-                    "held-out draws.  --t1/--dt set the TRAINING horizon/step; held-out runs use "
-                    "the paper's set-up unless --heldout-t1 is given.  --gain sets initial gains.")
-    add_problem_options(p)
-    p.add_argument("--draws", type=int, default=8, metavar="N", help="training draws (default 8)")
-    p.add_argument("--steps", type=int, default=30, metavar="K", help="optimiser steps (default 30)")
-    p.add_argument("--optimizer", default="adam", choices=["adam", "adamw", "sgd", "rmsprop"])
-    p.add_argument("--lr", type=float, default=0.1, help="learning rate in θ = log-gain units")
-    p.add_argument("--loss", action="append", metavar="TERM[=W]", default=[],
-                   help=f"loss term and weight, repeatable or comma-separated; terms: "
-                        f"{', '.join(LOSS_TERMS)} (default ise)")
-    p.add_argument("--reduce", choices=["mean", "cvar"], default="mean",
-                   help="reduction over draws (default mean)")
-    p.add_argument("--cvar-alpha", type=float, default=0.75, help="CVaR level α (default 0.75)")
-    p.add_argument("--effort-limit", default="1.0",
-                   help="constraint ΔE <= LIMIT * ΔE(initial gains) (Eq. (58)); 'none' disables")
-    p.add_argument("--tune", default=None, metavar="NAMES",
-                   help="comma-separated gains to tune (default: b,k,eps,eta for the SMCs)")
-    p.add_argument("--per-coordinate", default="", metavar="NAMES",
-                   help="tune these of b,k entry by entry (diag of B, K); no --gain command then")
-    p.add_argument("--max-s-gain", default=None,
-                   help="cap c = Γ/(ε μ_m)+η (Eq. (38)) or λ_M Γ/ε+η (Eq. (47)); 'none' = no cap")
-    p.add_argument("--method", default="auto", metavar="ENGINE",
-                   help="training engine: auto (the fixed-step kernel for a fixed --dt; the adaptive kernel, "
-                        "Rodas5P for a stiff loop, for --rtol/--atol), fixed-step, adaptive, diffrax "
-                        "(jax.vmap(simulate), the old path) or a kernel method (rodas5p, dopri5, ...); "
-                        "the choice and its reason go into tuning.json")
-    p.add_argument("--gradients", default="auto", choices=["auto", "reverse", "forward"],
-                   help="AD mode on the adaptive kernel (default auto: forward mode for few tuned gains)")
-    p.add_argument("--checkpoints", type=int, default=None,
-                   help="reverse mode's stored states (default: the engine's)")
-    p.add_argument("--seed", type=int, default=0, help="training-draw seed")
-    p.add_argument("--heldout-draws", type=int, default=16)
-    p.add_argument("--heldout-seed", type=int, default=None, help="default SEED + 1000")
-    p.add_argument("--heldout-t1", type=float, default=None, help="default: the paper's t1")
-    p.add_argument("--robust", default="none", metavar="{none,worst-case}",
-                   help="worst-case: min-max tuning against adversarial points of the draws' box (inner "
-                        "worst-case search of max_t ||e||_inf per step), plus a fresh worst-case search "
-                        "on the held-out set-up (default none)")
-    p.add_argument("--inner-steps", default="3", metavar="S",
-                   help="--robust worst-case: ascent steps of the inner search per outer step (default 3)")
-    p.add_argument("--inner-starts", default="4", metavar="K",
-                   help="--robust worst-case: adversarial points (default 4)")
-    p.add_argument("--inner-corners", default="auto", metavar="{auto,none}",
-                   help="--robust worst-case: seed the inner search with the box's worst corner each outer "
-                        "step (auto: when 2^d <= 64; none: off)")
-    p.add_argument("--out", default=None, metavar="DIR", help="default tune-SYSTEM-CONTROLLER")
-    p.set_defaults(func=tune_command)
 
 
 def _number_or_none(value, option: str) -> float | None:

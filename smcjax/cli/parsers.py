@@ -1,0 +1,299 @@
+"""Every ``smcjax`` parser, JAX-free: ``smcjax --help`` and ``smcjax run --help`` answer before JAX loads.
+
+The subcommand implementations (:mod:`smcjax.cli.run`, ``sweep``, ``merge``, ``reproduce``, ``tune``,
+``worst_case``, ``describe``) import JAX and the studies; each parser's ``func`` is a :class:`Lazy`
+reference to its command that imports the module only when the command runs.  The name lists the
+options offer (systems, controllers, solvers, distributions, loss terms, metrics) are spelled out
+here; ``tests/test_cli.py`` checks them against the library's own tables.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+
+#: the paper's systems (smcjax.systems.PAPER_EXAMPLES)
+PAPER_SYSTEMS = ("spherical-pendulum", "triple-pendulum")
+#: smcjax.control.controllers.CONTROLLERS
+CONTROLLER_NAMES = ("none", "pid", "sign-smc", "diag-smc", "matrix-smc", "boundary-layer-smc", "super-twisting")
+#: smcjax.closedloop.settings.SOLVERS
+SOLVER_NAMES = ("dopri5", "tsit5", "dopri8", "bosh3", "heun", "euler", "kvaerno3", "kvaerno5")
+#: smcjax.studies.uncertainty.DISTRIBUTIONS
+DISTRIBUTION_NAMES = ("uniform", "normal")
+#: smcjax.studies.tune.LOSS_TERMS
+LOSS_TERM_NAMES = ("ise", "max_error", "effort", "chattering")
+#: smcjax.studies.worst_case_search.WORST_CASE_METRICS
+WORST_CASE_METRIC_NAMES = ("max_abs_error", "control_cost", "max_abs_control", "max_uncertainty_inf_norm")
+
+SYSTEM_HELP = (f"a paper system ({', '.join(PAPER_SYSTEMS)}), an MJCF file (.xml), package:path/model.xml, "
+               "a study file (.toml) or package.module:attribute (README: Your own robot); "
+               "'smcjax describe SYSTEM' lists its joints, parameters, task and default gains")
+ACTUAL_HELP = ("actual-system parameter, repeatable: spherical m, g, cd; triple m1, m2, m3, g; an MJCF robot or "
+               "study file mass:BODY, damping:JOINT, armature:JOINT, ... ('smcjax describe SYSTEM' lists them)")
+
+
+class Lazy:
+    """A command by module and function name, imported when it is called (``args.func(args)``)."""
+
+    def __init__(self, module: str, function: str):
+        self.module, self.function = module, function
+
+    def __call__(self, args):
+        return getattr(importlib.import_module(self.module), self.function)(args)
+
+    def __repr__(self) -> str:
+        return f"Lazy({self.module}:{self.function})"
+
+
+def add_problem_options(p: argparse.ArgumentParser, *, with_controller: bool = True) -> None:
+    """Options shared by every subcommand that simulates a system."""
+    # resolved by resolve_run_settings (after float64 is on: MJX models take the width in force)
+    p.add_argument("system", metavar="SYSTEM", help=SYSTEM_HELP)
+    if with_controller:
+        p.add_argument("--controller", choices=list(CONTROLLER_NAMES), metavar="NAME", default=None,
+                       help=f"one of: {', '.join(CONTROLLER_NAMES)} (default: the system's)")
+        p.add_argument("--gain", action="append", metavar="KEY=VALUE", default=[],
+                       help="override a gain (b, k, eps, gamma, eta, mu_min, mu_max, lambda_max, "
+                            "kp, ki, kd, ...); repeatable, each key once")
+    p.add_argument("--actual", action="append", metavar="KEY=VALUE", default=[], help=ACTUAL_HELP)
+    p.add_argument("--t1", type=float, default=None, help="final time in s (default: the system's)")
+    p.add_argument("--dt", type=float, default=None,
+                   help="fixed step in s; with --rtol/--atol the adaptive initial step instead "
+                        "(default: the system's set-up, spherical 1e-4 fixed, triple and MJCF adaptive)")
+    p.add_argument("--rtol", type=float, default=None,
+                   help="adaptive relative tolerance (give --atol too)")
+    p.add_argument("--atol", type=float, default=None,
+                   help="adaptive absolute tolerance (give --rtol too)")
+    p.add_argument("--solver", default="dopri5",
+                   help=f"diffrax solver: {', '.join(SOLVER_NAMES)} (default dopri5)")
+    p.add_argument("--force", action="store_true",
+                   help="run even when the step-stability guard finds a fixed explicit step "
+                        "outside the solver's stability region (smcjax.closedloop.stability)")
+
+
+def add_run(subparsers) -> None:
+    """``smcjax run``: its parser and options."""
+    p = subparsers.add_parser(
+        "run", help="simulate one closed loop: any system (paper, MJCF, study file, module:attr), one controller",
+        description="Simulate the nominal system's FECM reference motion (Eq. (13)) and the actual, uncertain "
+                    "system under the reference force plus the controller's compensation (Eq. (16)) for SYSTEM: "
+                    "a paper system, an MJCF file, a study file or package.module:attribute.  Prints the "
+                    "tracking error, control effort and peak control per coordinate (with units), checks the "
+                    "controller's design assumptions (Eqs. (21), (29), (41)) and, for MJCF robots, the "
+                    "actuator limits of the model; exit status 1 when the run diverged.")
+    add_problem_options(p)
+    p.add_argument("--max-steps", type=int, default=None, metavar="N",
+                   help="cap on the solver's steps (default: t1/dt for a fixed step, 1e7 adaptive); a run "
+                        "that reaches it is reported as diverged (status max_steps_reached)")
+    p.add_argument("--json", metavar="PATH", default=None, help="write the metrics as JSON (checked before the run)")
+    p.set_defaults(func=Lazy("smcjax.cli.run", "run_command"))
+
+
+def add_sweep(subparsers) -> None:
+    p = subparsers.add_parser(
+        "sweep", help="Monte-Carlo robustness sweep over uncertain actual parameters",
+        description="Simulate N draws of the actual system's parameters around nominal with one "
+                    "controller; chunked, sharded over all JAX devices, resumable.  Writes "
+                    "results.npz, metadata.json and summary.json into --out.",
+    )
+    add_problem_options(p)
+    p.add_argument("--draws", type=int, required=True, metavar="N", help="number of draws")
+    p.add_argument("--spread", action="append", metavar="NAME=FRACTION", default=[],
+                   help="relative spread of a parameter (uniform: half-width; normal: std, cut at "
+                        "3 std); repeatable.  Default: spherical m=0.2 g=0.1 cd=0.25; triple "
+                        "m1=m2=m3=0.1 g=0.05 (the paper's ±10 %% masses, ±5 %% g); an MJCF robot or study "
+                        "file: its [spread] (default mass:*=0.2 damping:*=0.2; see smcjax describe SYSTEM)")
+    p.add_argument("--dist", choices=DISTRIBUTION_NAMES, default="uniform")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--chunk", type=int, default=1000, metavar="K",
+                   help="draws per compiled chunk (memory grows with K, not N; default 1000)")
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="output folder (default sweep-SYSTEM-CONTROLLER)")
+    p.add_argument("--resume", action="store_true", help="continue a sweep in --out")
+    p.add_argument("--tol", action="append", metavar="METRIC=VALUE", default=[],
+                   help="report the fraction of draws with max_i |METRIC_i| <= VALUE; repeatable")
+    p.add_argument("--plot", action="store_true", help="write figures into DIR/figures")
+    p.add_argument("--trajectories", type=int, default=None, metavar="N",
+                   help="save e(t), u(t) of the first N draws (default 64 with --plot, else 0)")
+    p.add_argument("--traj-points", type=int, default=201)
+    p.add_argument("--max-steps", type=int, default=None, help="solver step cap per draw")
+    p.add_argument("--method", default=None, help="simulate_batch method (when available)")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--cpu-devices", default="auto", metavar="N",
+                   help="on a CPU-only machine, split the host into N JAX devices so the draws are "
+                        "sharded over N cores ('auto' = all cores, the default; 1 = one device). "
+                        "Results do not depend on N.  GPUs/TPUs are always all used.")
+    c = p.add_argument_group("beyond one machine (README: Sweeps on a cluster)")
+    c.add_argument("--shard", default=None, metavar="K/N",
+                   help="compute only the chunks c = K (mod N) into the shared --out, on this process's "
+                        "devices (one SLURM array task each); writes chunk files only: run "
+                        "'smcjax merge DIR' when every shard has finished")
+    c.add_argument("--scheduler", default=None, metavar="ADDRESS",
+                   help="run every chunk as a task on the Dask cluster at ADDRESS (tcp://host:8786); "
+                        "needs the dask extra: pip install 'smcjax[dask]'")
+    c.add_argument("--dask-workers", type=int, default=None, metavar="N",
+                   help="run the chunks on a local Dask cluster of N single-threaded worker processes")
+    p.set_defaults(func=Lazy("smcjax.cli.sweep", "sweep_command"))
+
+
+def add_merge(subparsers) -> None:
+    p = subparsers.add_parser(
+        "merge", help="assemble results.npz / summary.json of a sweep computed by --shard K/N processes",
+        description="Verify every chunk file of the sweep in DIR (configuration hash, chunk index, "
+                    "checksum, draws) and write results.npz, metadata.json and summary.json. Exits "
+                    "with status 2, listing them, when chunks are missing or invalid.",
+    )
+    p.add_argument("dir", metavar="DIR", help="the --out folder the shards wrote into")
+    p.add_argument("--tol", action="append", metavar="METRIC=VALUE", default=[],
+                   help="report the fraction of draws with max_i |METRIC_i| <= VALUE; repeatable")
+    p.add_argument("--plot", action="store_true", help="write figures into DIR/figures")
+    p.set_defaults(func=Lazy("smcjax.cli.merge", "merge_command"))
+
+
+def add_reproduce(subparsers) -> None:
+    """``smcjax reproduce [--out DIR] [--quick]``."""
+    p = subparsers.add_parser("reproduce", help="regenerate every figure of Sect. 4, Table 1 and "
+                                                "REPORT.md with verdicts per claim")
+    p.add_argument("--out", default="paper-reproduction", metavar="DIR",
+                   help="output folder (default: paper-reproduction)")
+    p.add_argument("--quick", action="store_true",
+                   help="shorter horizons (spherical 3 s, triple 2 s): a few minutes on 2 cores")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG files")
+    p.set_defaults(func=Lazy("smcjax.cli.reproduce", "reproduce_command"))
+
+
+def add_tune(subparsers) -> None:
+    """``smcjax tune SYSTEM [--controller NAME] [--draws N] [--steps K] [--optimizer adam --lr X]
+    [--loss TERM[=W] ...] [--seed S] [--out DIR]``."""
+    p = subparsers.add_parser(
+        "tune", help="tune controller gains by gradients over uncertain draws (optax)",
+        description="Tune B, K, eta, eps (Eqs. (23), (32), (37)) by jax.grad through the closed "
+                    "loop over a batch of uncertain draws; compare with the paper's gains on "
+                    "held-out draws.  --t1/--dt set the TRAINING horizon/step; held-out runs use "
+                    "the paper's set-up unless --heldout-t1 is given.  --gain sets initial gains.")
+    add_problem_options(p)
+    p.add_argument("--draws", type=int, default=8, metavar="N", help="training draws (default 8)")
+    p.add_argument("--steps", type=int, default=30, metavar="K", help="optimiser steps (default 30)")
+    p.add_argument("--optimizer", default="adam", choices=["adam", "adamw", "sgd", "rmsprop"])
+    p.add_argument("--lr", type=float, default=0.1, help="learning rate in θ = log-gain units")
+    p.add_argument("--loss", action="append", metavar="TERM[=W]", default=[],
+                   help=f"loss term and weight, repeatable or comma-separated; terms: "
+                        f"{', '.join(LOSS_TERM_NAMES)} (default ise)")
+    p.add_argument("--reduce", choices=["mean", "cvar"], default="mean",
+                   help="reduction over draws (default mean)")
+    p.add_argument("--cvar-alpha", type=float, default=0.75, help="CVaR level α (default 0.75)")
+    p.add_argument("--effort-limit", default="1.0",
+                   help="constraint ΔE <= LIMIT * ΔE(initial gains) (Eq. (58)); 'none' disables")
+    p.add_argument("--tune", default=None, metavar="NAMES",
+                   help="comma-separated gains to tune (default: b,k,eps,eta for the SMCs)")
+    p.add_argument("--per-coordinate", default="", metavar="NAMES",
+                   help="tune these of b,k entry by entry (diag of B, K); no --gain command then")
+    p.add_argument("--max-s-gain", default=None,
+                   help="cap c = Γ/(ε μ_m)+η (Eq. (38)) or λ_M Γ/ε+η (Eq. (47)); 'none' = no cap")
+    p.add_argument("--method", default="auto", metavar="ENGINE",
+                   help="training engine: auto (the fixed-step kernel for a fixed --dt; the adaptive kernel, "
+                        "Rodas5P for a stiff loop, for --rtol/--atol), fixed-step, adaptive, diffrax "
+                        "(jax.vmap(simulate), the old path) or a kernel method (rodas5p, dopri5, ...); "
+                        "the choice and its reason go into tuning.json")
+    p.add_argument("--gradients", default="auto", choices=["auto", "reverse", "forward"],
+                   help="AD mode on the adaptive kernel (default auto: forward mode for few tuned gains)")
+    p.add_argument("--checkpoints", type=int, default=None,
+                   help="reverse mode's stored states (default: the engine's)")
+    p.add_argument("--seed", type=int, default=0, help="training-draw seed")
+    p.add_argument("--heldout-draws", type=int, default=16)
+    p.add_argument("--heldout-seed", type=int, default=None, help="default SEED + 1000")
+    p.add_argument("--heldout-t1", type=float, default=None, help="default: the paper's t1")
+    p.add_argument("--robust", default="none", metavar="{none,worst-case}",
+                   help="worst-case: min-max tuning against adversarial points of the draws' box (inner "
+                        "worst-case search of max_t ||e||_inf per step), plus a fresh worst-case search "
+                        "on the held-out set-up (default none)")
+    p.add_argument("--inner-steps", default="3", metavar="S",
+                   help="--robust worst-case: ascent steps of the inner search per outer step (default 3)")
+    p.add_argument("--inner-starts", default="4", metavar="K",
+                   help="--robust worst-case: adversarial points (default 4)")
+    p.add_argument("--inner-corners", default="auto", metavar="{auto,none}",
+                   help="--robust worst-case: seed the inner search with the box's worst corner each outer "
+                        "step (auto: when 2^d <= 64; none: off)")
+    p.add_argument("--out", default=None, metavar="DIR", help="default tune-SYSTEM-CONTROLLER")
+    p.set_defaults(func=Lazy("smcjax.cli.tune", "tune_command"))
+
+
+def add_worst_case(subparsers) -> None:
+    """``smcjax worst-case``: its parser and options."""
+    p = subparsers.add_parser(
+        "worst-case", help="search the uncertainty box for the worst case (projected gradient ascent)",
+        description="Multi-start projected gradient ascent (optax Adam) over the actual-parameter box of "
+                    "--spread, maximising --metric; starts from the worst draws of a small sweep plus random "
+                    "points, all starts in one batch; the 2^d corners are checked and the worst point is "
+                    "re-simulated with a finer reference solver.  Writes worst_case.json and worst_case.png "
+                    "into --out.  Exit status 1 when some simulated point of the box diverged.")
+    add_problem_options(p)
+    p.add_argument("--metric", required=True, metavar="NAME",
+                   help=f"the metric to maximise: {', '.join(WORST_CASE_METRIC_NAMES)}")
+    p.add_argument("--spread", action="append", metavar="NAME=FRACTION", default=[],
+                   help="relative spread of a parameter, as smcjax sweep (default: the sweep's per system)")
+    p.add_argument("--dist", choices=DISTRIBUTION_NAMES, default="uniform",
+                   help="uniform: the box is ±spread; normal: the ±3 std support")
+    p.add_argument("--seed", type=int, default=0, help="seed of the initial sweep and the random starts")
+    p.add_argument("--draws", type=int, default=64, metavar="N",
+                   help="draws of the initial sweep that seeds the starts (default 64)")
+    p.add_argument("--starts", type=int, default=8, metavar="K", help="ascent starts, one batch (default 8)")
+    p.add_argument("--sweep-starts", type=int, default=None, metavar="KS",
+                   help="how many starts are the worst sweep draws (default K/2; the rest are random)")
+    p.add_argument("--steps", type=int, default=10, metavar="S", help="ascent steps (default 10)")
+    p.add_argument("--budget", type=int, default=None, metavar="SIMULATIONS",
+                   help="at most this many simulations (one forward run of one draw = 1, one gradient = "
+                        "smcjax.studies.worst_case_search.GRADIENT_COST); cuts --steps")
+    p.add_argument("--lr", type=float, default=0.3, help="Adam learning rate in box units z in [-1, 1]")
+    p.add_argument("--corners", choices=["auto", "yes", "no"], default="auto",
+                   help="simulate the 2^d corners too (auto: when 2^d <= 64)")
+    p.add_argument("--no-verify", action="store_true", help="skip the reference re-simulation of the worst point")
+    p.add_argument("--method", default="auto",
+                   help="integration engine: auto (the fixed-step kernel for a fixed step, the adaptive kernel with "
+                        "the sweep's method choice for tolerances), fixed-step, adaptive, diffrax, or an adaptive-"
+                        "kernel method (rodas5p, dopri5, ...)")
+    p.add_argument("--checkpoint-every", type=int, default=None, metavar="B",
+                   help="fixed-step kernel: steps per gradient checkpoint (bounds reverse-mode memory)")
+    p.add_argument("--max-steps", type=int, default=None, help="solver step cap per draw")
+    p.add_argument("--traj-points", type=int, default=401, help="points of the worst trajectory e(t)")
+    p.add_argument("--no-plot", action="store_true", help="do not write worst_case.png")
+    p.add_argument("--out", default=None, metavar="DIR",
+                   help="output folder (default worst-case-SYSTEM-CONTROLLER-METRIC)")
+    p.set_defaults(func=Lazy("smcjax.cli.worst_case", "worst_case_command"))
+
+
+
+def add_describe(subparsers) -> None:
+    """``smcjax describe SYSTEM [--json PATH|-]``."""
+    p = subparsers.add_parser(
+        "describe", help="list a system's joints, uncertain parameters, task, default gains and engine",
+        description="Load SYSTEM (a paper system, MJCF file, study file or module:attribute) and print its "
+                    "joints (type, range, actuator, limits), its uncertain parameters with nominal values and "
+                    "default spreads, the task, the default controller and gains with how they were derived, "
+                    "and the integration engine the sweep's auto rule would pick.  Simulates nothing.")
+    p.add_argument("system", metavar="SYSTEM", help=SYSTEM_HELP)
+    p.add_argument("--json", metavar="PATH", default=None, nargs="?", const="-",
+                   help="write the description as JSON to PATH ('-' or no PATH: to stdout)")
+    p.set_defaults(func=Lazy("smcjax.cli.describe", "describe_command"))
+
+
+#: the subcommands, in the order of ``smcjax --help``
+SUBCOMMANDS = (add_run, add_sweep, add_merge, add_reproduce, add_tune, add_worst_case, add_describe)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``smcjax`` parser with one subparser per entry of :data:`SUBCOMMANDS` (imports no JAX)."""
+    parser = argparse.ArgumentParser(
+        prog="smcjax",
+        description="FECM reference control + continuous sliding-mode compensators (Cho et al. 2018)",
+    )
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for add in SUBCOMMANDS:
+        add(sub)
+    return parser
+
+
+__all__ = ["ACTUAL_HELP", "CONTROLLER_NAMES", "DISTRIBUTION_NAMES", "LOSS_TERM_NAMES", "Lazy", "PAPER_SYSTEMS",
+           "SOLVER_NAMES", "SUBCOMMANDS", "SYSTEM_HELP", "WORST_CASE_METRIC_NAMES", "add_problem_options",
+           "build_parser"]
