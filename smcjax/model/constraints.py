@@ -24,6 +24,7 @@ from typing import Any
 import equinox as eqx
 import jax
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
 from smcjax._validation import require
@@ -161,11 +162,16 @@ def check_constraint(constraint: Constraint, q: ArrayLike, qd: ArrayLike, t: Arr
     q, qd = jnp.asarray(q), jnp.asarray(qd)
     A, b = constraint.matrices(q, qd, t)
     phi = constraint.residual(q, qd, t)
-    n = q.shape[-1]
+    return check_constraint_values(A, b, phi, q.shape[-1])
+
+
+def check_constraint_values(A, b, phi, n: int) -> int:
+    """The checks of :func:`check_constraint` on already evaluated A, b, φ (NumPy only); return p."""
+    A, b, phi = np.asarray(A), np.asarray(b), np.asarray(phi)
     if A.ndim != 2 or A.shape[1] != n or b.shape != (A.shape[0],) or phi.shape != b.shape:
         raise ConfigError(
             f"constraint: inconsistent shapes A {A.shape}, b {b.shape}, φ {phi.shape} for n = {n}"
         )
-    if not (bool(jnp.all(jnp.isfinite(A))) and bool(jnp.all(jnp.isfinite(b)))):
+    if not (np.all(np.isfinite(A)) and np.all(np.isfinite(b))):
         raise ConfigError("constraint: A or b is not finite at the initial state")
     return int(A.shape[0])

@@ -114,8 +114,13 @@ def check_mass_matrix(system: MechanicalSystem, q: ArrayLike, t: ArrayLike = 0.0
     q = jnp.asarray(q)
     if not (is_concrete(q) and all(is_concrete(x) for x in jax.tree_util.tree_leaves(system))):
         return
-    M = np.asarray(system.mass_matrix(q, t))
-    n = q.shape[-1]
+    check_mass_matrix_value(np.asarray(system.mass_matrix(q, t)), q, name)
+
+
+def check_mass_matrix_value(M: np.ndarray, q: ArrayLike, name="system") -> None:
+    """The checks of :func:`check_mass_matrix` on an already evaluated ``M = M(q, t)`` (NumPy only)."""
+    M = np.asarray(M)
+    n = np.shape(q)[-1]
     if M.shape != (n, n):
         raise ConfigError(f"{name}: mass_matrix(q) has shape {M.shape}, expected ({n}, {n}) for q of length {n}")
     if not np.all(np.isfinite(M)):

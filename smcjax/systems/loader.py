@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import fnmatch
+import functools
 import importlib
 import importlib.util
 import math
@@ -37,8 +38,8 @@ import numpy as np
 
 from smcjax.errors import ConfigError
 from smcjax.model.constraints import Constraint
-from smcjax.model.fecm import reference_control_force
-from smcjax.model.problem import TrackingProblem
+from smcjax.model.fecm import constraint_force
+from smcjax.model.problem import CHECK_COMPILER_OPTIONS, TrackingProblem
 from smcjax.systems.mjcf import HINGE, MjcfSystem
 from smcjax.systems.registry import PAPER_EXAMPLES, PaperExample, get_example
 from smcjax.systems.task_space import (
@@ -306,14 +307,58 @@ def mjcf_example(path: str, *, name: str | None = None, system_options: Mapping[
 
     all_gains = {k: dict(v) for k, v in (gains or {}).items()}
     gains_from = {k: "study file" for k in all_gains}
+    derived = {}
     if controller == "matrix-smc" and "matrix-smc" not in all_gains:
-        all_gains["matrix-smc"] = matrix_smc_gains(build, nom, spread_)
+        derived["matrix-smc"] = lambda: matrix_smc_design(build, nom, spread_, t1)
+        all_gains["matrix-smc"] = {}  # placeholder for make_example's check; derived on first use
         gains_from["matrix-smc"] = MATRIX_SMC_GAINS_SOURCE
     unit = "rad" if all(_is_hinge(base, j) for j in base.joint_ids) else ""
-    return make_example(
+    example = make_example(
         name, build, nom, act, gains=all_gains, default_controller=controller, coordinates=base.joint_names,
         unit=unit, t1=t1, dt=dt, rtol=rtol, atol=atol, spread=spread_, gains_source=gains_from, section="MJCF",
         source=source or os.path.abspath(path), description=description or base.describe())
+    return dataclasses.replace(example, gains=DerivedGains(
+        {k: v for k, v in example.gains.items() if k not in derived}, derived))
+
+
+class DerivedGains(Mapping):
+    """Gains per controller, some derived from the model on first use (not when the file loads).
+
+    ``given``: controller -> gains; ``derived``: controller -> a function of no arguments returning
+    ``(gains, design)`` (:func:`matrix_smc_design`), called once, when that controller's gains are
+    first read; :meth:`design` returns the numbers behind them (``{}`` for given gains).
+    """
+
+    def __init__(self, given: Mapping[str, Mapping[str, float]], derived: Mapping[str, Callable[[], tuple]]):
+        self._given = {k: dict(v) for k, v in given.items()}
+        self._derived = dict(derived)
+        self._designs: dict[str, dict] = {}
+
+    def __getitem__(self, name: str) -> dict[str, float]:
+        if name not in self._given and name in self._derived:
+            gains, design = self._derived[name]()
+            self._given[name], self._designs[name] = dict(gains), dict(design)
+        return self._given[name]
+
+    def __iter__(self):
+        return iter([*self._given, *(k for k in self._derived if k not in self._given)])
+
+    def __len__(self) -> int:
+        return len(set(self._given) | set(self._derived))
+
+    def is_derived(self, name: str) -> bool:
+        """Whether ``name``'s gains are derived from the model (not given)."""
+        return name in self._derived
+
+    def design(self, name: str) -> dict:
+        """The numbers behind ``name``'s derived gains (computes them if needed); ``{}`` for given gains."""
+        if name in self._derived:
+            self[name]
+        return dict(self._designs.get(name, {}))
+
+    def __repr__(self) -> str:
+        pending = [k for k in self._derived if k not in self._given]
+        return f"DerivedGains({self._given!r}, pending={pending})"
 
 
 def _is_hinge(system: MjcfSystem, j: int) -> bool:
@@ -379,31 +424,151 @@ def _import_attribute(spec: str):
     return obj
 
 
-MATRIX_SMC_GAINS_SOURCE = ("smcjax choice: λ_M = 1.5 λ_max(M_a(q0)) with masses and armature at the spread's "
-                           "upper bound (Eq. (41)); Γ = 2 max ‖δq̈(q0)‖∞ over the spread's two extreme draws "
-                           "(Eqs. (20)-(21)), at least 1; B = 10, K = 5, ε = 0.05, η = 0")
+#: Γ = GAMMA_MARGIN × the largest ‖δq̈‖∞ found along the nominal task over the spread's corners
+GAMMA_MARGIN: float = 1.5
+#: λ_M = LAMBDA_MARGIN × the largest λ_max(M_a) found along the nominal task over the spread's corners
+LAMBDA_MARGIN: float = 1.5
+#: at most this many corners of the spread's box are evaluated (all 2^d when 2^d <= it)
+CORNER_LIMIT: int = 64
+#: points of the nominal motion at which the corners are evaluated (t0 .. t1, evenly spaced)
+GAIN_SAMPLES: int = 41
+#: fixed RK4 steps of the nominal motion between two samples (doubled, up to 3 times, if it is not finite)
+GAIN_SUBSTEPS: int = 10
+#: the fixed gains of the default matrix SMC
+MATRIX_SMC_FIXED = {"b": 10.0, "k": 5.0, "eps": 0.05, "eta": 0.0}
+
+MATRIX_SMC_GAINS_SOURCE = (
+    f"smcjax choice: Γ = {GAMMA_MARGIN:g} × max ‖δq̈‖∞ (Eqs. (20)-(21)) and λ_M = {LAMBDA_MARGIN:g} × max "
+    f"λ_max(M_a) (Eq. (41)), both over {GAIN_SAMPLES} points of the nominal FECM motion t0..t1 (fixed-step RK4) "
+    f"and the spread's corners (all 2^d, or {CORNER_LIMIT} of them: the two uniform extremes, masses up/damping "
+    f"down and the reverse, then seeded random ones); Γ at least 1; B = 10, K = 5, ε = 0.05, η = 0")
 
 
-def matrix_smc_gains(build, nominal: Mapping[str, float], spread: Mapping[str, float]) -> dict[str, float]:
-    """Default matrix-SMC gains of an MJCF example (:data:`MATRIX_SMC_GAINS_SOURCE`)."""
-    up = {k: v * (1 + spread.get(k, 0.0)) for k, v in nominal.items()}
-    down = {k: v * (1 - spread.get(k, 0.0)) for k, v in nominal.items()}
-    heavy = {k: (up[k] if k.startswith(("mass:", "armature:")) else v) for k, v in nominal.items()}
-    problem = build(nominal, heavy)
-    q0, qd0, t0 = problem.q0, problem.qd0, problem.t0
-    lam = float(np.linalg.eigvalsh(np.asarray(problem.actual.mass_matrix(q0, t0))).max())
-    worst = max(float(_uncertainty_norm(build(nominal, draw), q0, qd0, t0)) for draw in (up, down))
-    gamma = max(1.0, float(f"{2.0 * worst:.2g}"))
-    return {"b": 10.0, "k": 5.0, "gamma": gamma, "eps": 0.05, "lambda_max": float(f"{1.5 * lam:.3g}"), "eta": 0.0}
+def spread_corners(nominal: Mapping[str, float], spread: Mapping[str, float],
+                   limit: int = CORNER_LIMIT) -> list[dict[str, float]]:
+    """Corners of the box nominal × (1 ± spread): all 2^d of them when 2^d <= ``limit``, else ``limit``
+    of them (all up, all down, masses/armature up with damping down and the reverse, then random sign
+    patterns from a fixed seed).  A parameter without spread keeps its nominal value."""
+    names = [k for k in nominal if spread.get(k, 0.0) != 0.0]
+    d = len(names)
+    if 2 ** d <= limit:
+        signs = [[(c >> i) & 1 for i in range(d)] for c in range(2 ** d)]
+    else:
+        heavy = [int(k.startswith(("mass:", "armature:"))) for k in names]
+        signs = [[1] * d, [0] * d, heavy, [1 - h for h in heavy]]
+        rng = np.random.default_rng(0)
+        while len(signs) < limit:
+            signs.append(rng.integers(0, 2, d).tolist())
+    out = []
+    for pattern in signs:
+        corner = dict(nominal)
+        for k, up in zip(names, pattern, strict=True):
+            corner[k] = nominal[k] * (1 + spread[k] if up else 1 - spread[k])
+        out.append(corner)
+    return out
 
 
-@eqx.filter_jit
-def _uncertainty_norm(problem: TrackingProblem, q, qd, t):
-    """‖δq̈‖∞ of Eq. (20) at (q, q̇, t) on the nominal path (q_c = q)."""
-    nom, act = problem.nominal, problem.actual
-    Qc = reference_control_force(nom, problem.constraint, q, qd, t)
-    dM_inv = act.inverse_mass_matrix(q, t) - nom.inverse_mass_matrix(q, t)
-    return jnp.max(jnp.abs(act.acceleration(q, qd, t) - nom.acceleration(q, qd, t) + dM_inv @ Qc))
+def matrix_smc_design(build, nominal: Mapping[str, float], spread: Mapping[str, float],
+                      t1: float = 1.0) -> tuple[dict[str, float], dict[str, Any]]:
+    """Default matrix-SMC gains of an MJCF example and how they were found (:data:`MATRIX_SMC_GAINS_SOURCE`).
+
+    Returns ``(gains, design)``; ``design`` holds the numbers behind Γ and λ_M (``max_uncertainty``,
+    ``max_mass_eigenvalue``, ``corners``, ``samples``, ``t1``, the margins).  One compiled call evaluates
+    the nominal motion and every corner (:func:`_design_data`); the run checks Γ again on its own
+    motion (Eq. (21), :func:`smcjax.closedloop.metrics.design_assumptions`).
+    """
+    corners = spread_corners(nominal, spread)
+    stacked = {k: np.asarray([c[k] for c in corners], dtype=float) for k in nominal}
+    nom = {k: np.asarray(v, dtype=float) for k, v in nominal.items()}
+    substeps, data = GAIN_SUBSTEPS, None
+    for _ in range(4):
+        data = [np.asarray(x) for x in _design_data(build, nom, stacked, float(t1), GAIN_SAMPLES, substeps)]
+        if np.all(np.isfinite(data[0])) and np.all(np.isfinite(data[1])):
+            break
+        substeps *= 2
+    worst, lam = data
+    if not (np.all(np.isfinite(worst)) and np.all(np.isfinite(lam))):
+        raise ConfigError("default matrix-SMC gains: the nominal motion or a corner of the spread is not finite "
+                          "along the task; give [controller.gains.matrix-smc] gamma and lambda_max in the study file")
+    gamma = max(1.0, float(f"{GAMMA_MARGIN * float(worst.max()):.2g}"))
+    lam_m = float(f"{LAMBDA_MARGIN * float(lam.max()):.3g}")
+    gains = {"b": MATRIX_SMC_FIXED["b"], "k": MATRIX_SMC_FIXED["k"], "gamma": gamma, "eps": MATRIX_SMC_FIXED["eps"],
+             "lambda_max": lam_m, "eta": MATRIX_SMC_FIXED["eta"]}
+    design = {"max_uncertainty": float(worst.max()), "max_mass_eigenvalue": float(lam.max()),
+              "worst_corner": {k: float(v) for k, v in corners[int(np.argmax(worst))].items()},
+              "corners": len(corners), "samples": GAIN_SAMPLES, "t1": float(t1), "gamma_margin": GAMMA_MARGIN,
+              "lambda_margin": LAMBDA_MARGIN, "rk4_steps": GAIN_SAMPLES * substeps}
+    return gains, design
+
+
+def matrix_smc_gains(build, nominal: Mapping[str, float], spread: Mapping[str, float],
+                     t1: float = 1.0) -> dict[str, float]:
+    """Default matrix-SMC gains of an MJCF example (:func:`matrix_smc_design`'s first value)."""
+    return matrix_smc_design(build, nominal, spread, t1)[0]
+
+
+def _design_data(build, nominal, corners, t1: float, samples: int, substeps: int):
+    """(max ‖δq̈‖∞ per corner, max λ_max(M_a) per corner) along the nominal FECM motion, one jitted call."""
+    return _design_data_jit(build, nominal, corners, jnp.asarray(t1), samples, jnp.asarray(substeps))
+
+
+@functools.partial(eqx.filter_jit, compiler_options=CHECK_COMPILER_OPTIONS)
+def _design_data_jit(build, nominal, corners, t1, samples, substeps):
+    nominal = {k: jnp.asarray(v) for k, v in nominal.items()}
+    problem = build(nominal, nominal)
+    nom, constraint = problem.nominal, problem.constraint
+    t0 = problem.t0
+    h = (t1 - t0) / ((samples - 1) * substeps)
+
+    def rate(t, y):
+        q, qd = y
+        M, Q = nom.mass_matrix_and_forces(q, qd, t)
+        M_inv = nom.inverse_of_mass_matrix(M, q, t)
+        a = M_inv @ Q
+        A, b = constraint.matrices(q, qd, t)
+        return qd, a + M_inv @ constraint_force(M_inv, a, A, b)
+
+    def rk4(k, carry):  # one step as a loop over the four stages: the right-hand side is traced once
+        t, y = carry
+        coef = jnp.asarray([0.0, 0.5, 0.5, 1.0])
+        weight = jnp.asarray([1.0, 2.0, 2.0, 1.0]) / 6.0
+
+        def stage(i, acc):
+            slope, total = acc
+            yi = jax.tree_util.tree_map(lambda y_, s: y_ + coef[i] * h * s, y, slope)
+            ki = rate(t + coef[i] * h, yi)
+            return ki, jax.tree_util.tree_map(lambda tot, s: tot + weight[i] * s, total, ki)
+
+        zero = jax.tree_util.tree_map(jnp.zeros_like, y)
+        _, total = jax.lax.fori_loop(0, 4, stage, (zero, zero))
+        return t + h, jax.tree_util.tree_map(lambda y_, s: y_ + h * s, y, total)
+
+    def sample(carry, _):
+        out = carry
+        carry = jax.lax.fori_loop(0, substeps, rk4, carry)
+        return carry, out
+
+    start = (jnp.asarray(t0, dtype=problem.q0.dtype), (problem.q0, problem.qd0))
+    _, (ts, (qs, qds)) = jax.lax.scan(sample, start, None, length=samples)
+
+    def corner(values):
+        act = build(nominal, values).actual
+
+        def at(t, q, qd):
+            M, Q = nom.mass_matrix_and_forces(q, qd, t)
+            M_inv = nom.inverse_of_mass_matrix(M, q, t)
+            a = M_inv @ Q
+            A, b = constraint.matrices(q, qd, t)
+            Qc = constraint_force(M_inv, a, A, b)
+            M_a, Q_a = act.mass_matrix_and_forces(q, qd, t)
+            Ma_inv = act.inverse_of_mass_matrix(M_a, q, t)
+            dqdd = (Ma_inv @ Q_a - a) + (Ma_inv - M_inv) @ Qc  # Eq. (20) on the nominal path (q_c = q)
+            return jnp.max(jnp.abs(dqdd)), jnp.linalg.eigvalsh(M_a)[-1]
+
+        du, lam = jax.vmap(at)(ts, qs, qds)
+        return jnp.max(du), jnp.max(lam)
+
+    return jax.vmap(corner)(corners)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -506,6 +671,6 @@ def resolved_examples() -> dict[str, PaperExample]:
 
 
 __all__ = ["DEFAULT_MASS_ERROR", "DEFAULT_MJCF_SPREAD", "EXAMPLE_ATTRIBUTES", "MATRIX_SMC_GAINS_SOURCE",
-           "SystemExample", "check_example", "example_from_module", "expand_patterns", "load_study",
-           "make_example", "matrix_smc_gains", "mjcf_example", "package_file", "resolve_system",
+           "DerivedGains", "SystemExample", "check_example", "example_from_module", "expand_patterns", "load_study",
+           "make_example", "matrix_smc_design", "matrix_smc_gains", "spread_corners", "GAMMA_MARGIN", "LAMBDA_MARGIN", "mjcf_example", "package_file", "resolve_system",
            "resolved_examples", "task_constraint"]

@@ -252,10 +252,11 @@ class MjcfSystem(MechanicalSystem):
         mj.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_CONTACT)
         mj.geom_contype[:] = 0
         mj.geom_conaffinity[:] = 0
+        notes += _clear_inert_flags(mujoco, mj)
         try:
             model = mjx.put_model(mj)
         except (NotImplementedError, ValueError) as err:
-            raise ConfigError(f"{label}: MuJoCo MJX cannot take this model: {err}") from None
+            raise ConfigError(f"{label}: MuJoCo MJX cannot take this model: {_plain_mjx_error(err)}") from None
         gravity = np.asarray(mj.opt.gravity, dtype=float)
         g = float(np.linalg.norm(gravity))
         # the leaves as uncommitted arrays (from NumPy), like every array with_parameters makes:
@@ -424,6 +425,37 @@ class MjcfSystem(MechanicalSystem):
                  f"  uncertain parameters: {', '.join(self.parameter_names)}"]
         lines += [f"  note: {note}" for note in self.notes]
         return "\n".join(lines)
+
+
+#: <option><flag .../> enable bits that change no force of the smooth dynamics smcjax uses (M, Q): energy
+#: bookkeeping, forward/inverse comparison, discrete inverse, multi-CCD, contact override, islands, sleeping
+INERT_ENABLE_FLAGS = {"mjENBL_ENERGY": "energy", "mjENBL_FWDINV": "fwdinv", "mjENBL_INVDISCRETE": "invdiscrete",
+                      "mjENBL_MULTICCD": "multiccd", "mjENBL_OVERRIDE": "override", "mjENBL_ISLAND": "island",
+                      "mjENBL_SLEEP": "sleep"}
+
+
+def _clear_inert_flags(mujoco, mj) -> list[str]:
+    """Switch off the :data:`INERT_ENABLE_FLAGS` (MJX refuses some, e.g. energy); a note naming them."""
+    cleared = []
+    for enum_name, xml in INERT_ENABLE_FLAGS.items():
+        bit = getattr(mujoco.mjtEnableBit, enum_name, None)
+        if bit is not None and mj.opt.enableflags & int(bit):
+            mj.opt.enableflags &= ~int(bit)
+            cleared.append(f'<flag {xml}="enable"/>')
+    if not cleared:
+        return []
+    return [f"accepted and ignored (they change no force of the dynamics): {', '.join(cleared)}"]
+
+
+def _plain_mjx_error(err: Exception) -> str:
+    """MJX's bare enum messages (``mjtEnableBit.mjENBL_X``) as a sentence naming the XML attribute."""
+    text = str(err)
+    for prefix, tag in (("mjtEnableBit.mjENBL_", "enable"), ("mjtDisableBit.mjDSBL_", "disable")):
+        if prefix in text:
+            flag = text.split(prefix, 1)[1].split()[0].strip("'\".,").lower()
+            return (f'the model sets <option><flag {flag}="{tag}"/>, which MJX does not implement; remove that '
+                    f"attribute from the XML ({text})")
+    return text
 
 
 def _choose_dynamics(mj, chosen, qpos_ref, dynamics, label: str):
@@ -633,14 +665,31 @@ class _ModelInfo:
             self.joint_name(j) for j in chosen if j in locked))
         if dup:
             raise ConfigError(f"{self.label}: joint(s) {', '.join(dup)} given twice (in joints and/or lock)")
-        for j in chosen:
-            if j not in actuated:
-                raise ConfigError(
-                    f"{self.label}: joint {self.joint_name(j)!r} has no joint actuator in the model, so it cannot be "
-                    f"actuated; the controller's force M u (Eq. (15)) acts on every coordinate.  Lock it "
-                    f"(lock=[...]), or pass actuation='all' to give every joint an ideal motor")
+        undriven = [j for j in chosen if j not in actuated]
+        if joints is None:  # the driven joints were chosen: a moved joint without an actuator is underactuation
+            undriven += [j for j in self._unchosen_moving(chosen, locked) if j not in actuated]
+        if undriven:
+            self._refuse_underactuated(sorted(set(undriven)), actuated, locked)
         self._check_unchosen(chosen, locked)
         return chosen
+
+    def _unchosen_moving(self, chosen, locked) -> list[int]:
+        """Joints neither chosen nor locked that sit on the chosen joints' chain (they would move)."""
+        chain = self.moved_bodies(chosen) | set().union(*(self._ancestors(int(self.mj.jnt_bodyid[j])) for j in chosen))
+        return [j for j in range(self.mj.njnt)
+                if j not in chosen and j not in locked and int(self.mj.jnt_bodyid[j]) in chain]
+
+    def _refuse_underactuated(self, undriven, actuated, locked) -> None:
+        """One message for an underactuated model, with the study-file keys that resolve it."""
+        names = [self.joint_name(j) for j in undriven]
+        driven = [self.joint_name(j) for j in range(self.mj.njnt) if j in actuated]
+        quoted = ", ".join(f'"{n}"' for n in [*(self.joint_name(j) for j in locked), *names])
+        raise ConfigError(
+            f"{self.label}: joint(s) {', '.join(names)} have no joint actuator in the model (driven: "
+            f"{', '.join(driven) or 'none'}), so the model is underactuated; smcjax's controller force M u "
+            f"(Eq. (15)) acts on every coordinate.  In the study file's [system] table give either "
+            f'actuation = "all" (an ideal motor on every joint) or lock = [{quoted}] (held at the reference '
+            f"position)")
 
     def _check_unchosen(self, chosen, locked) -> None:
         moved = self.moved_bodies(chosen)
