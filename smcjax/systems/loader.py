@@ -46,9 +46,12 @@ from smcjax.systems.task_space import (
     Circle,
     FixedPoint,
     FixedRotation,
+    JointSinusoid,
+    JointSpline,
     KinematicChain,
     default_circle,
     end_effector,
+    joint_space_constraint,
     task_space_constraint,
 )
 
@@ -79,6 +82,10 @@ class SystemExample(PaperExample):
     default_spread: Mapping[str, float] = dataclasses.field(default_factory=dict)
     source: str = ""
     description: str = ""
+    #: the task as resolved (kind, point, axes, radius, period, ...; ``smcjax describe``)
+    task: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    #: the MJCF system (nominal parameters) behind the example, None for other examples
+    system: Any = None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -247,7 +254,12 @@ def expand_patterns(values: Mapping[str, float] | None, names: Sequence[str], wh
 
 _SYSTEM_KEYS = ("joints", "lock", "actuation", "contacts", "limits", "frictionloss", "keyframe", "dynamics")
 _TASK_KEYS = ("point", "kind", "radius", "period", "plane", "center", "axes", "orientation", "alpha",
-              "beta", "kinematics", "reference", "target")
+              "beta", "kinematics", "reference", "target", "joints", "amplitude", "phase", "times", "waypoints")
+#: the [task] kinds
+TASK_KINDS = ("circle", "hold", "function", "joints")
+#: [task] keys of the task-space kinds and of kind = "joints"
+_POINT_ONLY = ("point", "radius", "plane", "center", "axes", "orientation", "kinematics", "target")
+_JOINTS_ONLY = ("joints", "amplitude", "phase", "times", "waypoints")
 
 
 def mjcf_example(path: str, *, name: str | None = None, system_options: Mapping[str, Any] | None = None,
@@ -286,7 +298,10 @@ def mjcf_example(path: str, *, name: str | None = None, system_options: Mapping[
     qd0_ = jnp.zeros(base.n) if qd0 is None else jnp.asarray(qd0, dtype=float)
     if qd0_.shape != (base.n,):
         raise ConfigError(f"{path}: qd0 must hold {base.n} values (one per joint: {', '.join(base.joint_names)})")
-    constraint = task if isinstance(task, Constraint) else task_constraint(base, task, q0_)
+    if isinstance(task, Constraint):
+        constraint, task_info = task, {"kind": "constraint", "constraint": type(task).__name__}
+    else:
+        constraint, task_info = task_and_summary(base, task, q0_)
     names = base.parameter_names
     nom = {**base.parameters(), **expand_patterns(nominal, names, "nominal")}
     if actual is None and actual_factor is None:
@@ -318,7 +333,7 @@ def mjcf_example(path: str, *, name: str | None = None, system_options: Mapping[
         unit=unit, t1=t1, dt=dt, rtol=rtol, atol=atol, spread=spread_, gains_source=gains_from, section="MJCF",
         source=source or os.path.abspath(path), description=description or base.describe())
     return dataclasses.replace(example, gains=DerivedGains(
-        {k: v for k, v in example.gains.items() if k not in derived}, derived))
+        {k: v for k, v in example.gains.items() if k not in derived}, derived), task=task_info, system=base)
 
 
 class DerivedGains(Mapping):
@@ -366,7 +381,14 @@ def _is_hinge(system: MjcfSystem, j: int) -> bool:
 
 
 def task_constraint(system: MjcfSystem, task: Mapping[str, Any] | None, q0) -> Constraint:
-    """A task-space requirement from a table (a study file's ``[task]``).
+    """A requirement from a table (a study file's ``[task]``); :func:`task_and_summary`'s constraint."""
+    return task_and_summary(system, task, q0)[0]
+
+
+def task_and_summary(system: MjcfSystem, task: Mapping[str, Any] | None, q0) -> tuple[Constraint, dict[str, Any]]:
+    """A requirement from a table (a study file's ``[task]``) and what it resolved to (for describe).
+
+    Task space (a point of the robot):
 
     * ``point``: site or body (default: :func:`~smcjax.systems.task_space.end_effector`);
     * ``kind = "circle"`` (default): ``radius`` (m), ``period`` (s, default 2), optional ``plane``
@@ -375,17 +397,35 @@ def task_constraint(system: MjcfSystem, task: Mapping[str, Any] | None, q0) -> C
       ``kind = "function"``: ``reference = "package.module:function"``, r(t) -> (3,);
     * ``axes``: "xyz", "xz", ... (default: from the rank of ∂p/∂q at q0, see ``default_circle``);
     * ``orientation = "hold"``: also keep the start orientation (3 more rows);
-    * ``alpha``, ``beta``: Eq. (10)'s gains (default 20, 100); ``kinematics``: "chain" or "mjx".
+
+    Joint space, ``kind = "joints"`` (q[joints] = q_r(t), one row per joint; ``joints`` default: all):
+
+    * a sinusoid per joint about q₀: ``amplitude`` (rad or m; a number or one per joint), ``period``
+      (s, default 2), ``phase`` (rad, default 0): q_r = q₀ + a (sin(2π t/T + φ) − sin φ);
+    * or a spline: ``times = [t0, ...]`` (increasing, from 0) and ``waypoints = [[q...], ...]`` (one row
+      per time, one value per joint): a clamped cubic spline (zero velocity at the ends);
+    * or ``reference = "package.module:function"``: q_r(t) -> (number of joints,), traceable by JAX.
+
+    Both: ``alpha``, ``beta``: Eq. (10)'s gains (default 20, 100); ``kinematics``: "chain" or "mjx".
     """
     task = dict(task or {})
     bad = sorted(set(task) - set(_TASK_KEYS))
     if bad:
         raise ConfigError(f"[task]: unknown key(s) {', '.join(bad)}; allowed: {', '.join(_TASK_KEYS)}")
-    point = task.get("point") or end_effector(system)
     kind = task.get("kind", "circle")
+    if kind not in TASK_KINDS:
+        raise ConfigError(f"[task] kind must be one of {', '.join(TASK_KINDS)}; got {kind!r}")
+    alpha, beta = _positive(task, "alpha", 20.0), _positive(task, "beta", 100.0)
+    if kind == "joints":
+        return _joint_task(system, task, q0, alpha, beta)
+    wrong = sorted(set(task) & set(_JOINTS_ONLY))
+    if wrong:
+        raise ConfigError(f"[task] {', '.join(wrong)}: only for kind = \"joints\" (kind is {kind!r})")
+    point = task.get("point") or end_effector(system)
     pose = KinematicChain.of(system, point)
     p0, R0 = (np.asarray(x) for x in pose(q0))
     axes = task.get("axes")
+    summary: dict[str, Any] = {"kind": kind, "point": point}
     if kind == "circle":
         circle, default_axes = default_circle(system, point, q0, radius=task.get("radius"),
                                               period=float(task.get("period", 2.0)), plane=task.get("plane"))
@@ -393,24 +433,120 @@ def task_constraint(system: MjcfSystem, task: Mapping[str, Any] | None, q0) -> C
             circle = Circle(center=np.asarray(task["center"], dtype=float), radius=circle.radius,
                             period=circle.period, u=circle.u, v=circle.v)
         reference = circle
+        summary.update(radius=float(circle.radius), period=float(circle.period),
+                       center=np.asarray(circle.center).tolist(), plane=[np.asarray(circle.u).tolist(),
+                                                                         np.asarray(circle.v).tolist()])
     elif kind == "hold":
         reference = FixedPoint(np.asarray(task.get("target", p0), dtype=float))
         default_axes = "xyz"
-    elif kind == "function":
+        summary.update(target=np.asarray(reference.target).tolist())
+    else:
         if not isinstance(task.get("reference"), str) or not _MODULE_SPEC.match(task["reference"]):
             raise ConfigError("[task] kind = 'function' needs reference = 'package.module:function'")
         reference = _import_attribute(task["reference"])
         default_axes = "xyz"
-    else:
-        raise ConfigError(f"[task] kind must be one of circle, hold, function; got {kind!r}")
+        summary.update(reference=task["reference"])
     orientation = task.get("orientation")
     if orientation not in (None, "hold"):
         raise ConfigError(f"[task] orientation must be 'hold' (keep the start orientation) or absent, "
                           f"got {orientation!r}")
+    axes = default_axes if axes is None else axes
+    summary.update(axes=axes if isinstance(axes, str) else np.asarray(axes).tolist(),
+                   orientation=orientation or "free", alpha=alpha, beta=beta,
+                   kinematics=task.get("kinematics", "chain"))
     return task_space_constraint(
-        system, point, reference, axes=default_axes if axes is None else axes,
-        orientation=None if orientation is None else FixedRotation(R0), alpha=float(task.get("alpha", 20.0)),
-        beta=float(task.get("beta", 100.0)), kinematics=task.get("kinematics", "chain"))
+        system, point, reference, axes=axes,
+        orientation=None if orientation is None else FixedRotation(R0), alpha=alpha,
+        beta=beta, kinematics=task.get("kinematics", "chain")), summary
+
+
+def _positive(task: Mapping, key: str, default: float) -> float:
+    try:
+        value = float(task.get(key, default))
+    except (TypeError, ValueError):
+        raise ConfigError(f"[task] {key}: must be a number > 0, got {task.get(key)!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise ConfigError(f"[task] {key}: must be a finite number > 0, got {task.get(key)!r}")
+    return value
+
+
+def _per_joint(task: Mapping, key: str, default, m: int, names: Sequence[str], *, positive: bool = False):
+    value = task.get(key, default)
+    if value is None:
+        raise ConfigError(f"[task] kind = \"joints\" needs {key} (a number or one per joint: {', '.join(names)}), "
+                          "or times + waypoints (a spline), or reference = \"package.module:function\"")
+    try:
+        arr = np.broadcast_to(np.asarray(value, dtype=float), (m,)).copy()
+    except (TypeError, ValueError):
+        raise ConfigError(f"[task] {key}: a number or a list of {m} numbers (one per joint: {', '.join(names)}), "
+                          f"got {value!r}") from None
+    if not np.all(np.isfinite(arr)) or (positive and not np.all(arr > 0)):
+        raise ConfigError(f"[task] {key}: must be finite{' and > 0' if positive else ''}, got {value!r}")
+    return arr
+
+
+def _joint_task(system: MjcfSystem, task: Mapping, q0, alpha: float, beta: float):
+    """``kind = "joints"``: q[joints] follows a sinusoid, a spline or a function of t."""
+    wrong = sorted(set(task) & set(_POINT_ONLY))
+    if wrong:
+        raise ConfigError(f"[task] {', '.join(wrong)}: not for kind = \"joints\" (a joint-space reference); "
+                          f"its keys: {', '.join(_JOINTS_ONLY)}, period, reference, alpha, beta")
+    names = task.get("joints", list(system.joint_names))
+    if isinstance(names, str) or not all(isinstance(n, str) for n in names) or not names:
+        raise ConfigError(f"[task] joints: a list of joint names among {', '.join(system.joint_names)}, got {names!r}")
+    unknown = [n for n in names if n not in system.joint_names]
+    if unknown or len(set(names)) != len(names):
+        raise ConfigError(f"[task] joints: {', '.join(unknown) or 'a name given twice'}; allowed (each once): "
+                          f"{', '.join(system.joint_names)}")
+    index = [system.joint_names.index(n) for n in names]
+    m, q0_ = len(index), np.asarray(q0, dtype=float)[index]
+    summary: dict[str, Any] = {"kind": "joints", "joints": list(names), "alpha": alpha, "beta": beta}
+    forms = [k for k in ("waypoints", "reference", "amplitude") if k in task]
+    if len(forms) > 1:
+        raise ConfigError(f"[task] kind = \"joints\": give one of amplitude (sinusoid), times + waypoints (spline) "
+                          f"or reference (function of t), got {', '.join(forms)}")
+    if "waypoints" in task or "times" in task:
+        reference = _joint_spline(task, m, names)
+        summary.update(form="spline", times=np.asarray(reference.times).tolist(),
+                       waypoints=np.asarray(reference.values).tolist())
+    elif "reference" in task:
+        if not isinstance(task["reference"], str) or not _MODULE_SPEC.match(task["reference"]):
+            raise ConfigError("[task] reference: 'package.module:function', a function of t returning "
+                              f"{m} joint values")
+        reference = _import_attribute(task["reference"])
+        try:
+            shape = jax.eval_shape(reference, jnp.asarray(0.0)).shape
+        except Exception as err:  # noqa: BLE001 - a user's function: say what failed, with its message
+            raise ConfigError(f"[task] reference {task['reference']}: calling it with t = 0.0 failed ({err})") from None
+        if shape != (m,):
+            raise ConfigError(f"[task] reference {task['reference']}: returns shape {shape}, expected ({m},) "
+                              f"(one value per joint: {', '.join(names)})")
+        summary.update(form="function", reference=task["reference"])
+    else:
+        amplitude = _per_joint(task, "amplitude", None, m, names)
+        period = _per_joint(task, "period", 2.0, m, names, positive=True)
+        phase = _per_joint(task, "phase", 0.0, m, names)
+        reference = JointSinusoid(q0=q0_, amplitude=amplitude, period=period, phase=phase)
+        summary.update(form="sinusoid about q0", amplitude=amplitude.tolist(), period=period.tolist(),
+                       phase=phase.tolist())
+    return joint_space_constraint(reference, index, alpha=alpha, beta=beta), summary
+
+
+def _joint_spline(task: Mapping, m: int, names: Sequence[str]) -> JointSpline:
+    times, points = task.get("times"), task.get("waypoints")
+    if times is None or points is None:
+        raise ConfigError("[task] a joint spline needs both times = [t0, t1, ...] (s) and waypoints = [[...], ...]")
+    try:
+        t = np.asarray(times, dtype=float)
+        y = np.asarray(points, dtype=float)
+    except (TypeError, ValueError):
+        raise ConfigError("[task] times must be a list of numbers and waypoints a list of lists of numbers") from None
+    if t.ndim != 1 or t.size < 2 or not np.all(np.isfinite(t)) or not np.all(np.diff(t) > 0) or t[0] != 0:
+        raise ConfigError(f"[task] times: at least 2 finite, strictly increasing times starting at 0, got {times!r}")
+    if y.shape != (t.size, m) or not np.all(np.isfinite(y)):
+        raise ConfigError(f"[task] waypoints: {t.size} rows (one per time) of {m} finite values (one per joint: "
+                          f"{', '.join(names)}), got shape {y.shape}")
+    return JointSpline.through(t, y)
 
 
 def _import_attribute(spec: str):
@@ -670,7 +806,8 @@ def resolved_examples() -> dict[str, PaperExample]:
     return {**PAPER_EXAMPLES, **_RESOLVED}
 
 
-__all__ = ["DEFAULT_MASS_ERROR", "DEFAULT_MJCF_SPREAD", "EXAMPLE_ATTRIBUTES", "MATRIX_SMC_GAINS_SOURCE",
-           "DerivedGains", "SystemExample", "check_example", "example_from_module", "expand_patterns", "load_study",
-           "make_example", "matrix_smc_design", "matrix_smc_gains", "spread_corners", "GAMMA_MARGIN", "LAMBDA_MARGIN", "mjcf_example", "package_file", "resolve_system",
-           "resolved_examples", "task_constraint"]
+__all__ = ["CORNER_LIMIT", "DEFAULT_MASS_ERROR", "DEFAULT_MJCF_SPREAD", "DerivedGains", "EXAMPLE_ATTRIBUTES",
+           "GAIN_SAMPLES", "GAMMA_MARGIN", "LAMBDA_MARGIN", "MATRIX_SMC_GAINS_SOURCE", "SystemExample",
+           "TASK_KINDS", "check_example", "example_from_module", "expand_patterns", "load_study", "make_example",
+           "matrix_smc_design", "matrix_smc_gains", "mjcf_example", "package_file", "resolve_system",
+           "resolved_examples", "spread_corners", "task_and_summary", "task_constraint"]

@@ -419,12 +419,54 @@ class MjcfSystem(MechanicalSystem):
         hi = jnp.asarray([jnp.inf if b is None else b[1] for b in self.limits], dtype=q.dtype)
         return jnp.maximum(jnp.maximum(lo - q, q - hi), 0.0)
 
+    def joint_table(self) -> list[dict[str, Any]]:
+        """One entry per chosen joint: ``name``, ``type`` (hinge/slide), ``unit``, ``range`` (None:
+        unlimited), ``actuators`` (name, gear, ctrlrange, forcerange of each joint actuator acting on it)
+        and ``force_limit``: the largest |generalised force| the model's actuators can apply (N·m for a
+        hinge, N for a slide: the sum over its actuators of min(max|ctrlrange| × |gear| if ctrllimited,
+        max|forcerange| if forcelimited), capped by the joint's actuatorfrcrange; None: unlimited)."""
+        mj = self.fixed.mj
+        out = []
+        for name, j, bounds in zip(self.joint_names, self.joint_ids, self.limits, strict=True):
+            hinge = int(mj.jnt_type[j]) == HINGE
+            actuators, total = [], 0.0
+            for a in range(mj.nu):
+                if int(mj.actuator_trnid[a, 0]) != j or int(mj.actuator_trntype[a]) not in (0, 1):
+                    continue
+                gear = float(abs(mj.actuator_gear[a, 0]))
+                ctrl = mj.actuator_ctrlrange[a].tolist() if mj.actuator_ctrllimited[a] else None
+                force = mj.actuator_forcerange[a].tolist() if mj.actuator_forcelimited[a] else None
+                caps = ([max(abs(c) for c in ctrl) * gear] if ctrl else []) + ([max(abs(f) for f in force)]
+                                                                                if force else [])
+                total = total + min(caps) if caps and total is not None else None
+                actuators.append({"name": _mj_name(mj, "actuator", a), "gear": gear, "ctrlrange": ctrl,
+                                  "forcerange": force})
+            if not actuators:
+                total = None  # an ideal motor (actuation "all", or a model without actuators)
+            if total is not None and getattr(mj, "jnt_actfrclimited", None) is not None and mj.jnt_actfrclimited[j]:
+                total = min(total, float(np.max(np.abs(mj.jnt_actfrcrange[j]))))
+            out.append({"name": name, "type": "hinge" if hinge else "slide", "unit": "rad" if hinge else "m",
+                        "range": None if bounds is None else [float(bounds[0]), float(bounds[1])],
+                        "actuators": actuators, "force_limit": total,
+                        "force_unit": "N·m" if hinge else "N"})
+        return out
+
+    def force_limits(self) -> np.ndarray:
+        """Per chosen joint, :meth:`joint_table`'s ``force_limit`` (inf: unlimited)."""
+        return np.asarray([np.inf if r["force_limit"] is None else r["force_limit"] for r in self.joint_table()])
+
     def describe(self) -> str:
         """A few lines: source, coordinates, parameters, and what was locked or left out."""
         lines = [f"{self.source}: {self.n} coordinates ({', '.join(self.joint_names)}), dynamics={self.dynamics!r}",
                  f"  uncertain parameters: {', '.join(self.parameter_names)}"]
         lines += [f"  note: {note}" for note in self.notes]
         return "\n".join(lines)
+
+
+def _mj_name(mj, kind: str, i: int) -> str:
+    mujoco, _ = import_mujoco()
+    obj = {"actuator": mujoco.mjtObj.mjOBJ_ACTUATOR}[kind]
+    return mujoco.mj_id2name(mj, obj, i) or f"{kind}{i}"
 
 
 #: <option><flag .../> enable bits that change no force of the smooth dynamics smcjax uses (M, Q): energy

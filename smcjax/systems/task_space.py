@@ -322,6 +322,77 @@ def _first_anchor(system: MjcfSystem, q) -> np.ndarray:
     return np.asarray(pos + R @ jnp.asarray(np.asarray(system.model.jnt_pos)[j]))
 
 
+
+# ----------------------------------------------------------------------------------------------
+# joint-space references (a study file's [task] kind = "joints")
+# ----------------------------------------------------------------------------------------------
+
+
+class JointSinusoid(eqx.Module):
+    """q_r(t) = q₀ + a (sin(2π t / T + φ) − sin φ) per joint: through q₀ at t = 0, about q₀."""
+
+    q0: Array = eqx.field(converter=jnp.asarray)
+    amplitude: Array = eqx.field(converter=jnp.asarray)
+    period: Array = eqx.field(converter=jnp.asarray)
+    phase: Array = eqx.field(converter=jnp.asarray)
+
+    def __call__(self, t):
+        w = 2 * jnp.pi / self.period
+        return self.q0 + self.amplitude * (jnp.sin(w * t + self.phase) - jnp.sin(self.phase))
+
+
+class JointSpline(eqx.Module):
+    """A clamped cubic spline (zero velocity at both ends, C² inside) through ``(times, waypoints)``;
+    held at the last waypoint after the last time."""
+
+    times: Array = eqx.field(converter=jnp.asarray)
+    values: Array = eqx.field(converter=jnp.asarray)  # (K, n)
+    second: Array = eqx.field(converter=jnp.asarray)  # (K, n): q̈ at the knots
+
+    @classmethod
+    def through(cls, times, waypoints) -> JointSpline:
+        """The spline's knot accelerations from the tridiagonal system (NumPy, once)."""
+        t = np.asarray(times, dtype=float)
+        y = np.asarray(waypoints, dtype=float)
+        k, h = len(t), np.diff(t)
+        A = np.zeros((k, k))
+        r = np.zeros_like(y)
+        A[0, :2] = [h[0] / 3, h[0] / 6]  # clamped: q̇(t_0) = 0
+        r[0] = (y[1] - y[0]) / h[0]
+        A[-1, -2:] = [h[-1] / 6, h[-1] / 3]  # q̇(t_K) = 0
+        r[-1] = -(y[-1] - y[-2]) / h[-1]
+        for i in range(1, k - 1):
+            A[i, i - 1:i + 2] = [h[i - 1] / 6, (h[i - 1] + h[i]) / 3, h[i] / 6]
+            r[i] = (y[i + 1] - y[i]) / h[i] - (y[i] - y[i - 1]) / h[i - 1]
+        return cls(times=t, values=y, second=np.linalg.solve(A, r))
+
+    def __call__(self, t):
+        t = jnp.clip(t, self.times[0], self.times[-1])
+        i = jnp.clip(jnp.searchsorted(self.times, t, side="right") - 1, 0, self.times.shape[0] - 2)
+        t0, t1 = self.times[i], self.times[i + 1]
+        h = t1 - t0
+        a, b = (t1 - t) / h, (t - t0) / h
+        y0, y1, m0, m1 = self.values[i], self.values[i + 1], self.second[i], self.second[i + 1]
+        return a * y0 + b * y1 + ((a**3 - a) * m0 + (b**3 - b) * m1) * h**2 / 6
+
+
+class JointError(eqx.Module):
+    """φ(q, t) = q[index] − q_r(t): the chosen coordinates follow a joint-space reference."""
+
+    reference: Callable
+    index: tuple[int, ...] = eqx.field(static=True)
+
+    def __call__(self, q, t):
+        return q[jnp.asarray(self.index)] - jnp.asarray(self.reference(t))
+
+
+def joint_space_constraint(reference: Callable, index: Sequence[int], *, alpha: float = 20.0,
+                           beta: float = 100.0) -> HolonomicConstraint:
+    """q[index] = q_r(t) as a holonomic requirement, stabilised by Eq. (10) with α, β."""
+    return HolonomicConstraint(phi=JointError(reference=reference, index=tuple(int(i) for i in index)),
+                               alpha=alpha, beta=beta)
+
 __all__ = ["KINEMATICS", "Circle", "FixedPoint", "FixedRotation", "KinematicChain", "MjxPose", "TaskSpaceTrajectory",
+           "JointError", "JointSinusoid", "JointSpline", "joint_space_constraint",
            "point_kinematics", "default_circle", "end_effector",
            "position_jacobian", "task_axes", "task_space_constraint"]
