@@ -211,9 +211,14 @@ LINK = '<geom type="capsule" fromto="0 0 0 0.3 0 0" size="0.02" mass="1" contype
      "no joint named 'b'; joints: a"),
     (_xml(f'<body><joint name="a"/>{LINK}<body pos="0.3 0 0"><joint name="passive"/>{LINK}</body></body>',
           '<actuator><motor joint="a"/></actuator>'), {"joints": ["a", "passive"]},
-     "joint 'passive' has no joint actuator.*cannot be actuated"),
+     "joint\\(s\\) passive have no joint actuator in the model \\(driven: a\\).*underactuated.*"
+     "actuation = \"all\".*lock = \\[\"passive\"\\].*leave them out of joints"),
     (_xml(f'<body><joint name="a"/>{LINK}<body pos="0.3 0 0"><joint name="passive"/>{LINK}</body></body>',
-          '<actuator><motor joint="a"/></actuator>'), {}, "joint 'passive' moves with the chosen joints"),
+          '<actuator><motor joint="a"/></actuator>'), {},
+     "passive have no joint actuator.*underactuated.*\\[system\\] table.*actuation = \"all\".*lock = \\[\"passive\"\\]"),
+    (_xml(f'<body><joint name="a"/>{LINK}<body pos="0.3 0 0"><joint name="passive"/>{LINK}</body></body>',
+          '<actuator><motor joint="a"/><motor joint="passive"/></actuator>'), {"joints": ["a"]},
+     "joint 'passive' moves with the chosen joints"),
     (_xml(f'<body><joint name="a" range="0.5 1" limited="true"/>{LINK}</body>'), {},
      "joint 'a' starts at 0, outside or on its range \\[0.5, 1\\]"),
     (_xml(f'<body><joint name="a" range="-1 1" limited="true"/>{LINK}</body>'), {"limits": "refuse"},
@@ -228,7 +233,7 @@ LINK = '<geom type="capsule" fromto="0 0 0 0.3 0 0" size="0.02" mass="1" contype
           '<geom name="floor" type="plane" pos="0 0 -0.4" size="1 1 0.1"/>'), {},
      "contacts could act: geom 'floor' \\(body 'world'\\) and geom 'rod' \\(body 'link'\\).*contacts='disable'"),
     (_xml(f'<body><joint name="a"/>{LINK}</body>'), {"contacts": "maybe"}, "contacts must be one of refuse, disable"),
-], ids=["free", "ball", "unknown-joint", "unactuated", "unchosen-in-chain", "limit-at-start", "limits-refuse",
+], ids=["free", "ball", "unknown-joint", "unactuated", "underactuated-one-step", "unchosen-in-chain", "limit-at-start", "limits-refuse",
         "frictionloss", "equality", "contacts", "bad-option"])
 def test_refusals_name_the_element(xml, options, match):
     with pytest.raises(ConfigError, match=match):

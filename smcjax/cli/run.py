@@ -1,5 +1,14 @@
 """``smcjax run SYSTEM --controller NAME [--gain KEY=VALUE ...] [--actual KEY=VALUE ...] [--t1 T]
-[--dt H] [--json PATH]``: simulate one paper system with one controller."""
+[--dt H] [--json PATH]``: simulate one closed loop (a paper system, an MJCF robot, a study file or
+``module:attribute``) with one controller.
+
+Every printed and written metric carries its unit (:func:`metric_units`): u is the compensator's
+acceleration-level input of Eq. (15) (Q^u = M u), so ``max_abs_control`` is in rad/s² or m/s²; for an
+MJCF robot whose model limits its actuators (``ctrlrange`` × ``gear``, ``forcerange``,
+``actuatorfrcrange``) the generalised control force Q^c + Q^u is also reported, in N·m or N, as
+``max_abs_control_force`` (at :data:`FORCE_SAMPLES` saved points), with a warning where it exceeds
+the model's limit.
+"""
 
 from __future__ import annotations
 
@@ -8,6 +17,7 @@ import time
 import warnings
 
 import jax
+import numpy as np
 
 from smcjax._io import write_json
 from smcjax.cli.options import check_output_file, resolve_run_settings
@@ -16,6 +26,50 @@ from smcjax.closedloop.metrics import design_assumptions
 from smcjax.closedloop.settings import SolverSettings
 from smcjax.closedloop.simulate import simulate
 from smcjax.closedloop.stability import StepStabilityWarning
+
+#: saved points at which the control force is compared with the model's actuator limits
+FORCE_SAMPLES: int = 401
+#: unit of each metric given the coordinate unit U (METRIC_INFO's descriptions)
+_METRIC_UNIT = {"max_abs_error": "{u}", "max_abs_error_rate": "{u}/s", "control_cost": "{u}/s",
+                "max_abs_control": "{u}/s²", "total_variation": "{u}/s²", "integral_squared_error": "{u}² s",
+                "final_abs_error": "{u}"}
+
+
+def coordinate_units(ex) -> list[str]:
+    """The unit of each generalised coordinate (rad or m; '' where the example does not say)."""
+    system = getattr(ex, "system", None)
+    if system is not None and hasattr(system, "joint_table"):
+        return [j["unit"] for j in system.joint_table()]
+    return [ex.unit or ""] * len(ex.coordinates)
+
+
+def metric_units(ex) -> dict[str, list[str]]:
+    """Per metric, the unit of each coordinate's entry (``max_abs_control``: rad/s² or m/s²)."""
+    units = coordinate_units(ex)
+    return {k: [f.format(u=u or "(coordinate unit)") for u in units] for k, f in _METRIC_UNIT.items()}
+
+
+def force_units(ex) -> list[str]:
+    """N·m for a rad coordinate, N for an m coordinate (the generalised force Q^c + Q^u)."""
+    return ["N·m" if u == "rad" else "N" if u == "m" else "(force unit)" for u in coordinate_units(ex)]
+
+
+def actuator_limits(ex) -> np.ndarray | None:
+    """The model's per-joint force limit (inf: unlimited), or None when no joint is limited."""
+    system = getattr(ex, "system", None)
+    if system is None or not hasattr(system, "force_limits"):
+        return None
+    limits = system.force_limits()
+    return limits if np.any(np.isfinite(limits)) else None
+
+
+def _force_check(ex, result, limits) -> dict:
+    """max_t |Q^c + Q^u| per joint over the saved points, against the model's limits."""
+    force = np.max(np.abs(np.asarray(result.trajectory.Qc) + np.asarray(result.trajectory.Qu)), axis=0)
+    over = [i for i, (f, lim) in enumerate(zip(force, limits, strict=True)) if f > lim]
+    return {"max_abs_control_force": force.tolist(), "force_units": force_units(ex),
+            "force_limits": [None if not np.isfinite(x) else float(x) for x in limits],
+            "force_samples": FORCE_SAMPLES, "exceeded": [ex.coordinates[i] for i in over]}
 
 
 def _fmt(v) -> str:
@@ -36,11 +90,16 @@ def run_command(args) -> int:
     check_output_file(args.json, "--json")
     s = resolve_run_settings(args)
     settings: SolverSettings = s["settings"]
+    ex = s["example"]
+    limits = actuator_limits(ex)
+    kwargs = settings.simulate_kwargs()
+    if limits is not None:  # the force Q^c + Q^u is compared with the model's actuator limits
+        kwargs["save_ts"] = np.linspace(s["problem"].t0, settings.t1, FORCE_SAMPLES)
     t_start = time.perf_counter()
     with warnings.catch_warnings():
         if s.get("stability_forced"):  # --force: the guard has already printed its warning
             warnings.simplefilter("ignore", StepStabilityWarning)
-        result = jax.block_until_ready(simulate(s["problem"], s["controller"], **settings.simulate_kwargs()))
+        result = jax.block_until_ready(simulate(s["problem"], s["controller"], **kwargs))
     wall = time.perf_counter() - t_start
     metrics = result.metrics.to_dict()
     solver = {
@@ -53,8 +112,8 @@ def run_command(args) -> int:
         "status": result.status_name(),
         "wall_time_s": wall,
     }
-    ex = s["example"]
     diverged = bool(result.diverged)
+    forces = _force_check(ex, result, limits) if limits is not None else None
     assumptions = [] if diverged else design_assumptions(s["problem"], s["controller"], result.metrics,
                                                          result.final_state, settings.t1)
     out = {
@@ -65,12 +124,22 @@ def run_command(args) -> int:
         "t1": settings.t1,
         "coordinates": list(ex.coordinates),
         **metrics,
+        "units": metric_units(ex),
+        **(forces or {}),
         "diverged": diverged,
         "divergence_reason": result.divergence_reason_name(),
         "assumptions": {a.name: {"equation": a.equation, "held": a.held, "detail": a.detail} for a in assumptions},
         "solver": solver,
     }
     _print_summary(ex, s["controller_name"], settings, solver, metrics, wall)
+    if forces is not None:
+        print(f"  {'max_abs_control_force':<26} ({','.join(ex.coordinates)}) {_fmt(forces['max_abs_control_force'])}"
+              f"  [{', '.join(forces['force_units'])}]  (Q^c + Q^u; model limits "
+              f"{_fmt([np.inf if x is None else x for x in forces['force_limits']])})")
+        if forces["exceeded"]:
+            print(f"  warning: the control force exceeds the model's actuator limit (ctrlrange × gear, forcerange) "
+                  f"on {', '.join(forces['exceeded'])}; the model's actuators cannot apply it (smcjax does not "
+                  f"clip the force)", file=sys.stderr)
     if diverged:
         why = describe_divergence(s["problem"], result.metrics, result.divergence_reason, solver["status"])
         print(f"  DIVERGED: {why}; the metrics above are not a result", file=sys.stderr)
@@ -89,8 +158,10 @@ def _print_summary(ex, controller_name: str, settings: SolverSettings, solver: d
     print(f"{ex.name} / {controller_name}  t1={settings.t1:g} s  {settings.describe()}"
           f"  steps={solver['steps']}  status={solver['status']}  ({wall:.1f} s incl. compile)")
     coords = ",".join(ex.coordinates)
+    units = metric_units(ex)
     for key in ("max_abs_error", "max_abs_error_rate", "control_cost", "max_abs_control",
                 "total_variation"):
-        print(f"  {key:<26} ({coords}) {_fmt(metrics[key])}")
+        unit = units[key][0] if len(set(units[key])) == 1 else ", ".join(units[key])
+        print(f"  {key:<26} ({coords}) {_fmt(metrics[key])}  [{unit}]")
     print(f"  {'max_uncertainty_inf_norm':<26} {_fmt(metrics['max_uncertainty_inf_norm'])}   (Γ estimate, Eq. (20))")
     print(f"  {'final_constraint_residual':<26} {_fmt(metrics['final_constraint_residual'])}")

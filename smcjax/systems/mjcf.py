@@ -711,7 +711,7 @@ class _ModelInfo:
         if joints is None:  # the driven joints were chosen: a moved joint without an actuator is underactuation
             undriven += [j for j in self._unchosen_moving(chosen, locked) if j not in actuated]
         if undriven:
-            self._refuse_underactuated(sorted(set(undriven)), actuated, locked)
+            self._refuse_underactuated(sorted(set(undriven)), actuated, locked, joints is not None)
         self._check_unchosen(chosen, locked)
         return chosen
 
@@ -721,7 +721,7 @@ class _ModelInfo:
         return [j for j in range(self.mj.njnt)
                 if j not in chosen and j not in locked and int(self.mj.jnt_bodyid[j]) in chain]
 
-    def _refuse_underactuated(self, undriven, actuated, locked) -> None:
+    def _refuse_underactuated(self, undriven, actuated, locked, listed: bool = False) -> None:
         """One message for an underactuated model, with the study-file keys that resolve it."""
         names = [self.joint_name(j) for j in undriven]
         driven = [self.joint_name(j) for j in range(self.mj.njnt) if j in actuated]
@@ -731,7 +731,7 @@ class _ModelInfo:
             f"{', '.join(driven) or 'none'}), so the model is underactuated; smcjax's controller force M u "
             f"(Eq. (15)) acts on every coordinate.  In the study file's [system] table give either "
             f'actuation = "all" (an ideal motor on every joint) or lock = [{quoted}] (held at the reference '
-            f"position)")
+            f"position{', and leave them out of joints' if listed else ''})")
 
     def _check_unchosen(self, chosen, locked) -> None:
         moved = self.moved_bodies(chosen)
