@@ -302,6 +302,9 @@ def mjcf_example(path: str, *, name: str | None = None, system_options: Mapping[
         constraint, task_info = task, {"kind": "constraint", "constraint": type(task).__name__}
     else:
         constraint, task_info = task_and_summary(base, task, q0_)
+        if qd0 is None and "start_velocity" in task_info:  # a joint reference: start on it, velocity too
+            qd0_ = qd0_.at[np.asarray([base.joint_names.index(n) for n in task_info["joints"]])].set(
+                jnp.asarray(task_info["start_velocity"]))
     names = base.parameter_names
     nom = {**base.parameters(), **expand_patterns(nominal, names, "nominal")}
     if actual is None and actual_factor is None:
@@ -406,7 +409,8 @@ def task_and_summary(system: MjcfSystem, task: Mapping[str, Any] | None, q0) -> 
       per time, one value per joint): a clamped cubic spline (zero velocity at the ends);
     * or ``reference = "package.module:function"``: q_r(t) -> (number of joints,), traceable by JAX.
 
-    Both: ``alpha``, ``beta``: Eq. (10)'s gains (default 20, 100); ``kinematics``: "chain" or "mjx".
+    Without ``[initial] qd0``, a joint reference starts on itself: q̇₀ = q̇_r(0) for its joints (at rest
+    for the others).  Both: ``alpha``, ``beta``: Eq. (10)'s gains (default 20, 100); ``kinematics``: "chain" or "mjx".
     """
     task = dict(task or {})
     bad = sorted(set(task) - set(_TASK_KEYS))
@@ -529,6 +533,7 @@ def _joint_task(system: MjcfSystem, task: Mapping, q0, alpha: float, beta: float
         reference = JointSinusoid(q0=q0_, amplitude=amplitude, period=period, phase=phase)
         summary.update(form="sinusoid about q0", amplitude=amplitude.tolist(), period=period.tolist(),
                        phase=phase.tolist())
+    summary["start_velocity"] = np.asarray(jax.jacfwd(reference)(jnp.asarray(0.0)), dtype=float).tolist()
     return joint_space_constraint(reference, index, alpha=alpha, beta=beta), summary
 
 
