@@ -215,7 +215,8 @@ LINK = '<geom type="capsule" fromto="0 0 0 0.3 0 0" size="0.02" mass="1" contype
      "actuation = \"all\".*lock = \\[\"passive\"\\].*leave them out of joints"),
     (_xml(f'<body><joint name="a"/>{LINK}<body pos="0.3 0 0"><joint name="passive"/>{LINK}</body></body>',
           '<actuator><motor joint="a"/></actuator>'), {},
-     "passive have no joint actuator.*underactuated.*\\[system\\] table.*actuation = \"all\".*lock = \\[\"passive\"\\]"),
+     "passive have no joint actuator.*underactuated.*\\[system\\] table.*"
+     "actuation = \"all\".*lock = \\[\"passive\"\\]"),
     (_xml(f'<body><joint name="a"/>{LINK}<body pos="0.3 0 0"><joint name="passive"/>{LINK}</body></body>',
           '<actuator><motor joint="a"/><motor joint="passive"/></actuator>'), {"joints": ["a"]},
      "joint 'passive' moves with the chosen joints"),
@@ -233,8 +234,8 @@ LINK = '<geom type="capsule" fromto="0 0 0 0.3 0 0" size="0.02" mass="1" contype
           '<geom name="floor" type="plane" pos="0 0 -0.4" size="1 1 0.1"/>'), {},
      "contacts could act: geom 'floor' \\(body 'world'\\) and geom 'rod' \\(body 'link'\\).*contacts='disable'"),
     (_xml(f'<body><joint name="a"/>{LINK}</body>'), {"contacts": "maybe"}, "contacts must be one of refuse, disable"),
-], ids=["free", "ball", "unknown-joint", "unactuated", "underactuated-one-step", "unchosen-in-chain", "limit-at-start", "limits-refuse",
-        "frictionloss", "equality", "contacts", "bad-option"])
+], ids=["free", "ball", "unknown-joint", "unactuated", "underactuated-one-step", "unchosen-in-chain",
+        "limit-at-start", "limits-refuse", "frictionloss", "equality", "contacts", "bad-option"])
 def test_refusals_name_the_element(xml, options, match):
     with pytest.raises(ConfigError, match=match):
         MjcfSystem.from_xml_string(xml, **options)
