@@ -661,52 +661,53 @@ def _design_data_jit(build, nominal, corners, t1, samples, substeps):
     t0 = problem.t0
     h = (t1 - t0) / ((samples - 1) * substeps)
 
-    def rate(t, y):
+    def rate(t, y):  # the nominal FECM motion, Eq. (13); also returns a, M⁻¹, Q^c for Eq. (20)
         q, qd = y
         M, Q = nom.mass_matrix_and_forces(q, qd, t)
         M_inv = nom.inverse_of_mass_matrix(M, q, t)
         a = M_inv @ Q
         A, b = constraint.matrices(q, qd, t)
-        return qd, a + M_inv @ constraint_force(M_inv, a, A, b)
+        Qc = constraint_force(M_inv, a, A, b)
+        return (qd, a + M_inv @ Qc), (a, M_inv, Qc)
 
-    def rk4(k, carry):  # one step as a loop over the four stages: the right-hand side is traced once
-        t, y = carry
-        coef = jnp.asarray([0.0, 0.5, 0.5, 1.0])
-        weight = jnp.asarray([1.0, 2.0, 2.0, 1.0]) / 6.0
+    coef = jnp.asarray([0.0, 0.5, 0.5, 1.0])
+    weight = jnp.asarray([1.0, 2.0, 2.0, 1.0]) / 6.0
+    zero_parts = jax.eval_shape(rate, problem.t0, (problem.q0, problem.qd0))[1]
+    zero_parts = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), zero_parts)
+
+    def rk4(k, carry):  # one step as a loop over the four stages: the nominal dynamics are traced once
+        t, y, parts = carry
 
         def stage(i, acc):
-            slope, total = acc
+            slope, total, parts = acc
             yi = jax.tree_util.tree_map(lambda y_, s: y_ + coef[i] * h * s, y, slope)
-            ki = rate(t + coef[i] * h, yi)
-            return ki, jax.tree_util.tree_map(lambda tot, s: tot + weight[i] * s, total, ki)
+            ki, pi = rate(t + coef[i] * h, yi)
+            first = (i == 0) & (k == 0)  # at the sample point itself: keep a, M⁻¹, Q^c there
+            parts = jax.tree_util.tree_map(lambda new, old: jnp.where(first, new, old), pi, parts)
+            return ki, jax.tree_util.tree_map(lambda tot, s: tot + weight[i] * s, total, ki), parts
 
         zero = jax.tree_util.tree_map(jnp.zeros_like, y)
-        _, total = jax.lax.fori_loop(0, 4, stage, (zero, zero))
-        return t + h, jax.tree_util.tree_map(lambda y_, s: y_ + h * s, y, total)
+        _, total, parts = jax.lax.fori_loop(0, 4, stage, (zero, zero, parts))
+        return t + h, jax.tree_util.tree_map(lambda y_, s: y_ + h * s, y, total), parts
 
     def sample(carry, _):
-        out = carry
-        carry = jax.lax.fori_loop(0, substeps, rk4, carry)
-        return carry, out
+        t, y = carry
+        t_next, y_next, parts = jax.lax.fori_loop(0, substeps, rk4, (t, y, zero_parts))
+        return (t_next, y_next), (t, y, parts)
 
     start = (jnp.asarray(t0, dtype=problem.q0.dtype), (problem.q0, problem.qd0))
-    _, (ts, (qs, qds)) = jax.lax.scan(sample, start, None, length=samples)
+    _, (ts, (qs, qds), (a_s, Minv_s, Qc_s)) = jax.lax.scan(sample, start, None, length=samples)
 
     def corner(values):
         act = build(nominal, values).actual
 
-        def at(t, q, qd):
-            M, Q = nom.mass_matrix_and_forces(q, qd, t)
-            M_inv = nom.inverse_of_mass_matrix(M, q, t)
-            a = M_inv @ Q
-            A, b = constraint.matrices(q, qd, t)
-            Qc = constraint_force(M_inv, a, A, b)
+        def at(t, q, qd, a, M_inv, Qc):
             M_a, Q_a = act.mass_matrix_and_forces(q, qd, t)
             Ma_inv = act.inverse_of_mass_matrix(M_a, q, t)
             dqdd = (Ma_inv @ Q_a - a) + (Ma_inv - M_inv) @ Qc  # Eq. (20) on the nominal path (q_c = q)
             return jnp.max(jnp.abs(dqdd)), jnp.linalg.eigvalsh(M_a)[-1]
 
-        du, lam = jax.vmap(at)(ts, qs, qds)
+        du, lam = jax.vmap(at)(ts, qs, qds, a_s, Minv_s, Qc_s)
         return jnp.max(du), jnp.max(lam)
 
     return jax.vmap(corner)(corners)
