@@ -72,3 +72,29 @@ def test_run_help_says_what_it_does_for_any_system(capsys):
     for part in ("MJCF file", "study file", "package.module:attribute",
                  "mass:BODY", "damping:JOINT", "smcjax describe SYSTEM", "actuator limits"):
         assert part in text, part
+
+
+def test_problem_checks_compile_once_per_structure(caplog):
+    """TrackingProblem's initial checks: one compiled call, reused for other parameter values."""
+    import logging
+
+    import jax
+    import numpy as np
+
+    from smcjax.errors import ConfigError
+    from smcjax.systems import get_example
+
+    ex = get_example("triple-pendulum")
+    ex.problem()
+    with jax.log_compiles(True), caplog.at_level(logging.WARNING):
+        ex.problem(actual={"m1": 1.3, "m2": 1.7, "m3": 2.9, "g": 9.7})
+    assert not [r for r in caplog.records if "initial_values" in r.getMessage()], caplog.text
+
+    class HostOnly(type(ex.problem().nominal)):  # NumPy inside: cannot be traced, so the eager checks run
+        def mass_matrix(self, q, t):
+            return -np.eye(3) * float(np.asarray(q)[0] ** 0)
+
+    p = ex.problem()
+    bad = HostOnly(m1=1.0, m2=2.0, m3=3.0)
+    with pytest.raises(ConfigError, match="nominal system: mass_matrix\\(q\\) must be positive definite"):
+        type(p)(nominal=bad, actual=p.actual, constraint=p.constraint, q0=p.q0, qd0=p.qd0)
