@@ -163,5 +163,6 @@ def _print_summary(ex, controller_name: str, settings: SolverSettings, solver: d
                 "total_variation"):
         unit = units[key][0] if len(set(units[key])) == 1 else ", ".join(units[key])
         print(f"  {key:<26} ({coords}) {_fmt(metrics[key])}  [{unit}]")
-    print(f"  {'max_uncertainty_inf_norm':<26} {_fmt(metrics['max_uncertainty_inf_norm'])}   (Γ estimate, Eq. (20))")
+    print(f"  {'max_uncertainty_inf_norm':<26} {_fmt(metrics['max_uncertainty_inf_norm'])}  "
+          f"[{', '.join(sorted(set(units['max_abs_control'])))}]  (Γ estimate, Eq. (20))")
     print(f"  {'final_constraint_residual':<26} {_fmt(metrics['final_constraint_residual'])}")

@@ -283,8 +283,10 @@ def mjcf_example(path: str, *, name: str | None = None, system_options: Mapping[
       default spread: ±20 % on masses and damping.
     * ``gains``: per controller; matrix-smc's defaults come from :func:`matrix_smc_gains`.
     * ``source``: the SYSTEM spec that reproduces the example (default: the MJCF path).
-    * Stepping: adaptive (``rtol`` 1e-6, ``atol`` 1e-9) by default, so that ``smcjax sweep`` uses
-      the diffrax path (``simulate_batch(method="diffrax")``).
+    * Stepping: adaptive (``rtol`` 1e-6, ``atol`` 1e-9) by default; ``smcjax sweep``'s auto engine is
+      then the adaptive kernel with :func:`smcjax.batch.adaptive.choose_method`'s method (``smcjax
+      describe`` says which).
+    * matrix-smc's default gains are derived when first read (:class:`DerivedGains`), not at load.
     """
     name = name or os.path.splitext(os.path.basename(path))[0]
     _check_name(name)
