@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import dataclasses
 import fnmatch
+import functools
 import importlib
 import importlib.util
 import math
@@ -37,17 +38,20 @@ import numpy as np
 
 from smcjax.errors import ConfigError
 from smcjax.model.constraints import Constraint
-from smcjax.model.fecm import reference_control_force
-from smcjax.model.problem import TrackingProblem
+from smcjax.model.fecm import constraint_force
+from smcjax.model.problem import CHECK_COMPILER_OPTIONS, TrackingProblem
 from smcjax.systems.mjcf import HINGE, MjcfSystem
 from smcjax.systems.registry import PAPER_EXAMPLES, PaperExample, get_example
 from smcjax.systems.task_space import (
     Circle,
     FixedPoint,
     FixedRotation,
+    JointSinusoid,
+    JointSpline,
     KinematicChain,
     default_circle,
     end_effector,
+    joint_space_constraint,
     task_space_constraint,
 )
 
@@ -78,6 +82,10 @@ class SystemExample(PaperExample):
     default_spread: Mapping[str, float] = dataclasses.field(default_factory=dict)
     source: str = ""
     description: str = ""
+    #: the task as resolved (kind, point, axes, radius, period, ...; ``smcjax describe``)
+    task: Mapping[str, Any] = dataclasses.field(default_factory=dict)
+    #: the MJCF system (nominal parameters) behind the example, None for other examples
+    system: Any = None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -246,7 +254,12 @@ def expand_patterns(values: Mapping[str, float] | None, names: Sequence[str], wh
 
 _SYSTEM_KEYS = ("joints", "lock", "actuation", "contacts", "limits", "frictionloss", "keyframe", "dynamics")
 _TASK_KEYS = ("point", "kind", "radius", "period", "plane", "center", "axes", "orientation", "alpha",
-              "beta", "kinematics", "reference", "target")
+              "beta", "kinematics", "reference", "target", "joints", "amplitude", "phase", "times", "waypoints")
+#: the [task] kinds
+TASK_KINDS = ("circle", "hold", "function", "joints")
+#: [task] keys of the task-space kinds and of kind = "joints"
+_POINT_ONLY = ("point", "radius", "plane", "center", "axes", "orientation", "kinematics", "target")
+_JOINTS_ONLY = ("joints", "amplitude", "phase", "times", "waypoints")
 
 
 def mjcf_example(path: str, *, name: str | None = None, system_options: Mapping[str, Any] | None = None,
@@ -270,8 +283,10 @@ def mjcf_example(path: str, *, name: str | None = None, system_options: Mapping[
       default spread: ±20 % on masses and damping.
     * ``gains``: per controller; matrix-smc's defaults come from :func:`matrix_smc_gains`.
     * ``source``: the SYSTEM spec that reproduces the example (default: the MJCF path).
-    * Stepping: adaptive (``rtol`` 1e-6, ``atol`` 1e-9) by default, so that ``smcjax sweep`` uses
-      the diffrax path (``simulate_batch(method="diffrax")``).
+    * Stepping: adaptive (``rtol`` 1e-6, ``atol`` 1e-9) by default; ``smcjax sweep``'s auto engine is
+      then the adaptive kernel with :func:`smcjax.batch.adaptive.choose_method`'s method (``smcjax
+      describe`` says which).
+    * matrix-smc's default gains are derived when first read (:class:`DerivedGains`), not at load.
     """
     name = name or os.path.splitext(os.path.basename(path))[0]
     _check_name(name)
@@ -285,7 +300,13 @@ def mjcf_example(path: str, *, name: str | None = None, system_options: Mapping[
     qd0_ = jnp.zeros(base.n) if qd0 is None else jnp.asarray(qd0, dtype=float)
     if qd0_.shape != (base.n,):
         raise ConfigError(f"{path}: qd0 must hold {base.n} values (one per joint: {', '.join(base.joint_names)})")
-    constraint = task if isinstance(task, Constraint) else task_constraint(base, task, q0_)
+    if isinstance(task, Constraint):
+        constraint, task_info = task, {"kind": "constraint", "constraint": type(task).__name__}
+    else:
+        constraint, task_info = task_and_summary(base, task, q0_)
+        if qd0 is None and "start_velocity" in task_info:  # a joint reference: start on it, velocity too
+            qd0_ = qd0_.at[np.asarray([base.joint_names.index(n) for n in task_info["joints"]])].set(
+                jnp.asarray(task_info["start_velocity"]))
     names = base.parameter_names
     nom = {**base.parameters(), **expand_patterns(nominal, names, "nominal")}
     if actual is None and actual_factor is None:
@@ -306,14 +327,58 @@ def mjcf_example(path: str, *, name: str | None = None, system_options: Mapping[
 
     all_gains = {k: dict(v) for k, v in (gains or {}).items()}
     gains_from = {k: "study file" for k in all_gains}
+    derived = {}
     if controller == "matrix-smc" and "matrix-smc" not in all_gains:
-        all_gains["matrix-smc"] = matrix_smc_gains(build, nom, spread_)
+        derived["matrix-smc"] = lambda: matrix_smc_design(build, nom, spread_, t1)
+        all_gains["matrix-smc"] = {}  # placeholder for make_example's check; derived on first use
         gains_from["matrix-smc"] = MATRIX_SMC_GAINS_SOURCE
     unit = "rad" if all(_is_hinge(base, j) for j in base.joint_ids) else ""
-    return make_example(
+    example = make_example(
         name, build, nom, act, gains=all_gains, default_controller=controller, coordinates=base.joint_names,
         unit=unit, t1=t1, dt=dt, rtol=rtol, atol=atol, spread=spread_, gains_source=gains_from, section="MJCF",
         source=source or os.path.abspath(path), description=description or base.describe())
+    return dataclasses.replace(example, gains=DerivedGains(
+        {k: v for k, v in example.gains.items() if k not in derived}, derived), task=task_info, system=base)
+
+
+class DerivedGains(Mapping):
+    """Gains per controller, some derived from the model on first use (not when the file loads).
+
+    ``given``: controller -> gains; ``derived``: controller -> a function of no arguments returning
+    ``(gains, design)`` (:func:`matrix_smc_design`), called once, when that controller's gains are
+    first read; :meth:`design` returns the numbers behind them (``{}`` for given gains).
+    """
+
+    def __init__(self, given: Mapping[str, Mapping[str, float]], derived: Mapping[str, Callable[[], tuple]]):
+        self._given = {k: dict(v) for k, v in given.items()}
+        self._derived = dict(derived)
+        self._designs: dict[str, dict] = {}
+
+    def __getitem__(self, name: str) -> dict[str, float]:
+        if name not in self._given and name in self._derived:
+            gains, design = self._derived[name]()
+            self._given[name], self._designs[name] = dict(gains), dict(design)
+        return self._given[name]
+
+    def __iter__(self):
+        return iter([*self._given, *(k for k in self._derived if k not in self._given)])
+
+    def __len__(self) -> int:
+        return len(set(self._given) | set(self._derived))
+
+    def is_derived(self, name: str) -> bool:
+        """Whether ``name``'s gains are derived from the model (not given)."""
+        return name in self._derived
+
+    def design(self, name: str) -> dict:
+        """The numbers behind ``name``'s derived gains (computes them if needed); ``{}`` for given gains."""
+        if name in self._derived:
+            self[name]
+        return dict(self._designs.get(name, {}))
+
+    def __repr__(self) -> str:
+        pending = [k for k in self._derived if k not in self._given]
+        return f"DerivedGains({self._given!r}, pending={pending})"
 
 
 def _is_hinge(system: MjcfSystem, j: int) -> bool:
@@ -321,7 +386,14 @@ def _is_hinge(system: MjcfSystem, j: int) -> bool:
 
 
 def task_constraint(system: MjcfSystem, task: Mapping[str, Any] | None, q0) -> Constraint:
-    """A task-space requirement from a table (a study file's ``[task]``).
+    """A requirement from a table (a study file's ``[task]``); :func:`task_and_summary`'s constraint."""
+    return task_and_summary(system, task, q0)[0]
+
+
+def task_and_summary(system: MjcfSystem, task: Mapping[str, Any] | None, q0) -> tuple[Constraint, dict[str, Any]]:
+    """A requirement from a table (a study file's ``[task]``) and what it resolved to (for describe).
+
+    Task space (a point of the robot):
 
     * ``point``: site or body (default: :func:`~smcjax.systems.task_space.end_effector`);
     * ``kind = "circle"`` (default): ``radius`` (m), ``period`` (s, default 2), optional ``plane``
@@ -330,17 +402,36 @@ def task_constraint(system: MjcfSystem, task: Mapping[str, Any] | None, q0) -> C
       ``kind = "function"``: ``reference = "package.module:function"``, r(t) -> (3,);
     * ``axes``: "xyz", "xz", ... (default: from the rank of ∂p/∂q at q0, see ``default_circle``);
     * ``orientation = "hold"``: also keep the start orientation (3 more rows);
-    * ``alpha``, ``beta``: Eq. (10)'s gains (default 20, 100); ``kinematics``: "chain" or "mjx".
+
+    Joint space, ``kind = "joints"`` (q[joints] = q_r(t), one row per joint; ``joints`` default: all):
+
+    * a sinusoid per joint about q₀: ``amplitude`` (rad or m; a number or one per joint), ``period``
+      (s, default 2), ``phase`` (rad, default 0): q_r = q₀ + a (sin(2π t/T + φ) − sin φ);
+    * or a spline: ``times = [t0, ...]`` (increasing, from 0) and ``waypoints = [[q...], ...]`` (one row
+      per time, one value per joint): a clamped cubic spline (zero velocity at the ends);
+    * or ``reference = "package.module:function"``: q_r(t) -> (number of joints,), traceable by JAX.
+
+    Without ``[initial] qd0``, a joint reference starts on itself: q̇₀ = q̇_r(0) for its joints (at rest
+    for the others).  Both: ``alpha``, ``beta``: Eq. (10)'s gains (default 20, 100); ``kinematics``: "chain" or "mjx".
     """
     task = dict(task or {})
     bad = sorted(set(task) - set(_TASK_KEYS))
     if bad:
         raise ConfigError(f"[task]: unknown key(s) {', '.join(bad)}; allowed: {', '.join(_TASK_KEYS)}")
-    point = task.get("point") or end_effector(system)
     kind = task.get("kind", "circle")
+    if kind not in TASK_KINDS:
+        raise ConfigError(f"[task] kind must be one of {', '.join(TASK_KINDS)}; got {kind!r}")
+    alpha, beta = _positive(task, "alpha", 20.0), _positive(task, "beta", 100.0)
+    if kind == "joints":
+        return _joint_task(system, task, q0, alpha, beta)
+    wrong = sorted(set(task) & set(_JOINTS_ONLY))
+    if wrong:
+        raise ConfigError(f"[task] {', '.join(wrong)}: only for kind = \"joints\" (kind is {kind!r})")
+    point = task.get("point") or end_effector(system)
     pose = KinematicChain.of(system, point)
     p0, R0 = (np.asarray(x) for x in pose(q0))
     axes = task.get("axes")
+    summary: dict[str, Any] = {"kind": kind, "point": point}
     if kind == "circle":
         circle, default_axes = default_circle(system, point, q0, radius=task.get("radius"),
                                               period=float(task.get("period", 2.0)), plane=task.get("plane"))
@@ -348,24 +439,121 @@ def task_constraint(system: MjcfSystem, task: Mapping[str, Any] | None, q0) -> C
             circle = Circle(center=np.asarray(task["center"], dtype=float), radius=circle.radius,
                             period=circle.period, u=circle.u, v=circle.v)
         reference = circle
+        summary.update(radius=float(circle.radius), period=float(circle.period),
+                       center=np.asarray(circle.center).tolist(), plane=[np.asarray(circle.u).tolist(),
+                                                                         np.asarray(circle.v).tolist()])
     elif kind == "hold":
         reference = FixedPoint(np.asarray(task.get("target", p0), dtype=float))
         default_axes = "xyz"
-    elif kind == "function":
+        summary.update(target=np.asarray(reference.target).tolist())
+    else:
         if not isinstance(task.get("reference"), str) or not _MODULE_SPEC.match(task["reference"]):
             raise ConfigError("[task] kind = 'function' needs reference = 'package.module:function'")
         reference = _import_attribute(task["reference"])
         default_axes = "xyz"
-    else:
-        raise ConfigError(f"[task] kind must be one of circle, hold, function; got {kind!r}")
+        summary.update(reference=task["reference"])
     orientation = task.get("orientation")
     if orientation not in (None, "hold"):
         raise ConfigError(f"[task] orientation must be 'hold' (keep the start orientation) or absent, "
                           f"got {orientation!r}")
+    axes = default_axes if axes is None else axes
+    summary.update(axes=axes if isinstance(axes, str) else np.asarray(axes).tolist(),
+                   orientation=orientation or "free", alpha=alpha, beta=beta,
+                   kinematics=task.get("kinematics", "chain"))
     return task_space_constraint(
-        system, point, reference, axes=default_axes if axes is None else axes,
-        orientation=None if orientation is None else FixedRotation(R0), alpha=float(task.get("alpha", 20.0)),
-        beta=float(task.get("beta", 100.0)), kinematics=task.get("kinematics", "chain"))
+        system, point, reference, axes=axes,
+        orientation=None if orientation is None else FixedRotation(R0), alpha=alpha,
+        beta=beta, kinematics=task.get("kinematics", "chain")), summary
+
+
+def _positive(task: Mapping, key: str, default: float) -> float:
+    try:
+        value = float(task.get(key, default))
+    except (TypeError, ValueError):
+        raise ConfigError(f"[task] {key}: must be a number > 0, got {task.get(key)!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise ConfigError(f"[task] {key}: must be a finite number > 0, got {task.get(key)!r}")
+    return value
+
+
+def _per_joint(task: Mapping, key: str, default, m: int, names: Sequence[str], *, positive: bool = False):
+    value = task.get(key, default)
+    if value is None:
+        raise ConfigError(f"[task] kind = \"joints\" needs {key} (a number or one per joint: {', '.join(names)}), "
+                          "or times + waypoints (a spline), or reference = \"package.module:function\"")
+    try:
+        arr = np.broadcast_to(np.asarray(value, dtype=float), (m,)).copy()
+    except (TypeError, ValueError):
+        raise ConfigError(f"[task] {key}: a number or a list of {m} numbers (one per joint: {', '.join(names)}), "
+                          f"got {value!r}") from None
+    if not np.all(np.isfinite(arr)) or (positive and not np.all(arr > 0)):
+        raise ConfigError(f"[task] {key}: must be finite{' and > 0' if positive else ''}, got {value!r}")
+    return arr
+
+
+def _joint_task(system: MjcfSystem, task: Mapping, q0, alpha: float, beta: float):
+    """``kind = "joints"``: q[joints] follows a sinusoid, a spline or a function of t."""
+    wrong = sorted(set(task) & set(_POINT_ONLY))
+    if wrong:
+        raise ConfigError(f"[task] {', '.join(wrong)}: not for kind = \"joints\" (a joint-space reference); "
+                          f"its keys: {', '.join(_JOINTS_ONLY)}, period, reference, alpha, beta")
+    names = task.get("joints", list(system.joint_names))
+    if isinstance(names, str) or not all(isinstance(n, str) for n in names) or not names:
+        raise ConfigError(f"[task] joints: a list of joint names among {', '.join(system.joint_names)}, got {names!r}")
+    unknown = [n for n in names if n not in system.joint_names]
+    if unknown or len(set(names)) != len(names):
+        raise ConfigError(f"[task] joints: {', '.join(unknown) or 'a name given twice'}; allowed (each once): "
+                          f"{', '.join(system.joint_names)}")
+    index = [system.joint_names.index(n) for n in names]
+    m, q0_ = len(index), np.asarray(q0, dtype=float)[index]
+    summary: dict[str, Any] = {"kind": "joints", "joints": list(names), "alpha": alpha, "beta": beta}
+    forms = [k for k in ("waypoints", "reference", "amplitude") if k in task]
+    if len(forms) > 1:
+        raise ConfigError(f"[task] kind = \"joints\": give one of amplitude (sinusoid), times + waypoints (spline) "
+                          f"or reference (function of t), got {', '.join(forms)}")
+    if "waypoints" in task or "times" in task:
+        reference = _joint_spline(task, m, names)
+        summary.update(form="spline", times=np.asarray(reference.times).tolist(),
+                       waypoints=np.asarray(reference.values).tolist())
+    elif "reference" in task:
+        if not isinstance(task["reference"], str) or not _MODULE_SPEC.match(task["reference"]):
+            raise ConfigError("[task] reference: 'package.module:function', a function of t returning "
+                              f"{m} joint values")
+        reference = _import_attribute(task["reference"])
+        try:
+            shape = jax.eval_shape(reference, jnp.asarray(0.0)).shape
+        except Exception as err:  # noqa: BLE001 - a user's function: say what failed, with its message
+            raise ConfigError(f"[task] reference {task['reference']}: calling it with t = 0.0 failed ({err})") from None
+        if shape != (m,):
+            raise ConfigError(f"[task] reference {task['reference']}: returns shape {shape}, expected ({m},) "
+                              f"(one value per joint: {', '.join(names)})")
+        summary.update(form="function", reference=task["reference"])
+    else:
+        amplitude = _per_joint(task, "amplitude", None, m, names)
+        period = _per_joint(task, "period", 2.0, m, names, positive=True)
+        phase = _per_joint(task, "phase", 0.0, m, names)
+        reference = JointSinusoid(q0=q0_, amplitude=amplitude, period=period, phase=phase)
+        summary.update(form="sinusoid about q0", amplitude=amplitude.tolist(), period=period.tolist(),
+                       phase=phase.tolist())
+    summary["start_velocity"] = np.asarray(jax.jacfwd(reference)(jnp.asarray(0.0)), dtype=float).tolist()
+    return joint_space_constraint(reference, index, alpha=alpha, beta=beta), summary
+
+
+def _joint_spline(task: Mapping, m: int, names: Sequence[str]) -> JointSpline:
+    times, points = task.get("times"), task.get("waypoints")
+    if times is None or points is None:
+        raise ConfigError("[task] a joint spline needs both times = [t0, t1, ...] (s) and waypoints = [[...], ...]")
+    try:
+        t = np.asarray(times, dtype=float)
+        y = np.asarray(points, dtype=float)
+    except (TypeError, ValueError):
+        raise ConfigError("[task] times must be a list of numbers and waypoints a list of lists of numbers") from None
+    if t.ndim != 1 or t.size < 2 or not np.all(np.isfinite(t)) or not np.all(np.diff(t) > 0) or t[0] != 0:
+        raise ConfigError(f"[task] times: at least 2 finite, strictly increasing times starting at 0, got {times!r}")
+    if y.shape != (t.size, m) or not np.all(np.isfinite(y)):
+        raise ConfigError(f"[task] waypoints: {t.size} rows (one per time) of {m} finite values (one per joint: "
+                          f"{', '.join(names)}), got shape {y.shape}")
+    return JointSpline.through(t, y)
 
 
 def _import_attribute(spec: str):
@@ -379,31 +567,152 @@ def _import_attribute(spec: str):
     return obj
 
 
-MATRIX_SMC_GAINS_SOURCE = ("smcjax choice: λ_M = 1.5 λ_max(M_a(q0)) with masses and armature at the spread's "
-                           "upper bound (Eq. (41)); Γ = 2 max ‖δq̈(q0)‖∞ over the spread's two extreme draws "
-                           "(Eqs. (20)-(21)), at least 1; B = 10, K = 5, ε = 0.05, η = 0")
+#: Γ = GAMMA_MARGIN × the largest ‖δq̈‖∞ found along the nominal task over the spread's corners
+GAMMA_MARGIN: float = 1.5
+#: λ_M = LAMBDA_MARGIN × the largest λ_max(M_a) found along the nominal task over the spread's corners
+LAMBDA_MARGIN: float = 1.5
+#: at most this many corners of the spread's box are evaluated (all 2^d when 2^d <= it)
+CORNER_LIMIT: int = 64
+#: points of the nominal motion at which the corners are evaluated (t0 .. t1, evenly spaced)
+GAIN_SAMPLES: int = 41
+#: fixed RK4 steps of the nominal motion between two samples (doubled, up to 3 times, if it is not finite)
+GAIN_SUBSTEPS: int = 10
+#: the fixed gains of the default matrix SMC
+MATRIX_SMC_FIXED = {"b": 10.0, "k": 5.0, "eps": 0.05, "eta": 0.0}
+
+MATRIX_SMC_GAINS_SOURCE = (
+    f"smcjax choice: Γ = {GAMMA_MARGIN:g} × max ‖δq̈‖∞ (Eqs. (20)-(21)) and λ_M = {LAMBDA_MARGIN:g} × max "
+    f"λ_max(M_a) (Eq. (41)), both over {GAIN_SAMPLES} points of the nominal FECM motion t0..t1 (fixed-step RK4) "
+    f"and the spread's corners (all 2^d, or {CORNER_LIMIT} of them: the two uniform extremes, masses up/damping "
+    f"down and the reverse, then seeded random ones); Γ at least 1; B = 10, K = 5, ε = 0.05, η = 0")
 
 
-def matrix_smc_gains(build, nominal: Mapping[str, float], spread: Mapping[str, float]) -> dict[str, float]:
-    """Default matrix-SMC gains of an MJCF example (:data:`MATRIX_SMC_GAINS_SOURCE`)."""
-    up = {k: v * (1 + spread.get(k, 0.0)) for k, v in nominal.items()}
-    down = {k: v * (1 - spread.get(k, 0.0)) for k, v in nominal.items()}
-    heavy = {k: (up[k] if k.startswith(("mass:", "armature:")) else v) for k, v in nominal.items()}
-    problem = build(nominal, heavy)
-    q0, qd0, t0 = problem.q0, problem.qd0, problem.t0
-    lam = float(np.linalg.eigvalsh(np.asarray(problem.actual.mass_matrix(q0, t0))).max())
-    worst = max(float(_uncertainty_norm(build(nominal, draw), q0, qd0, t0)) for draw in (up, down))
-    gamma = max(1.0, float(f"{2.0 * worst:.2g}"))
-    return {"b": 10.0, "k": 5.0, "gamma": gamma, "eps": 0.05, "lambda_max": float(f"{1.5 * lam:.3g}"), "eta": 0.0}
+def spread_corners(nominal: Mapping[str, float], spread: Mapping[str, float],
+                   limit: int = CORNER_LIMIT) -> list[dict[str, float]]:
+    """Corners of the box nominal × (1 ± spread): all 2^d of them when 2^d <= ``limit``, else ``limit``
+    of them (all up, all down, masses/armature up with damping down and the reverse, then random sign
+    patterns from a fixed seed).  A parameter without spread keeps its nominal value."""
+    names = [k for k in nominal if spread.get(k, 0.0) != 0.0]
+    d = len(names)
+    if 2 ** d <= limit:
+        signs = [[(c >> i) & 1 for i in range(d)] for c in range(2 ** d)]
+    else:
+        heavy = [int(k.startswith(("mass:", "armature:"))) for k in names]
+        signs = [[1] * d, [0] * d, heavy, [1 - h for h in heavy]]
+        rng = np.random.default_rng(0)
+        while len(signs) < limit:
+            signs.append(rng.integers(0, 2, d).tolist())
+    out = []
+    for pattern in signs:
+        corner = dict(nominal)
+        for k, up in zip(names, pattern, strict=True):
+            corner[k] = nominal[k] * (1 + spread[k] if up else 1 - spread[k])
+        out.append(corner)
+    return out
 
 
-@eqx.filter_jit
-def _uncertainty_norm(problem: TrackingProblem, q, qd, t):
-    """‖δq̈‖∞ of Eq. (20) at (q, q̇, t) on the nominal path (q_c = q)."""
-    nom, act = problem.nominal, problem.actual
-    Qc = reference_control_force(nom, problem.constraint, q, qd, t)
-    dM_inv = act.inverse_mass_matrix(q, t) - nom.inverse_mass_matrix(q, t)
-    return jnp.max(jnp.abs(act.acceleration(q, qd, t) - nom.acceleration(q, qd, t) + dM_inv @ Qc))
+def matrix_smc_design(build, nominal: Mapping[str, float], spread: Mapping[str, float],
+                      t1: float = 1.0) -> tuple[dict[str, float], dict[str, Any]]:
+    """Default matrix-SMC gains of an MJCF example and how they were found (:data:`MATRIX_SMC_GAINS_SOURCE`).
+
+    Returns ``(gains, design)``; ``design`` holds the numbers behind Γ and λ_M (``max_uncertainty``,
+    ``max_mass_eigenvalue``, ``corners``, ``samples``, ``t1``, the margins).  One compiled call evaluates
+    the nominal motion and every corner (:func:`_design_data`); the run checks Γ again on its own
+    motion (Eq. (21), :func:`smcjax.closedloop.metrics.design_assumptions`).
+    """
+    corners = spread_corners(nominal, spread)
+    stacked = {k: np.asarray([c[k] for c in corners], dtype=float) for k in nominal}
+    nom = {k: np.asarray(v, dtype=float) for k, v in nominal.items()}
+    substeps, data = GAIN_SUBSTEPS, None
+    for _ in range(4):
+        data = [np.asarray(x) for x in _design_data(build, nom, stacked, float(t1), GAIN_SAMPLES, substeps)]
+        if np.all(np.isfinite(data[0])) and np.all(np.isfinite(data[1])):
+            break
+        substeps *= 2
+    worst, lam = data
+    if not (np.all(np.isfinite(worst)) and np.all(np.isfinite(lam))):
+        raise ConfigError("default matrix-SMC gains: the nominal motion or a corner of the spread is not finite "
+                          "along the task; give [controller.gains.matrix-smc] gamma and lambda_max in the study file")
+    gamma = max(1.0, float(f"{GAMMA_MARGIN * float(worst.max()):.2g}"))
+    lam_m = float(f"{LAMBDA_MARGIN * float(lam.max()):.3g}")
+    gains = {"b": MATRIX_SMC_FIXED["b"], "k": MATRIX_SMC_FIXED["k"], "gamma": gamma, "eps": MATRIX_SMC_FIXED["eps"],
+             "lambda_max": lam_m, "eta": MATRIX_SMC_FIXED["eta"]}
+    design = {"max_uncertainty": float(worst.max()), "max_mass_eigenvalue": float(lam.max()),
+              "worst_corner": {k: float(v) for k, v in corners[int(np.argmax(worst))].items()},
+              "corners": len(corners), "samples": GAIN_SAMPLES, "t1": float(t1), "gamma_margin": GAMMA_MARGIN,
+              "lambda_margin": LAMBDA_MARGIN, "rk4_steps": GAIN_SAMPLES * substeps}
+    return gains, design
+
+
+def matrix_smc_gains(build, nominal: Mapping[str, float], spread: Mapping[str, float],
+                     t1: float = 1.0) -> dict[str, float]:
+    """Default matrix-SMC gains of an MJCF example (:func:`matrix_smc_design`'s first value)."""
+    return matrix_smc_design(build, nominal, spread, t1)[0]
+
+
+def _design_data(build, nominal, corners, t1: float, samples: int, substeps: int):
+    """(max ‖δq̈‖∞ per corner, max λ_max(M_a) per corner) along the nominal FECM motion, one jitted call."""
+    return _design_data_jit(build, nominal, corners, jnp.asarray(t1), samples, jnp.asarray(substeps))
+
+
+@functools.partial(eqx.filter_jit, compiler_options=CHECK_COMPILER_OPTIONS)
+def _design_data_jit(build, nominal, corners, t1, samples, substeps):
+    nominal = {k: jnp.asarray(v) for k, v in nominal.items()}
+    problem = build(nominal, nominal)
+    nom, constraint = problem.nominal, problem.constraint
+    t0 = problem.t0
+    h = (t1 - t0) / ((samples - 1) * substeps)
+
+    def rate(t, y):  # the nominal FECM motion, Eq. (13); also returns a, M⁻¹, Q^c for Eq. (20)
+        q, qd = y
+        M, Q = nom.mass_matrix_and_forces(q, qd, t)
+        M_inv = nom.inverse_of_mass_matrix(M, q, t)
+        a = M_inv @ Q
+        A, b = constraint.matrices(q, qd, t)
+        Qc = constraint_force(M_inv, a, A, b)
+        return (qd, a + M_inv @ Qc), (a, M_inv, Qc)
+
+    coef = jnp.asarray([0.0, 0.5, 0.5, 1.0])
+    weight = jnp.asarray([1.0, 2.0, 2.0, 1.0]) / 6.0
+    zero_parts = jax.eval_shape(rate, problem.t0, (problem.q0, problem.qd0))[1]
+    zero_parts = jax.tree_util.tree_map(lambda x: jnp.zeros(x.shape, x.dtype), zero_parts)
+
+    def rk4(k, carry):  # one step as a loop over the four stages: the nominal dynamics are traced once
+        t, y, parts = carry
+
+        def stage(i, acc):
+            slope, total, parts = acc
+            yi = jax.tree_util.tree_map(lambda y_, s: y_ + coef[i] * h * s, y, slope)
+            ki, pi = rate(t + coef[i] * h, yi)
+            first = (i == 0) & (k == 0)  # at the sample point itself: keep a, M⁻¹, Q^c there
+            parts = jax.tree_util.tree_map(lambda new, old: jnp.where(first, new, old), pi, parts)
+            return ki, jax.tree_util.tree_map(lambda tot, s: tot + weight[i] * s, total, ki), parts
+
+        zero = jax.tree_util.tree_map(jnp.zeros_like, y)
+        _, total, parts = jax.lax.fori_loop(0, 4, stage, (zero, zero, parts))
+        return t + h, jax.tree_util.tree_map(lambda y_, s: y_ + h * s, y, total), parts
+
+    def sample(carry, _):
+        t, y = carry
+        t_next, y_next, parts = jax.lax.fori_loop(0, substeps, rk4, (t, y, zero_parts))
+        return (t_next, y_next), (t, y, parts)
+
+    start = (jnp.asarray(t0, dtype=problem.q0.dtype), (problem.q0, problem.qd0))
+    _, (ts, (qs, qds), (a_s, Minv_s, Qc_s)) = jax.lax.scan(sample, start, None, length=samples)
+
+    def corner(values):
+        act = build(nominal, values).actual
+
+        def at(t, q, qd, a, M_inv, Qc):
+            M_a, Q_a = act.mass_matrix_and_forces(q, qd, t)
+            Ma_inv = act.inverse_of_mass_matrix(M_a, q, t)
+            dqdd = (Ma_inv @ Q_a - a) + (Ma_inv - M_inv) @ Qc  # Eq. (20) on the nominal path (q_c = q)
+            return jnp.max(jnp.abs(dqdd)), jnp.linalg.eigvalsh(M_a)[-1]
+
+        du, lam = jax.vmap(at)(ts, qs, qds, a_s, Minv_s, Qc_s)
+        return jnp.max(du), jnp.max(lam)
+
+    return jax.vmap(corner)(corners)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -512,7 +821,9 @@ def resolved_examples() -> dict[str, PaperExample]:
     return {**PAPER_EXAMPLES, **_RESOLVED}
 
 
-__all__ = ["DEFAULT_MASS_ERROR", "DEFAULT_MJCF_SPREAD", "EXAMPLE_ATTRIBUTES", "MATRIX_SMC_GAINS_SOURCE",
-           "SystemExample", "check_example", "example_from_module", "expand_patterns", "load_study",
-           "make_example", "matrix_smc_gains", "mjcf_example", "package_file", "resolve_system",
-           "resolved_examples", "study_mjcf_path", "task_constraint"]
+__all__ = ["CORNER_LIMIT", "DEFAULT_MASS_ERROR", "DEFAULT_MJCF_SPREAD", "DerivedGains", "EXAMPLE_ATTRIBUTES",
+           "GAIN_SAMPLES", "GAMMA_MARGIN", "LAMBDA_MARGIN", "MATRIX_SMC_GAINS_SOURCE", "SystemExample",
+           "TASK_KINDS", "check_example", "example_from_module", "expand_patterns", "load_study", "make_example",
+           "matrix_smc_design", "matrix_smc_gains", "mjcf_example", "package_file", "resolve_system",
+           "resolved_examples", "spread_corners", "study_mjcf_path", "task_and_summary",
+           "task_constraint"]
