@@ -207,6 +207,7 @@ def simulate(
     save_ts: Float[ArrayLike, " k"] | None = None,
     max_steps: int | None = None,
     adjoint: diffrax.AbstractAdjoint | None = None,
+    implementation=None,
 ) -> SimulationResult:
     """Integrate nominal Eq. (13) and actual Eq. (16) together from ``problem.t0`` to ``t1``.
 
@@ -233,7 +234,15 @@ def simulate(
       the gain and the expected shape; ``diverged`` follows
       :func:`~smcjax.closedloop.divergence.check_divergence` (solver failure, NaN/inf, or max|e|
       beyond 100 system sizes), with ``status`` ``"diverged"`` when the solver itself succeeded.
+    * ``implementation``: a :class:`~smcjax.closedloop.implementation.Implementation` (sample
+      period, zero-order hold, delay, noise, actuator limits) runs the sampled-data loop of
+      :func:`~smcjax.closedloop.sampled.simulate_sampled` instead (``dt`` is then its largest
+      sub-step, ``solver`` an explicit method); ``None`` (default) is the continuous loop above.
     """
+    if implementation is not None:
+        return _simulate_implementation(problem, controller, implementation, t1=t1, dt=dt, solver=solver,
+                                        rtol=rtol, atol=atol, stepsize_controller=stepsize_controller,
+                                        save_ts=save_ts, max_steps=max_steps, adjoint=adjoint)
     controller.check_dimension(problem.n)
     fixed = rtol is None and (stepsize_controller is None
                               or isinstance(stepsize_controller, diffrax.ConstantStepSize))
@@ -242,6 +251,21 @@ def simulate(
     return _simulate(problem, controller, t1=t1, dt=dt, solver=solver, rtol=rtol, atol=atol,
                      stepsize_controller=stepsize_controller, save_ts=save_ts,
                      max_steps=max_steps, adjoint=adjoint)
+
+
+def _simulate_implementation(problem, controller, implementation, *, t1, dt, solver, rtol, atol,
+                             stepsize_controller, save_ts, max_steps, adjoint):
+    """``simulate(..., implementation=...)``: the sampled-data loop, refusing the continuous-only options."""
+    # sampled.py builds on this module (SimulationResult), so it is imported when first used
+    from smcjax.closedloop.sampled import simulate_sampled
+
+    given = [name for name, v in (("rtol", rtol), ("atol", atol), ("stepsize_controller", stepsize_controller),
+                                  ("save_ts", save_ts), ("max_steps", max_steps), ("adjoint", adjoint))
+             if v is not None]
+    if given:
+        raise ConfigError(f"simulate: {', '.join(given)} not supported with implementation= (the sampled loop "
+                          "integrates each sample period with fixed explicit sub-steps of at most dt)")
+    return simulate_sampled(problem, controller, implementation, t1=t1, dt=dt, solver=solver)
 
 
 @eqx.filter_jit
