@@ -10,12 +10,14 @@ import warnings
 import jax
 
 from smcjax._io import write_json
+from smcjax.cli.implementation_options import add_implementation_options, implementation_from_args, sub_step
 from smcjax.cli.options import add_problem_options, check_output_file, resolve_run_settings
 from smcjax.closedloop.divergence import describe_divergence
 from smcjax.closedloop.metrics import design_assumptions
 from smcjax.closedloop.settings import SolverSettings
 from smcjax.closedloop.simulate import simulate
 from smcjax.closedloop.stability import StepStabilityWarning
+from smcjax.errors import ConfigError
 
 
 def add_cli(subparsers) -> None:
@@ -26,6 +28,7 @@ def add_cli(subparsers) -> None:
                    help="cap on the solver's steps (default: t1/dt for a fixed step, 1e7 adaptive); a run "
                         "that reaches it is reported as diverged (status max_steps_reached)")
     p.add_argument("--json", metavar="PATH", default=None, help="write the metrics as JSON (checked before the run)")
+    add_implementation_options(p)
     p.set_defaults(func=run_command)
 
 
@@ -45,13 +48,22 @@ def run_command(args) -> int:
     (max‖δq̈‖∞ < Γ, Eq. (21); the mass bounds, Eqs. (29)/(41)) prints a warning naming it.
     """
     check_output_file(args.json, "--json")
+    implementation = implementation_from_args(args)
     s = resolve_run_settings(args)
     settings: SolverSettings = s["settings"]
+    if implementation is not None:
+        implementation.check_dimension(s["problem"].n)
+        if getattr(args, "max_steps", None) is not None:
+            raise ConfigError("--max-steps has no effect with --sample-period (the sampled loop's steps are fixed)")
+        kwargs = dict(t1=settings.t1, dt=sub_step(settings), solver=settings.diffrax_solver(),
+                      implementation=implementation)
+    else:
+        kwargs = settings.simulate_kwargs()
     t_start = time.perf_counter()
     with warnings.catch_warnings():
         if s.get("stability_forced"):  # --force: the guard has already printed its warning
             warnings.simplefilter("ignore", StepStabilityWarning)
-        result = jax.block_until_ready(simulate(s["problem"], s["controller"], **settings.simulate_kwargs()))
+        result = jax.block_until_ready(simulate(s["problem"], s["controller"], **kwargs))
     wall = time.perf_counter() - t_start
     metrics = result.metrics.to_dict()
     solver = {
@@ -80,8 +92,18 @@ def run_command(args) -> int:
         "divergence_reason": result.divergence_reason_name(),
         "assumptions": {a.name: {"equation": a.equation, "held": a.held, "detail": a.detail} for a in assumptions},
         "solver": solver,
+        "implementation": None if implementation is None else implementation.to_dict(),
     }
+    if implementation is not None:
+        out["saturation_fraction"] = [float(x) for x in result.saturation_fraction]
+        out["saturation_fraction_any"] = float(result.saturation_fraction_any)
+        solver["samples"] = int(result.num_samples)
+        solver["sub_step"] = kwargs["dt"]
     _print_summary(ex, s["controller_name"], settings, solver, metrics, wall)
+    if implementation is not None:
+        im = implementation.to_dict()
+        print(f"  sampled: Ts={im['sample_period']:g} s  delay={im['delay']:g} s  samples={solver['samples']}  "
+              f"saturated={out['saturation_fraction_any']:.3%} of the samples")
     if diverged:
         why = describe_divergence(s["problem"], result.metrics, result.divergence_reason, solver["status"])
         print(f"  DIVERGED: {why}; the metrics above are not a result", file=sys.stderr)

@@ -230,7 +230,8 @@ def sampled_core(problem: TrackingProblem, controller: Controller, impl: Impleme
             F = hist[0] + jnp.clip(F - hist[0], -step, step)
         if f_max is not None:
             F = jnp.clip(F, -f_max, f_max)
-        sat = F != F_cmd
+        # saturated: the applied force differs from the commanded one (NaN compares False)
+        sat = jnp.abs(F - F_cmd) > 0 if (r_max is not None or f_max is not None) else jnp.zeros((n,), bool)
         dI = Ts_a * e
         dz = Ts_a * z_dot
         if impl.anti_windup == "conditional":
