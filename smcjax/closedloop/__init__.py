@@ -5,7 +5,10 @@ from smcjax.closedloop.divergence import DIVERGENCE_REASONS as DIVERGENCE_REASON
 from smcjax.closedloop.divergence import Divergence as Divergence
 from smcjax.closedloop.divergence import check_divergence as check_divergence
 from smcjax.closedloop.metrics import METRIC_INFO as METRIC_INFO
+from smcjax.closedloop.implementation import Implementation as Implementation
 from smcjax.closedloop.metrics import Metrics as Metrics
+from smcjax.closedloop.sampled import SampledSimulationResult as SampledSimulationResult
+from smcjax.closedloop.sampled import simulate_sampled as simulate_sampled
 from smcjax.closedloop.settings import SolverSettings as SolverSettings
 from smcjax.closedloop.signals import ClosedLoopState as ClosedLoopState
 from smcjax.closedloop.signals import Signals as Signals

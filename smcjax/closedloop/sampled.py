@@ -36,6 +36,9 @@ and ``jax.grad`` (F_k is smooth in the gains away from the switching surfaces of
 from __future__ import annotations
 
 import math
+import sys
+
+from typing import NamedTuple
 
 import equinox as eqx
 import jax
@@ -162,6 +165,61 @@ def _integrate(problem, tab: Tableau, n_sub: int, ta, length, dyn, mon, F):
     return dyn, mon
 
 
+class _Spec(NamedTuple):
+    """The per-coordinate (n,) vectors of an :class:`Implementation` (``None``: off)."""
+
+    sig_q: Array | None
+    sig_qd: Array | None
+    quant: Array | None
+    velocity: str
+    f_max: Array | None
+    r_max: Array | None
+
+
+def _measure(spec: _Spec, base_key, k, qc, qcd, qm_prev, Ts):
+    """Step 1: the measured (q_c,k, q̇_c,k): noise keyed by (seed, draw, k), quantisation, and
+    q̇_c,k measured or the backward difference of the measured positions (k = 0: q̇_c(t0))."""
+    n = qc.shape[0]
+    if spec.sig_q is not None or spec.sig_qd is not None:
+        kq, kqd = jax.random.split(jax.random.fold_in(base_key, k.astype(jnp.uint32)))
+    qm = qc if spec.sig_q is None else qc + spec.sig_q * jax.random.normal(kq, (n,), qc.dtype)
+    if spec.quant is not None:
+        qm = spec.quant * jnp.round(qm / spec.quant)
+    if spec.velocity == "difference":
+        return qm, jnp.where(k == 0, qcd, (qm - qm_prev) / Ts)
+    return qm, qcd if spec.sig_qd is None else qcd + spec.sig_qd * jax.random.normal(kqd, (n,), qc.dtype)
+
+
+def _command(controller, anti_windup, spec: _Spec, e, e_dot, I, z, M, M_inv, Qc, F_prev, Ts):
+    """Steps 3-4: u_k (the controller's law with I_k for ∫e), F_k = Q^c + M u_k (Eq. (16)), the
+    rate limit and clip, the saturated coordinates and the increments (ΔI, Δz) = Ts·(e_k, ż_k),
+    frozen by conditional anti-windup where saturated and pushing further into saturation."""
+    n = e.shape[0]
+
+    def force_of(I_, z_):
+        u_, zd_ = controller(e, e_dot, I_, M, M_inv, z_)
+        return Qc + M @ u_, (u_, zd_)
+
+    F_cmd, (u, z_dot) = force_of(I, z)
+    F = F_cmd
+    if spec.r_max is not None:
+        F = F_prev + jnp.clip(F - F_prev, -spec.r_max * Ts, spec.r_max * Ts)
+    if spec.f_max is not None:
+        F = jnp.clip(F, -spec.f_max, spec.f_max)
+    # saturated: the applied force differs from the commanded one (NaN compares False)
+    limited = spec.r_max is not None or spec.f_max is not None
+    sat = jnp.abs(F - F_cmd) > 0 if limited else jnp.zeros((n,), bool)
+    dI, dz = Ts * e, Ts * z_dot
+    if anti_windup == "conditional":
+        over = F_cmd - F  # > 0: commanded beyond the upper limit, < 0: below the lower one
+        _, dF_I = jax.jvp(lambda I_: force_of(I_, z)[0], (I,), (dI,))
+        dI = jnp.where(sat & (dF_I * over > 0), 0.0, dI)
+        if z.shape == (n,):
+            _, dF_z = jax.jvp(lambda z_: force_of(I, z_)[0], (z,), (dz,))
+            dz = jnp.where(sat & (dF_z * over > 0), 0.0, dz)
+    return u, F, sat, dI, dz
+
+
 def sampled_core(problem: TrackingProblem, controller: Controller, impl: Implementation, draw_index,
                  *, t1: float, dt: float | None, tab: Tableau) -> SampledSimulationResult:
     """One sampled-data closed loop from ``problem.t0`` to ``t1`` (pure JAX; see the module docstring).
@@ -178,12 +236,11 @@ def sampled_core(problem: TrackingProblem, controller: Controller, impl: Impleme
     qc0, qcd0 = (v.astype(dtype) for v in problem.actual_initial_state())
     zeros = jnp.zeros(n, dtype)
     z0 = controller.init_state(n).astype(dtype)
-    sig_q = impl.per_coordinate("noise_q", n, dtype)
-    sig_qd = impl.per_coordinate("noise_qd", n, dtype) if impl.velocity == "measured" else None
-    quant = impl.per_coordinate("quantization", n, dtype)
-    f_max = impl.per_coordinate("force_limit", n, dtype)
-    r_max = impl.per_coordinate("rate_limit", n, dtype)
-    noisy = sig_q is not None or sig_qd is not None
+    spec = _Spec(sig_q=impl.per_coordinate("noise_q", n, dtype),
+                 sig_qd=impl.per_coordinate("noise_qd", n, dtype) if impl.velocity == "measured" else None,
+                 quant=impl.per_coordinate("quantization", n, dtype), velocity=impl.velocity,
+                 f_max=impl.per_coordinate("force_limit", n, dtype),
+                 r_max=impl.per_coordinate("rate_limit", n, dtype))
     base_key = jax.random.fold_in(jax.random.PRNGKey(impl.seed), jnp.asarray(draw_index, jnp.uint32))
 
     # F_{-1} = Q^c(t0) (u = 0): what the actuator holds before the first command acts
@@ -199,9 +256,6 @@ def sampled_core(problem: TrackingProblem, controller: Controller, impl: Impleme
     else:
         m_int, frac = impl.delay_slots, None
 
-    def control_force(u, M, Qc):
-        return Qc + M @ u
-
     def period(carry, k):
         dyn, I, z, cost, hist, qm_prev, mon, sat_n, sat_any = carry
         q, qd, qc, qcd, _ = dyn
@@ -209,42 +263,12 @@ def sampled_core(problem: TrackingProblem, controller: Controller, impl: Impleme
         tk = t0 + kf * Ts_a
         tend = jnp.minimum(t0 + (kf + 1) * Ts_a, jnp.asarray(t1, dtype))
         length = tend - tk
-        # 1. measurement
-        if noisy:
-            kq, kqd = jax.random.split(jax.random.fold_in(base_key, k.astype(jnp.uint32)))
-        qm = qc if sig_q is None else qc + sig_q * jax.random.normal(kq, (n,), dtype)
-        if quant is not None:
-            qm = quant * jnp.round(qm / quant)
-        if impl.velocity == "difference":
-            qdm = jnp.where(k == 0, qcd, (qm - qm_prev) / Ts_a)
-        else:
-            qdm = qcd if sig_qd is None else qcd + sig_qd * jax.random.normal(kqd, (n,), dtype)
+        qm, qdm = _measure(spec, base_key, k, qc, qcd, qm_prev, Ts_a)
         # 2.-4. error, law, force (Eqs. (17), (16), (8))
         M, M_inv, _, Qc = _nominal_reference(problem, q, qd, tk)
         e, e_dot = qm - q, qdm - qd
-        u, z_dot = controller(e, e_dot, I, M, M_inv, z)
-        F_cmd = control_force(u, M, Qc)
-        F = F_cmd
-        if r_max is not None:
-            step = r_max * Ts_a
-            F = hist[0] + jnp.clip(F - hist[0], -step, step)
-        if f_max is not None:
-            F = jnp.clip(F, -f_max, f_max)
-        # saturated: the applied force differs from the commanded one (NaN compares False)
-        sat = jnp.abs(F - F_cmd) > 0 if (r_max is not None or f_max is not None) else jnp.zeros((n,), bool)
-        dI = Ts_a * e
-        dz = Ts_a * z_dot
-        if impl.anti_windup == "conditional":
-            over = F_cmd - F  # > 0: commanded beyond the upper limit
-
-            def force_of(I_, z_):
-                return control_force(controller(e, e_dot, I_, M, M_inv, z_)[0], M, Qc)
-
-            _, dF_I = jax.jvp(lambda I_: force_of(I_, z), (I,), (dI,))
-            dI = jnp.where(sat & (dF_I * over > 0), 0.0, dI)
-            if z.shape == (n,):
-                _, dF_z = jax.jvp(lambda z_: force_of(I, z_), (z,), (dz,))
-                dz = jnp.where(sat & (dF_z * over > 0), 0.0, dz)
+        u, F, sat, dI, dz = _command(controller, impl.anti_windup, spec, e, e_dot, I, z, M, M_inv, Qc, hist[0],
+                                     Ts_a)
         I1, z1 = I + dI, z + dz
         cost1 = cost + length * jnp.abs(u)
         mon = eqx.tree_at(
@@ -313,3 +337,8 @@ def simulate_sampled(problem: TrackingProblem, controller: Controller, implement
 
 __all__ = ["SampledSimulationResult", "check_sampled_inputs", "held_rhs", "sample_counts", "sampled_core",
            "simulate_sampled"]
+
+
+# simulate(..., implementation=...) routes here (the package re-exports the function ``simulate``
+# under the module's name, so the module is looked up in sys.modules)
+sys.modules[SimulationResult.__module__]._SAMPLED_LOOP = simulate_sampled

@@ -253,19 +253,24 @@ def simulate(
                      max_steps=max_steps, adjoint=adjoint)
 
 
+#: the sampled-data loop :func:`smcjax.closedloop.sampled.simulate_sampled`, registered by that module
+#: (which builds on :class:`SimulationResult` here, so this module cannot import it); the package
+#: ``smcjax.closedloop`` imports it, so it is always set once ``simulate`` can be imported
+_SAMPLED_LOOP = None
+
+
 def _simulate_implementation(problem, controller, implementation, *, t1, dt, solver, rtol, atol,
                              stepsize_controller, save_ts, max_steps, adjoint):
     """``simulate(..., implementation=...)``: the sampled-data loop, refusing the continuous-only options."""
-    # sampled.py builds on this module (SimulationResult), so it is imported when first used
-    from smcjax.closedloop.sampled import simulate_sampled
-
     given = [name for name, v in (("rtol", rtol), ("atol", atol), ("stepsize_controller", stepsize_controller),
                                   ("save_ts", save_ts), ("max_steps", max_steps), ("adjoint", adjoint))
              if v is not None]
     if given:
         raise ConfigError(f"simulate: {', '.join(given)} not supported with implementation= (the sampled loop "
                           "integrates each sample period with fixed explicit sub-steps of at most dt)")
-    return simulate_sampled(problem, controller, implementation, t1=t1, dt=dt, solver=solver)
+    if _SAMPLED_LOOP is None:  # only if this module was loaded without its package
+        raise ConfigError("simulate: the sampled-data loop (smcjax.closedloop.sampled) is not loaded")
+    return _SAMPLED_LOOP(problem, controller, implementation, t1=t1, dt=dt, solver=solver)
 
 
 @eqx.filter_jit
