@@ -15,11 +15,11 @@ from collections.abc import Sequence
 
 import jax
 
-from smcjax.cli import merge, reproduce, run, sweep, tune, worst_case
+from smcjax.cli import merge, reproduce, run, sample_rate, sweep, tune, worst_case
 from smcjax.errors import SmcjaxError
 
 #: the subcommand modules, in the order of ``smcjax --help``
-SUBCOMMANDS = (run, sweep, merge, reproduce, tune, worst_case)
+SUBCOMMANDS = (run, sweep, merge, reproduce, tune, worst_case, sample_rate)
 
 
 def build_parser() -> argparse.ArgumentParser:

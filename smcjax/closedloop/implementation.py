@@ -213,6 +213,15 @@ class Implementation(eqx.Module):
             return jnp.concatenate([v, jnp.zeros((n - v.shape[0],), dtype)])
         return v
 
+    def with_sample_period(self, sample_period: float) -> Implementation:
+        """The same implementation at another sample period (concrete fields only; the delay
+        history is re-sized for the new period)."""
+        noise = {k: v for k, v in (("q", self.noise_q), ("qd", self.noise_qd)) if v is not None}
+        return Implementation(sample_period, delay=self.delay, noise=noise or None, seed=self.seed,
+                              velocity=self.velocity, quantization=self.quantization,
+                              force_limit=self.force_limit, rate_limit=self.rate_limit,
+                              anti_windup=self.anti_windup)
+
     def to_dict(self) -> dict:
         """Plain Python values for JSON outputs (concrete values only)."""
         def plain(v):
