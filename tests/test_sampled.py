@@ -265,3 +265,20 @@ def test_cli_sample_rate_writes_json_and_figure(tmp_path):
         assert 0.0 <= lo <= rec["fraction"] <= hi <= 1.0
     assert d["criterion"]["factor"] == 2.0
     assert (tmp_path / "sample_rate.png").stat().st_size > 1000
+
+
+def test_batched_fractional_delay_matches_single_runs():
+    """A delay drawn per draw (traced, so the history is sized by max_delay): each lane equals its own run."""
+    import equinox as eqx
+
+    delays = jnp.array([0.0, 2e-4, 7e-4])
+    ims = eqx.filter_vmap(lambda d: Implementation(TS, delay=d, max_delay=1e-3))(delays)
+    params = {"m": jnp.array([6.0, 6.0, 6.0])}
+    b = simulate_sampled_batch_from_params(BUILD, params, PID, ims, t1=T1, dt=DT, batch_implementation=True)
+    for i, d in enumerate(np.asarray(delays)):
+        one = simulate_sampled(EX.problem(), PID, Implementation(TS, delay=float(d), max_delay=1e-3), t1=T1, dt=DT,
+                               draw_index=i)
+        np.testing.assert_allclose(np.asarray(b.metrics.max_abs_error[i]), np.asarray(one.metrics.max_abs_error),
+                                   rtol=1e-9)
+    # a longer delay gives a larger error (measured monotone)
+    assert np.all(np.diff(np.max(np.asarray(b.metrics.max_abs_error), axis=1)) > 0)
