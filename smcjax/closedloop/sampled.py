@@ -27,7 +27,9 @@ states); ∫e_i² dt integrated; ΔE_i = ∫|u_i| dt of the held u (Eq. (58): Σ
 = Ts·Σ_k |u_k,i|); max|u_i| and the total variation Σ_k |u_k,i − u_{k−1},i| over the samples; plus
 the fraction of samples saturated (per coordinate and any coordinate).  ``final_state.e_int`` is
 the discrete integral I_K, ``final_state.ctrl`` z_K.  Divergence:
-:func:`~smcjax.closedloop.divergence.check_divergence`.
+:func:`~smcjax.closedloop.divergence.check_divergence`; a run stops advancing after the sample period
+in which its max|e_i| left the divergence bound (100 system sizes), so it ends finite with the reason
+``error_bound`` (its saturation counters freeze too).
 
 Pure JAX: :func:`sampled_core` works under ``jax.vmap`` (the draw index selects the noise stream)
 and ``jax.grad`` (F_k is smooth in the gains away from the switching surfaces of the laws).
@@ -45,7 +47,7 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array
 
-from smcjax.closedloop.divergence import check_divergence
+from smcjax.closedloop.divergence import check_divergence, error_bound
 from smcjax.closedloop.implementation import Implementation
 from smcjax.closedloop.metrics import Metrics
 from smcjax.closedloop.signals import ClosedLoopState, Monitors
@@ -285,8 +287,13 @@ def sampled_core(problem: TrackingProblem, controller: Controller, impl: Impleme
             dyn, mon = _integrate(problem, tab, n_sub, tk, length, dyn, mon, hist[m_int])
         sat_n = sat_n + sat.astype(dtype)
         sat_any = sat_any + jnp.any(sat).astype(dtype)
-        return (dyn, I1, z1, cost1, hist, qm, mon, sat_n, sat_any), None
+        new = (dyn, I1, z1, cost1, hist, qm, mon, sat_n, sat_any)
+        # a run whose error has left the divergence bound stays where it was (finite, flagged with the
+        # reason error_bound) instead of overflowing to NaN
+        alive = jnp.all(carry[6].max_abs_error <= bound)
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(alive, a, b), new, carry), None
 
+    bound = error_bound(problem)
     carry0 = ((q0, qd0, qc0, qcd0, zeros), zeros, z0, zeros, hist0, qc0, mon0, zeros, jnp.zeros((), dtype))
     carry, _ = jax.lax.scan(period, carry0, jnp.arange(K))
     (q, qd, qc, qcd, ise), I, z, cost, _, _, mon, sat_n, sat_any = carry
