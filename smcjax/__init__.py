@@ -8,6 +8,7 @@ configuration; enable float64 yourself with ``jax.config.update("jax_enable_x64"
 from smcjax._version import __version__ as __version__
 from smcjax.batch import example_builder as example_builder
 from smcjax.batch import simulate_batch as simulate_batch
+from smcjax.closedloop.implementation import Implementation as Implementation
 from smcjax.closedloop.metrics import METRIC_INFO as METRIC_INFO
 from smcjax.closedloop.metrics import Metrics as Metrics
 from smcjax.closedloop.signals import ClosedLoopState as ClosedLoopState
@@ -15,6 +16,8 @@ from smcjax.closedloop.signals import closed_loop_signals as closed_loop_signals
 from smcjax.closedloop.simulate import STATUS_NAMES as STATUS_NAMES
 from smcjax.closedloop.simulate import SimulationResult as SimulationResult
 from smcjax.closedloop.simulate import Trajectory as Trajectory
+from smcjax.closedloop.sampled import SampledSimulationResult as SampledSimulationResult
+from smcjax.closedloop.sampled import simulate_sampled as simulate_sampled
 from smcjax.closedloop.simulate import simulate as simulate
 from smcjax.control.controllers import CONTROLLERS as CONTROLLERS
 from smcjax.control.controllers import PID as PID

@@ -20,3 +20,4 @@ from smcjax.batch.dispatch import plan_gradients as plan_gradients
 from smcjax.batch.dispatch import simulate_batch as simulate_batch
 from smcjax.batch.fixed_step import build_batch as build_batch
 from smcjax.batch.fixed_step import simulate_fixed_step_batch as simulate_fixed_step_batch
+from smcjax.batch.sampled import simulate_sampled_batch_from_params as simulate_sampled_batch_from_params

@@ -103,7 +103,8 @@ def run_command(args) -> int:
     if implementation is not None:
         im = implementation.to_dict()
         print(f"  sampled: Ts={im['sample_period']:g} s  delay={im['delay']:g} s  samples={solver['samples']}  "
-              f"saturated={out['saturation_fraction_any']:.3%} of the samples")
+              f"saturated={out['saturation_fraction_any']:.3%} of the samples  (zero-order hold; each period "
+              f"integrated with {settings.solver} sub-steps <= {kwargs['dt']:g} s, not the set-up above)")
     if diverged:
         why = describe_divergence(s["problem"], result.metrics, result.divergence_reason, solver["status"])
         print(f"  DIVERGED: {why}; the metrics above are not a result", file=sys.stderr)
