@@ -68,7 +68,9 @@ def _check_array(name, value, predicate, allowed, *, optional=True):
         if optional:
             return None
         _fail(name, value, allowed)
-    arr = value if not is_concrete(value) else jnp.asarray(np.asarray(value, dtype=float))
+    # concrete values stay float64 NumPy arrays (exact in to_dict and in the delay's slot count,
+    # whatever jax_enable_x64 says); they become JAX arrays of the working precision where used
+    arr = value if not is_concrete(value) else np.asarray(value, dtype=float)
     if jnp.ndim(arr) > 1:
         raise ConfigError(f"Implementation: '{name}' must be a scalar or a per-coordinate vector, "
                           f"got shape {jnp.shape(arr)}")
