@@ -22,8 +22,11 @@ from smcjax.errors import SmcjaxError as SmcjaxError
 if TYPE_CHECKING:  # the explicit re-exports; at run time they load on first access (__getattr__ below)
     from smcjax.batch import example_builder as example_builder
     from smcjax.batch import simulate_batch as simulate_batch
+    from smcjax.closedloop.implementation import Implementation as Implementation
     from smcjax.closedloop.metrics import METRIC_INFO as METRIC_INFO
     from smcjax.closedloop.metrics import Metrics as Metrics
+    from smcjax.closedloop.sampled import SampledSimulationResult as SampledSimulationResult
+    from smcjax.closedloop.sampled import simulate_sampled as simulate_sampled
     from smcjax.closedloop.signals import ClosedLoopState as ClosedLoopState
     from smcjax.closedloop.signals import closed_loop_signals as closed_loop_signals
     from smcjax.closedloop.simulate import STATUS_NAMES as STATUS_NAMES
@@ -65,6 +68,9 @@ if TYPE_CHECKING:  # the explicit re-exports; at run time they load on first acc
 _LAZY: dict[str, str] = {
     "example_builder": "smcjax.batch",
     "simulate_batch": "smcjax.batch",
+    "Implementation": "smcjax.closedloop.implementation",
+    "SampledSimulationResult": "smcjax.closedloop.sampled",
+    "simulate_sampled": "smcjax.closedloop.sampled",
     "METRIC_INFO": "smcjax.closedloop.metrics",
     "Metrics": "smcjax.closedloop.metrics",
     "ClosedLoopState": "smcjax.closedloop.signals",

@@ -29,3 +29,4 @@ from smcjax.batch.engine import differentiated as differentiated
 from smcjax.batch.engine import select_engine as select_engine
 from smcjax.batch.fixed_step import build_batch as build_batch
 from smcjax.batch.fixed_step import simulate_fixed_step_batch as simulate_fixed_step_batch
+from smcjax.batch.sampled import simulate_sampled_batch_from_params as simulate_sampled_batch_from_params

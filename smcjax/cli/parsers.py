@@ -25,6 +25,14 @@ LOSS_TERM_NAMES = ("ise", "max_error", "effort", "chattering")
 #: smcjax.studies.worst_case_search.WORST_CASE_METRICS
 WORST_CASE_METRIC_NAMES = ("max_abs_error", "control_cost", "max_abs_control", "max_uncertainty_inf_norm")
 
+#: smcjax.closedloop.implementation.VELOCITY_MODES and ANTI_WINDUP_MODES
+VELOCITY_NAMES = ("measured", "difference")
+ANTI_WINDUP_NAMES = ("none", "conditional")
+#: smcjax.studies.sample_rate DEFAULT_FACTOR, DEFAULT_RTOL; draws of a sample-rate search with --spread only
+SAMPLE_RATE_FACTOR = 2.0
+SAMPLE_RATE_RTOL = 0.02
+SAMPLE_RATE_DRAWS = 16
+
 SYSTEM_HELP = (f"a paper system ({', '.join(PAPER_SYSTEMS)}), an MJCF file (.xml), package:path/model.xml, "
                "a study file (.toml) or package.module:attribute (README: Your own robot); "
                "'smcjax describe SYSTEM' lists its joints, parameters, task and default gains")
@@ -71,6 +79,33 @@ def add_problem_options(p: argparse.ArgumentParser, *, with_controller: bool = T
                         "outside the solver's stability region (smcjax.closedloop.stability)")
 
 
+def add_implementation_options(p: argparse.ArgumentParser) -> None:
+    """Add the digital-implementation options to ``p`` (one argument group)."""
+    g = p.add_argument_group("digital implementation (sampled-data control, issue 21)")
+    g.add_argument("--sample-period", type=float, default=None, metavar="TS",
+                   help="sample the controller every TS s with a zero-order hold (default: continuous); "
+                        "--dt is then the largest integration sub-step inside a period")
+    g.add_argument("--delay", type=float, default=None, metavar="TAU",
+                   help="computation delay in s: F_k acts from t_k + TAU (default 0; one sample = TS)")
+    g.add_argument("--noise", action="append", default=[], metavar="KEY=SIGMA",
+                   help="Gaussian measurement noise σ on the sampled actual state: KEY q, qd, q[i] or qd[i] "
+                        "(coordinate units); repeatable")
+    g.add_argument("--noise-seed", type=int, default=None, metavar="SEED",
+                   help="seed of the measurement noise (default 0); with the draw and sample index it keys "
+                        "a counter-based PRNG")
+    g.add_argument("--velocity", choices=VELOCITY_NAMES, default=None,
+                   help="measured q̇_c (default) or the backward difference of the measured positions")
+    g.add_argument("--quantization", type=float, default=None, metavar="DELTA",
+                   help="round the measured positions to multiples of DELTA (encoder resolution)")
+    g.add_argument("--force-limit", default=None, metavar="F[,F,...]",
+                   help="clip each coordinate of the force F_k to ±F (one value, or one per coordinate)")
+    g.add_argument("--rate-limit", default=None, metavar="R[,R,...]",
+                   help="bound |F_k - F_{k-1}| by R·TS (force units per s; one value or one per coordinate)")
+    g.add_argument("--anti-windup", choices=ANTI_WINDUP_NAMES, default=None,
+                   help="conditional: freeze the integral of a saturated coordinate while the error pushes "
+                        "further into saturation (default none)")
+
+
 def add_run(subparsers) -> None:
     """``smcjax run``: its parser and options."""
     p = subparsers.add_parser(
@@ -86,6 +121,7 @@ def add_run(subparsers) -> None:
                    help="cap on the solver's steps (default: t1/dt for a fixed step, 1e7 adaptive); a run "
                         "that reaches it is reported as diverged (status max_steps_reached)")
     p.add_argument("--json", metavar="PATH", default=None, help="write the metrics as JSON (checked before the run)")
+    add_implementation_options(p)
     p.set_defaults(func=Lazy("smcjax.cli.run", "run_command"))
 
 
@@ -280,8 +316,34 @@ def add_describe(subparsers) -> None:
     p.set_defaults(func=Lazy("smcjax.cli.describe", "describe_command"))
 
 
+def add_sample_rate(subparsers) -> None:
+    """``smcjax sample-rate``: its parser and options."""
+    p = subparsers.add_parser(
+        "sample-rate", help="the largest sample period at which the controller still works (sampled-data control)",
+        description="Bisection, batched over the draws, for the largest sample period Ts at which every draw "
+                    "stays finite and within --factor of its continuous max|e| (zero-order hold; the other "
+                    "implementation options apply at every tried Ts; --sample-period is the first Ts tried). "
+                    "Without --spread/--draws: the paper's single actual draw (--actual). Writes "
+                    "sample_rate.json and sample_rate.png into --out.")
+    add_problem_options(p)
+    p.add_argument("--spread", action="append", metavar="NAME=FRACTION", default=[],
+                   help="relative spread of an actual parameter around the nominal value (default with --draws: "
+                        "the system's default spread)")
+    p.add_argument("--dist", choices=DISTRIBUTION_NAMES, default="uniform", help="distribution of the draws")
+    p.add_argument("--draws", type=int, default=None, metavar="N",
+                   help=f"number of draws (default {SAMPLE_RATE_DRAWS} with --spread, else the paper's one draw)")
+    p.add_argument("--seed", type=int, default=0, help="seed of the draws (default 0)")
+    p.add_argument("--factor", type=float, default=SAMPLE_RATE_FACTOR,
+                   help=f"pass: max|e_i| <= FACTOR x the continuous max|e_i| (default {SAMPLE_RATE_FACTOR:g})")
+    p.add_argument("--bisection-rtol", dest="bisection_rtol", type=float, default=SAMPLE_RATE_RTOL,
+                   help=f"stop when the bracket is narrower than this relative width (default {SAMPLE_RATE_RTOL:g})")
+    p.add_argument("--out", default=None, metavar="DIR", help="write sample_rate.json and sample_rate.png here")
+    add_implementation_options(p)
+    p.set_defaults(func=Lazy("smcjax.cli.sample_rate", "sample_rate_command"))
+
+
 #: the subcommands, in the order of ``smcjax --help``
-SUBCOMMANDS = (add_run, add_sweep, add_merge, add_reproduce, add_tune, add_worst_case, add_describe)
+SUBCOMMANDS = (add_run, add_sweep, add_merge, add_reproduce, add_tune, add_worst_case, add_sample_rate, add_describe)
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -297,6 +359,7 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-__all__ = ["ACTUAL_HELP", "CONTROLLER_NAMES", "DISTRIBUTION_NAMES", "LOSS_TERM_NAMES", "Lazy", "PAPER_SYSTEMS",
-           "SOLVER_NAMES", "SUBCOMMANDS", "SYSTEM_HELP", "WORST_CASE_METRIC_NAMES", "add_problem_options",
-           "build_parser"]
+__all__ = ["ACTUAL_HELP", "ANTI_WINDUP_NAMES", "CONTROLLER_NAMES", "DISTRIBUTION_NAMES", "LOSS_TERM_NAMES",
+           "Lazy", "PAPER_SYSTEMS", "SAMPLE_RATE_DRAWS", "SAMPLE_RATE_FACTOR", "SAMPLE_RATE_RTOL", "SOLVER_NAMES",
+           "SUBCOMMANDS", "SYSTEM_HELP", "VELOCITY_NAMES", "WORST_CASE_METRIC_NAMES",
+           "add_implementation_options", "add_problem_options", "add_sample_rate", "build_parser"]

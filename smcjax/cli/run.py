@@ -20,12 +20,14 @@ import jax
 import numpy as np
 
 from smcjax._io import write_json
+from smcjax.cli.implementation_options import implementation_from_args, sub_step
 from smcjax.cli.options import check_output_file, resolve_run_settings
 from smcjax.closedloop.divergence import describe_divergence
 from smcjax.closedloop.metrics import design_assumptions
 from smcjax.closedloop.settings import SolverSettings
 from smcjax.closedloop.simulate import simulate
 from smcjax.closedloop.stability import StepStabilityWarning
+from smcjax.errors import ConfigError
 
 #: saved points at which the control force is compared with the model's actuator limits
 FORCE_SAMPLES: int = 401
@@ -88,13 +90,22 @@ def run_command(args) -> int:
     (max‖δq̈‖∞ < Γ, Eq. (21); the mass bounds, Eqs. (29)/(41)) prints a warning naming it.
     """
     check_output_file(args.json, "--json")
+    implementation = implementation_from_args(args)
     s = resolve_run_settings(args)
     settings: SolverSettings = s["settings"]
     ex = s["example"]
     limits = actuator_limits(ex)
-    kwargs = settings.simulate_kwargs()
-    if limits is not None:  # the force Q^c + Q^u is compared with the model's actuator limits
-        kwargs["save_ts"] = np.linspace(s["problem"].t0, settings.t1, FORCE_SAMPLES)
+    if implementation is not None:
+        implementation.check_dimension(s["problem"].n)
+        if getattr(args, "max_steps", None) is not None:
+            raise ConfigError("--max-steps has no effect with --sample-period (the sampled loop's steps are fixed)")
+        kwargs = dict(t1=settings.t1, dt=sub_step(settings), solver=settings.diffrax_solver(),
+                      implementation=implementation)
+        limits = None  # the sampled loop saves no trajectory (its own force limit is --force-limit)
+    else:
+        kwargs = settings.simulate_kwargs()
+        if limits is not None:  # the force Q^c + Q^u is compared with the model's actuator limits
+            kwargs["save_ts"] = np.linspace(s["problem"].t0, settings.t1, FORCE_SAMPLES)
     t_start = time.perf_counter()
     with warnings.catch_warnings():
         if s.get("stability_forced"):  # --force: the guard has already printed its warning
@@ -130,7 +141,13 @@ def run_command(args) -> int:
         "divergence_reason": result.divergence_reason_name(),
         "assumptions": {a.name: {"equation": a.equation, "held": a.held, "detail": a.detail} for a in assumptions},
         "solver": solver,
+        "implementation": None if implementation is None else implementation.to_dict(),
     }
+    if implementation is not None:
+        out["saturation_fraction"] = [float(x) for x in result.saturation_fraction]
+        out["saturation_fraction_any"] = float(result.saturation_fraction_any)
+        solver["samples"] = int(result.num_samples)
+        solver["sub_step"] = kwargs["dt"]
     _print_summary(ex, s["controller_name"], settings, solver, metrics, wall)
     if forces is not None:
         print(f"  {'max_abs_control_force':<26} ({','.join(ex.coordinates)}) {_fmt(forces['max_abs_control_force'])}"
@@ -140,6 +157,11 @@ def run_command(args) -> int:
             print(f"  warning: the control force exceeds the model's actuator limit (ctrlrange × gear, forcerange) "
                   f"on {', '.join(forces['exceeded'])}; the model's actuators cannot apply it (smcjax does not "
                   f"clip the force)", file=sys.stderr)
+    if implementation is not None:
+        im = implementation.to_dict()
+        print(f"  sampled: Ts={im['sample_period']:g} s  delay={im['delay']:g} s  samples={solver['samples']}  "
+              f"saturated={out['saturation_fraction_any']:.3%} of the samples  (zero-order hold; each period "
+              f"integrated with {settings.solver} sub-steps <= {kwargs['dt']:g} s, not the set-up above)")
     if diverged:
         why = describe_divergence(s["problem"], result.metrics, result.divergence_reason, solver["status"])
         print(f"  DIVERGED: {why}; the metrics above are not a result", file=sys.stderr)

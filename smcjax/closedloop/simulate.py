@@ -207,6 +207,7 @@ def simulate(
     save_ts: Float[ArrayLike, " k"] | None = None,
     max_steps: int | None = None,
     adjoint: diffrax.AbstractAdjoint | None = None,
+    implementation=None,
 ) -> SimulationResult:
     """Integrate nominal Eq. (13) and actual Eq. (16) together from ``problem.t0`` to ``t1``.
 
@@ -233,7 +234,15 @@ def simulate(
       the gain and the expected shape; ``diverged`` follows
       :func:`~smcjax.closedloop.divergence.check_divergence` (solver failure, NaN/inf, or max|e|
       beyond 100 system sizes), with ``status`` ``"diverged"`` when the solver itself succeeded.
+    * ``implementation``: a :class:`~smcjax.closedloop.implementation.Implementation` (sample
+      period, zero-order hold, delay, noise, actuator limits) runs the sampled-data loop of
+      :func:`~smcjax.closedloop.sampled.simulate_sampled` instead (``dt`` is then its largest
+      sub-step, ``solver`` an explicit method); ``None`` (default) is the continuous loop above.
     """
+    if implementation is not None:
+        return _simulate_implementation(problem, controller, implementation, t1=t1, dt=dt, solver=solver,
+                                        rtol=rtol, atol=atol, stepsize_controller=stepsize_controller,
+                                        save_ts=save_ts, max_steps=max_steps, adjoint=adjoint)
     controller.check_dimension(problem.n)
     fixed = rtol is None and (stepsize_controller is None
                               or isinstance(stepsize_controller, diffrax.ConstantStepSize))
@@ -242,6 +251,26 @@ def simulate(
     return _simulate(problem, controller, t1=t1, dt=dt, solver=solver, rtol=rtol, atol=atol,
                      stepsize_controller=stepsize_controller, save_ts=save_ts,
                      max_steps=max_steps, adjoint=adjoint)
+
+
+#: the sampled-data loop :func:`smcjax.closedloop.sampled.simulate_sampled`, registered by that module
+#: (which builds on :class:`SimulationResult` here, so this module cannot import it); the package
+#: ``smcjax.closedloop`` imports it, so it is always set once ``simulate`` can be imported
+_SAMPLED_LOOP = None
+
+
+def _simulate_implementation(problem, controller, implementation, *, t1, dt, solver, rtol, atol,
+                             stepsize_controller, save_ts, max_steps, adjoint):
+    """``simulate(..., implementation=...)``: the sampled-data loop, refusing the continuous-only options."""
+    given = [name for name, v in (("rtol", rtol), ("atol", atol), ("stepsize_controller", stepsize_controller),
+                                  ("save_ts", save_ts), ("max_steps", max_steps), ("adjoint", adjoint))
+             if v is not None]
+    if given:
+        raise ConfigError(f"simulate: {', '.join(given)} not supported with implementation= (the sampled loop "
+                          "integrates each sample period with fixed explicit sub-steps of at most dt)")
+    if _SAMPLED_LOOP is None:  # only if this module was loaded without its package
+        raise ConfigError("simulate: the sampled-data loop (smcjax.closedloop.sampled) is not loaded")
+    return _SAMPLED_LOOP(problem, controller, implementation, t1=t1, dt=dt, solver=solver)
 
 
 @eqx.filter_jit
