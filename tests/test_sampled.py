@@ -41,7 +41,8 @@ def problem():
 def test_matches_independent_numpy_reference(problem, name, ref_kw, impl_kw):
     gains = EX.gains[name]
     want = run_sampled(name, gains, Ts=TS, t1=T1, n_sub=5, **ref_kw)
-    got = s.simulate(problem, s.make_controller(name, gains), t1=T1, dt=DT, implementation=Implementation(TS, **impl_kw))
+    impl = Implementation(TS, **impl_kw)
+    got = s.simulate(problem, s.make_controller(name, gains), t1=T1, dt=DT, implementation=impl)
     d = got.metrics.to_dict()
     # measured: <= 2e-10 relative (the same DP5 sub-steps; round-off amplified by the loop)
     for key in KEYS:

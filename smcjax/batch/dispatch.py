@@ -38,6 +38,7 @@ def simulate_batch(
     *,
     batch_controller: bool = False,
     method: str = "auto",
+    draw_index=None,
     **simulate_kwargs,
 ) -> SimulationResult:
     """Vectorised :func:`simulate` over the leading axis of ``params`` on ``engine``; results are batched.
@@ -46,7 +47,8 @@ def simulate_batch(
     ``simulate`` keywords go to :func:`~smcjax.batch.engine.select_engine` (no problem is given,
     so an adaptive request takes the explicit pair of ``solver``, Dormand–Prince 5 by default).
     A draw that diverges is flagged in ``result.diverged[i]`` and does not affect the others
-    (each draw is an independent lane).
+    (each draw is an independent lane).  ``draw_index``: the draws' global indices (the sampled
+    loop keys its measurement noise by them; default 0, 1, ...).
     """
     if engine is None:
         engine, _ = select_engine(simulate_kwargs, method=method)
@@ -56,7 +58,7 @@ def simulate_batch(
     elif simulate_kwargs or method != "auto":
         raise ConfigError("simulate_batch: give an engine or method/simulate keywords, not both "
                           f"(got {', '.join(sorted(simulate_kwargs)) or 'method'} with the engine)")
-    return engine.run(build, params, controller, batch_controller=batch_controller)
+    return engine.run(build, params, controller, batch_controller=batch_controller, draw_index=draw_index)
 
 
 def example_builder(example, nominal: dict | None = None) -> Callable[[dict], TrackingProblem]:
@@ -115,12 +117,13 @@ def plan_gradients(
     inputs: int | None = None,
     gradients: str = "auto",
     checkpoints: int | None = None,
+    implementation=None,
 ) -> GradientPlan:
     """The forward and the differentiated engine of ``simulate_batch(..., **simulate_kwargs)``:
     :func:`~smcjax.batch.engine.select_engine` with ``purpose="gradient"`` (the one rule; see it),
     and the same engine for a plain run (for the adaptive kernel: its forward-mode loop)."""
     fwd, why = select_engine({k: v for k, v in simulate_kwargs.items() if k != "gradients"}, problem, controller,
-                             method=engine)
+                             method=engine, implementation=implementation)
     if gradients == "auto" and simulate_kwargs.get("gradients") is not None:
         gradients = simulate_kwargs["gradients"]
     grad, mode = differentiated(fwd, inputs=inputs, gradients=gradients, checkpoints=checkpoints)

@@ -9,7 +9,11 @@ the way diffrax takes ``solver=``, ``stepsize_controller=`` and ``adjoint=`` val
   explicit pairs (Dopri5, Tsit5) or the stiff Rosenbrock methods (Rodas5P, Rodas4, ROS3P),
   differentiated in forward mode (``jax.jacfwd``) or by its checkpointed reverse-mode loop;
 * :class:`Diffrax` — ``jax.vmap`` of :func:`smcjax.closedloop.simulate.simulate` (any diffrax
-  solver, saved trajectories, diffrax adjoints): the escape hatch.
+  solver, saved trajectories, diffrax adjoints): the escape hatch;
+* :class:`Sampled` — the digital implementation (sample period, zero-order hold, delay, noise,
+  actuator limits; :mod:`smcjax.closedloop.implementation`): each period integrated with fixed
+  explicit Runge–Kutta sub-steps (:mod:`smcjax.batch.sampled`), chosen whenever an
+  ``implementation`` is given.
 
 Every engine has ``run(build, params, controller)`` (a batched
 :class:`~smcjax.closedloop.simulate.SimulationResult`), ``value_and_grad(fun)`` in its AD mode,
@@ -36,6 +40,8 @@ import jax
 
 from smcjax.batch.adaptive import ADAPTIVE_METHODS, EXPLICIT, choose_method, simulate_adaptive_batch_from_params
 from smcjax.batch.fixed_step import simulate_fixed_step_batch_from_params
+from smcjax.batch.sampled import simulate_sampled_batch_from_params
+from smcjax.closedloop.implementation import Implementation
 from smcjax.closedloop.simulate import SimulationResult, simulate
 from smcjax.closedloop.tableau import fixed_grid_steps, tableau_of
 from smcjax.control.controllers import Controller
@@ -43,7 +49,7 @@ from smcjax.errors import ConfigError
 from smcjax.model.problem import TrackingProblem
 
 #: the ``method`` values :func:`select_engine` accepts besides a kernel method name
-METHODS = ("auto", "diffrax", "fixed-step", "adaptive")
+METHODS = ("auto", "diffrax", "fixed-step", "adaptive", "sampled")
 #: every ``method`` value: an engine, or an adaptive-kernel method name (forces :class:`Adaptive`)
 ENGINE_METHODS = tuple(dict.fromkeys((*METHODS, *(m for m in ADAPTIVE_METHODS if m != "auto"))))
 #: what :func:`select_engine` is asked for: a plain (forward) run, or the run inside a differentiated function
@@ -121,7 +127,9 @@ class Engine(eqx.Module):
     t1: eqx.AbstractVar[float]
 
     def run(self, build: Callable[[Any], TrackingProblem], params: Any, controller: Controller, *,
-            batch_controller: bool = False) -> SimulationResult:
+            batch_controller: bool = False, draw_index=None) -> SimulationResult:
+        """The batched result of ``build(params[i])`` under ``controller``; ``draw_index``: the draws'
+        global indices (only the sampled loop's noise streams use them)."""
         raise NotImplementedError
 
     def for_gradients(self) -> Engine:
@@ -180,7 +188,7 @@ class FixedStep(Engine):
                         "chunk_size": self.chunk_size, "checkpoint_every": self.checkpoint_every,
                         "lower_linalg": self.lower_linalg})
 
-    def run(self, build, params, controller, *, batch_controller=False) -> SimulationResult:
+    def run(self, build, params, controller, *, batch_controller=False, draw_index=None) -> SimulationResult:
         return simulate_fixed_step_batch_from_params(build, params, controller, batch_controller=batch_controller,
                                                      **self._kw())
 
@@ -224,7 +232,7 @@ class Adaptive(Engine):
     def gradients(self) -> str:
         return self.mode
 
-    def run(self, build, params, controller, *, batch_controller=False) -> SimulationResult:
+    def run(self, build, params, controller, *, batch_controller=False, draw_index=None) -> SimulationResult:
         kw = _record({"t1": self.t1, "rtol": self.rtol, "atol": self.atol, "dt0": self.dt0,
                       "max_steps": self.max_steps, "gradients": self.mode, "checkpoints": self.checkpoints})
         return simulate_adaptive_batch_from_params(build, params, controller, batch_controller=batch_controller,
@@ -245,7 +253,7 @@ class Diffrax(Engine):
     t1: float = eqx.field(static=True)
     options: dict = eqx.field(default_factory=dict)
 
-    def run(self, build, params, controller, *, batch_controller=False) -> SimulationResult:
+    def run(self, build, params, controller, *, batch_controller=False, draw_index=None) -> SimulationResult:
         def one(p, c):
             return simulate(build(p), c, t1=self.t1, **self.options)
 
@@ -277,6 +285,39 @@ def as_engine(engine) -> Engine:
     return engine if isinstance(engine, Engine) else select_engine(engine)[0]
 
 
+class Sampled(Engine):
+    """The sampled-data loop of a digital ``implementation``
+    (:func:`smcjax.batch.sampled.simulate_sampled_batch_from_params`): each sample period Ts
+    integrated with ⌈Ts/``dt``⌉ explicit Runge–Kutta sub-steps of ``solver`` (default
+    Dormand–Prince 5) under the held force; reverse-mode differentiable.  A draw's measurement noise
+    is keyed by its global index (``draw_index``), so chunking never changes it."""
+
+    kind: ClassVar[str] = "sampled"
+    t1: float = eqx.field(static=True)
+    dt: float = eqx.field(static=True)
+    implementation: Any = None
+    solver: Any = eqx.field(static=True, default=None)
+
+    def run(self, build, params, controller, *, batch_controller=False, draw_index=None) -> SimulationResult:
+        return simulate_sampled_batch_from_params(build, params, controller, self.implementation, t1=self.t1,
+                                                  dt=self.dt, solver=self.solver, batch_controller=batch_controller,
+                                                  draw_index=draw_index)
+
+    def to_dict(self) -> dict:
+        return {"engine": self.kind, "method": _solver_label(self.solver), "t1": self.t1, "dt": self.dt,
+                "gradients": self.gradients, "implementation": self.implementation.to_dict()}
+
+
+#: the largest sub-step of the sampled loop when the set-up gives no fixed step (adaptive set-ups)
+DEFAULT_SUB_STEP = 1e-4
+
+
+def sampled_sub_step(kw: Mapping) -> float:
+    """The sampled loop's largest sub-step for a set-up's keywords: its ``dt`` (the fixed step, or
+    an adaptive set-up's initial step), else :data:`DEFAULT_SUB_STEP`."""
+    return float(kw["dt"]) if kw.get("dt") is not None else DEFAULT_SUB_STEP
+
+
 def engine_key(engine: Engine) -> str:
     """A key of ``engine`` for in-process caches (its record, and for diffrax the options' reprs)."""
     extra = sorted((k, repr(v)) for k, v in engine.options.items()) if isinstance(engine, Diffrax) else []
@@ -301,7 +342,8 @@ def _check_checkpoints(checkpoints) -> None:
 
 def select_engine(settings, problem: TrackingProblem | None = None, controller: Controller | None = None, *,
                   method: str = "auto", purpose: str = "simulate", inputs: int | None = None,
-                  gradients: str = "auto", checkpoints: int | None = None) -> tuple[Engine, str]:
+                  gradients: str = "auto", checkpoints: int | None = None,
+                  implementation=None) -> tuple[Engine, str]:
     """The engine for ``settings`` and why: the one place that decides.
 
     ``settings``: a :class:`~smcjax.closedloop.settings.SolverSettings` or ``simulate_batch``
@@ -320,9 +362,14 @@ def select_engine(settings, problem: TrackingProblem | None = None, controller: 
       loop (``lower_linalg=False``) with one checkpoint per ⌈n/``checkpoints``⌉ steps; the
       adaptive kernel in forward mode when ``inputs`` (differentiated scalars) ≤
       :data:`FORWARD_MODE_MAX_INPUTS`, else its checkpointed reverse mode (``gradients`` forces
-      one); diffrax with ``RecursiveCheckpointAdjoint(checkpoints)``.
+      one); diffrax with ``RecursiveCheckpointAdjoint(checkpoints)``;
+    * ``implementation`` (a digital :class:`~smcjax.closedloop.implementation.Implementation`):
+      :class:`Sampled`, sub-steps of at most the set-up's ``dt`` (:func:`sampled_sub_step`) with its
+      explicit ``solver``; ``method`` must then be ``"auto"`` or ``"sampled"``.
     """
     kw = _keywords(settings)
+    if implementation is not None:
+        return _sampled(kw, implementation, method, purpose, gradients)
     given_mode = kw.get("gradients")
     if "method" in kw:  # a method already in the keywords is the caller's choice
         given_method = kw.pop("method")
@@ -343,6 +390,8 @@ def select_engine(settings, problem: TrackingProblem | None = None, controller: 
             method, why = "adaptive", "tolerances: the per-draw adaptive kernel"
         else:
             method, why = "diffrax", f"diffrax ({adaptive_eligible(kw)[1] or fixed_step_eligible(kw)[1]})"
+    if method == "sampled":
+        raise ConfigError("method 'sampled' needs a digital implementation (implementation=..., --sample-period)")
     if method == "adaptive":
         engine, why = _adaptive(kw, problem, controller, why)
     else:
@@ -362,6 +411,27 @@ def select_engine(settings, problem: TrackingProblem | None = None, controller: 
         engine, mode = differentiated(engine, inputs=inputs, gradients=gradients, checkpoints=checkpoints)
         why = f"{why}; {mode}"
     return engine, why
+
+
+def _sampled(kw: dict, implementation, method: str, purpose: str, gradients: str) -> tuple[Sampled, str]:
+    if not isinstance(implementation, Implementation):
+        raise ConfigError(f"implementation must be an smcjax Implementation, got {type(implementation).__name__}")
+    if str(kw.pop("method", method)).lower() not in ("auto", "sampled") or method not in ("auto", "sampled"):
+        raise ConfigError(f"method {method!r}: a digital implementation runs on the sampled-data loop; "
+                          "give method 'auto' (or 'sampled')")
+    if purpose == "gradient" and gradients == "forward":
+        raise ConfigError("gradients='forward' needs the adaptive kernel, not the sampled loop")
+    solver = kw.get("solver")
+    if tableau_of(solver) is None:
+        raise ConfigError(f"the sampled loop integrates each period with an explicit Runge-Kutta method; "
+                          f"{type(solver).__name__} has none")
+    dt = sampled_sub_step(kw)
+    ts = implementation.sample_period
+    why = (f"digital implementation: Ts = {ts:g} s, zero-order hold, ⌈Ts/dt⌉ = {math.ceil(ts / dt - 1e-9)} "
+           f"{_solver_label(solver)} sub-step(s) of at most {dt:g} s per period")
+    if purpose == "gradient":
+        why += "; reverse mode through its loop"
+    return Sampled(float(kw.get("t1", 10.0)), dt, implementation, solver), why
 
 
 def _fixed(kw: dict, why: str) -> tuple[FixedStep, str]:
@@ -435,6 +505,8 @@ def differentiated(engine: Engine, *, inputs: int | None = None, gradients: str 
         out = dataclasses.replace(engine, lower_linalg=False if engine.lower_linalg is None else engine.lower_linalg,
                                   checkpoint_every=every)
         return out, "reverse mode through its loop"
+    if isinstance(engine, Sampled):
+        return engine, "reverse mode through its loop"
     if isinstance(engine, Diffrax):
         if "adjoint" in engine.options:
             return engine, "reverse mode by the given adjoint"
@@ -444,6 +516,6 @@ def differentiated(engine: Engine, *, inputs: int | None = None, gradients: str 
     raise ConfigError(f"differentiated: unknown engine {type(engine).__name__}")
 
 
-__all__ = ["ENGINE_METHODS", "FORWARD_MODE_MAX_INPUTS", "METHODS", "PURPOSES", "Adaptive", "Diffrax", "Engine",
-           "FixedStep", "adaptive_eligible", "as_engine", "differentiated", "engine_key", "fixed_step_eligible",
-           "select_engine"]
+__all__ = ["Adaptive", "DEFAULT_SUB_STEP", "Diffrax", "ENGINE_METHODS", "Engine", "FORWARD_MODE_MAX_INPUTS",
+           "FixedStep", "METHODS", "PURPOSES", "Sampled", "adaptive_eligible", "as_engine", "differentiated",
+           "engine_key", "fixed_step_eligible", "sampled_sub_step", "select_engine"]

@@ -63,6 +63,7 @@ def simulate_sampled_batch_from_params(
     batch_implementation: bool = False,
     chunk_size: int | None = None,
     draw_offset: int = 0,
+    draw_index=None,
 ) -> SampledSimulationResult:
     """Simulate ``build(params[i])`` for every draw i with the digital ``implementation``.
 
@@ -74,9 +75,21 @@ def simulate_sampled_batch_from_params(
     ``t1``, ``dt`` (the largest sub-step), ``solver`` as for
     :func:`~smcjax.closedloop.sampled.simulate_sampled`.  Draw i has the global index
     ``draw_offset + i`` (its noise stream).  ``chunk_size``: draws per compiled call (the last
-    chunk is padded; the padding is dropped).
+    chunk is padded; the padding is dropped).  ``draw_index``: the draws' global indices as an
+    (int) array of the draws' length, traced (a sweep's chunk program passes them, so one program
+    serves every chunk); it replaces ``draw_offset`` and needs ``chunk_size=None``.
     """
     size = _leading_size(params)
+    if draw_index is not None:
+        if chunk_size is not None:
+            raise ConfigError("simulate_sampled_batch: give draw_index or chunk_size, not both")
+        ctrl_axis, impl_axis = (0 if batch_controller else None), (0 if batch_implementation else None)
+        tab = check_sampled_inputs(build(_first(params)), _first(controller) if batch_controller else controller,
+                                   _first(implementation) if batch_implementation else implementation, solver)
+        problems, axes = build_batch(build, params)
+        return _kernel(problems, axes, controller, ctrl_axis, implementation, impl_axis,
+                       jnp.asarray(draw_index, jnp.int32), t1=float(t1), dt=None if dt is None else float(dt),
+                       tab=tab)
     if int(draw_offset) != draw_offset or draw_offset < 0:
         raise ConfigError(f"draw_offset must be an integer >= 0, got {draw_offset!r}")
     if chunk_size is None or chunk_size >= size:

@@ -133,8 +133,9 @@ def resolve_run_settings(args) -> dict:
     out = dict(example=ex, problem=problem, controller_name=name, controller=controller,
                gains=gains, actual={**ex.actual_params, **actual}, settings=settings,
                sim=settings.simulate_kwargs())
-    check_run_length(args, out)  # refuses (exit 2) > 1e9 fixed steps unless --force; announces long runs
-    stability_guard(args, out)  # refuses (ConfigError, exit 2) an unstable fixed step unless --force
+    if getattr(args, "sample_period", None) is None:  # the sampled loop's held force makes neither apply
+        check_run_length(args, out)  # refuses (exit 2) > 1e9 fixed steps unless --force; announces long runs
+        stability_guard(args, out)  # refuses (ConfigError, exit 2) an unstable fixed step unless --force
     return out
 
 

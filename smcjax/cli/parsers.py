@@ -169,6 +169,7 @@ def add_sweep(subparsers) -> None:
                         "needs the dask extra: pip install 'smcjax[dask]'")
     c.add_argument("--dask-workers", type=int, default=None, metavar="N",
                    help="run the chunks on a local Dask cluster of N single-threaded worker processes")
+    add_implementation_options(p)
     p.set_defaults(func=Lazy("smcjax.cli.sweep", "sweep_command"))
 
 
@@ -254,6 +255,7 @@ def add_tune(subparsers) -> None:
                    help="--robust worst-case: seed the inner search with the box's worst corner each outer "
                         "step (auto: when 2^d <= 64; none: off)")
     p.add_argument("--out", default=None, metavar="DIR", help="default tune-SYSTEM-CONTROLLER")
+    add_implementation_options(p)
     p.set_defaults(func=Lazy("smcjax.cli.tune", "tune_command"))
 
 

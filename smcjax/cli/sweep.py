@@ -6,6 +6,7 @@ import contextlib
 import os
 import time
 
+from smcjax.cli.implementation_options import implementation_from_args
 from smcjax.cli.options import check_output_dir, parse_key_values, resolve_run_settings
 from smcjax.errors import ConfigError
 from smcjax.plots.sweep import save_sweep_figures
@@ -46,6 +47,7 @@ def sweep_command(args) -> int:
     """``smcjax sweep``: run (or resume) a sweep, print its summary, optionally draw figures."""
     if "XLA_FLAGS" not in os.environ or "device_count" not in os.environ["XLA_FLAGS"]:
         use_cpu_devices(args.cpu_devices)
+    implementation = implementation_from_args(args)  # --sample-period ...: the sampled-data engine
     s = resolve_run_settings(args)  # the same controller / gains / step rules as smcjax run
     ex, name = s["example"], s["controller_name"]
     spread = parse_key_values(args.spread, "--spread") or None
@@ -53,7 +55,8 @@ def sweep_command(args) -> int:
     fixed = parse_key_values(args.actual, "--actual")
     out = args.out or f"sweep-{ex.name}-{name}"
     check_output_dir(out, "--out")
-    n_traj = args.trajectories if args.trajectories is not None else (64 if args.plot else 0)
+    n_traj = args.trajectories if args.trajectories is not None else (64 if args.plot and implementation is None
+                                                                      else 0)
     check_engine_options(args)
     dask = args.scheduler is not None or args.dask_workers is not None
     t0 = time.perf_counter()
@@ -63,6 +66,7 @@ def sweep_command(args) -> int:
             fixed=fixed, chunk=args.chunk, settings=s["settings"], method=args.method,
             trajectories=n_traj, traj_points=args.traj_points, tolerances=tol, out=out,
             resume=args.resume, progress=not args.no_progress, shard=args.shard, client=client,
+            implementation=implementation,
         )
     wall = time.perf_counter() - t0
     if args.shard is not None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+from smcjax.cli.implementation_options import implementation_from_args
 from smcjax.cli.options import as_option_names, check_output_dir, parse_key_values
 from smcjax.closedloop.settings import SolverSettings
 from smcjax.errors import ConfigError
@@ -131,6 +132,7 @@ def tune_command(args) -> int:
         initial_gains=parse_key_values(args.gain, "--gain"), max_s_gain=cap, t1=training.t1,
         dt=training.dt, rtol=training.rtol, atol=training.atol, checkpoints=args.checkpoints,
         per_coordinate=_names(args.per_coordinate), solver=training.solver, figures=save_tuning_figures, spread=spread,
+        implementation=implementation_from_args(args),
         **robust, **engine)
     tr = rep["training"]
     print(f"{tr['seconds_per_step']:.2f} s per optimisation step (compile {tr['compile_seconds']:.1f} s), "

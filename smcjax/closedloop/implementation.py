@@ -224,6 +224,15 @@ class Implementation(eqx.Module):
                               force_limit=self.force_limit, rate_limit=self.rate_limit,
                               anti_windup=self.anti_windup)
 
+    @classmethod
+    def from_dict(cls, record: Mapping) -> Implementation:
+        """The implementation a :meth:`to_dict` record describes (``smcjax merge``, Dask workers)."""
+        noise = {k: v for k, v in (record.get("noise") or {}).items() if v is not None}
+        return cls(record["sample_period"], delay=record.get("delay", 0.0), noise=noise or None,
+                   seed=record.get("seed", 0), velocity=record.get("velocity", "measured"),
+                   quantization=record.get("quantization"), force_limit=record.get("force_limit"),
+                   rate_limit=record.get("rate_limit"), anti_windup=record.get("anti_windup", "none"))
+
     def to_dict(self) -> dict:
         """Plain Python values for JSON outputs (concrete values only)."""
         def plain(v):

@@ -64,9 +64,10 @@ def save_tuning_figures(report: Mapping, ts, e_initial, e_tuned, out: str) -> li
     held = report["heldout"]
     title = (f"{report['system']} / {report['controller']}: held-out draws "
              f"(N={held['draws']}, seed {held['seed']})")
-    figs = {"loss_curve.png": plot_loss_curve(report),
-            "error_bands.png": plot_error_bands(ts, e_initial, e_tuned, report["coordinates"],
-                                                report.get("unit", ""), title=title)}
+    figs = {"loss_curve.png": plot_loss_curve(report)}
+    if e_initial is not None and e_tuned is not None:  # a sampled-data evaluation saves no e(t)
+        figs["error_bands.png"] = plot_error_bands(ts, e_initial, e_tuned, report["coordinates"],
+                                                   report.get("unit", ""), title=title)
     paths = []
     for name, fig in figs.items():
         path = os.path.join(out, name)

@@ -19,6 +19,7 @@ from collections.abc import Mapping
 import numpy as np
 
 from smcjax.batch.engine import Engine, select_engine
+from smcjax.closedloop.implementation import Implementation
 from smcjax.closedloop.metrics import METRIC_INFO
 from smcjax.closedloop.settings import SolverSettings
 from smcjax.control.controllers import Controller, make_controller
@@ -221,10 +222,11 @@ def sweep_config(ex, name, gains, settings, method, uset, table, seed, layout, t
 
 def make_setup(example, controller=None, gains=None, *, draws=None, spread=None, dist="uniform",
                seed=0, fixed=None, params=None, chunk=1000, settings=None, method=None,
-               trajectories=0, traj_points=201, **solver_options) -> SweepSetup:
+               trajectories=0, traj_points=201, implementation=None, **solver_options) -> SweepSetup:
     """Validate :func:`~smcjax.studies.sweep.run_sweep`'s arguments into a :class:`SweepSetup`.
 
-    ``solver_options``: ``t1, dt, rtol, atol, solver, max_steps`` (or one ``settings``).
+    ``solver_options``: ``t1, dt, rtol, atol, solver, max_steps`` (or one ``settings``);
+    ``implementation``: a digital implementation (the sampled-data engine; recorded in ``engine``).
     """
     ex = resolve_system(example) if isinstance(example, str) else example
     name = controller or ex.default_controller
@@ -238,7 +240,11 @@ def make_setup(example, controller=None, gains=None, *, draws=None, spread=None,
     trajectories = int(min(max(int(trajectories), 0), layout.draws))
     if trajectories and int(traj_points) < 2:
         raise ConfigError(f"traj_points must be >= 2, got {traj_points}")
-    engine, why = select_engine(settings, ex.problem(), ctrl, method="auto" if method is None else method)
+    engine, why = select_engine(settings, ex.problem(), ctrl, method="auto" if method is None else method,
+                                implementation=implementation)
+    if implementation is not None and trajectories:
+        raise ConfigError("saved trajectories (trajectories > 0, --plot) are not available for a digital "
+                          "implementation (the sampled loop keeps none); give trajectories=0")
     traj_engine = select_engine(settings, method="diffrax")[0] if trajectories else None
     config = sweep_config(ex, name, all_gains, settings, method, uset, table, seed, layout,
                           trajectories, int(traj_points), engine, traj_engine)
@@ -269,6 +275,12 @@ def config_differences(old: Mapping, new: Mapping) -> list[str]:
     return sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
 
 
+def _implementation_of(engine: Mapping | None) -> Implementation | None:
+    """The digital implementation a recorded engine ran (``None``: a continuous-loop engine)."""
+    record = None if engine is None else engine.get("implementation")
+    return None if record is None else Implementation.from_dict(record)
+
+
 def setup_from_config(config: Mapping, params: Mapping[str, np.ndarray] | None = None) -> SweepSetup:
     """The :class:`SweepSetup` that a ``sweep.json`` configuration describes (for merges and Dask workers).
 
@@ -292,7 +304,8 @@ def setup_from_config(config: Mapping, params: Mapping[str, np.ndarray] | None =
         spread=None if params is not None else unc["spread"], dist=unc["dist"], seed=config["seed"],
         fixed=unc["center"], params=params, chunk=config["chunk"], settings=SolverSettings(**sim),
         method=method, trajectories=config["trajectories"]["count"],
-        traj_points=config["trajectories"]["points"])
+        traj_points=config["trajectories"]["points"],
+        implementation=_implementation_of(config.get("engine")))
     diff = config_differences(config, setup.config)
     if diff:
         raise ConfigError(f"sweep.json does not describe a sweep this smcjax can rebuild (differs in: "

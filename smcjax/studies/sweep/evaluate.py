@@ -45,7 +45,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from smcjax.batch import example_builder, simulate_batch
-from smcjax.batch.engine import Diffrax, Engine, engine_key, select_engine
+from smcjax.batch.engine import Diffrax, Engine, Sampled, engine_key, select_engine
 from smcjax.closedloop.metrics import METRIC_INFO
 from smcjax.errors import ConfigError
 from smcjax.studies.cache import ProgramCache
@@ -57,6 +57,8 @@ from smcjax.systems import system_key, system_record
 CPU_SHARD_WARN = 4096
 CHUNK_KEYS = ("draw_index", "diverged", "divergence_reason", "nonfinite", "status", "num_steps", "mass_inv_diag_min",
               "mass_inv_diag_max", "mass_norm2", "mass_offdiag_rel", *METRIC_INFO)
+#: the chunk program's input of the global draw indices (sampled loop only)
+DRAW_INDEX = "__draw_index"
 #: sub-folder of JAX's compilation cache folder that holds the traced chunk programs
 PROGRAM_CACHE = "smcjax-programs"
 #: packages whose version changes what a trace produces
@@ -190,11 +192,14 @@ class ChunkEvaluator:
                 raise ConfigError(f"saved trajectories (save_ts) need the diffrax engine, not {engine.kind!r}")
             engine = Diffrax(engine.t1, {**engine.options, "save_ts": save_ts})
         self.engine = engine
+        self.indexed = isinstance(engine, Sampled)  # the sampled loop keys its noise by the global draw index
         self.integration = {"method": engine.to_dict()["method"], "engine": engine.to_dict(), "reason": why}
         t1 = engine.t1
 
         def local(p):
-            res = simulate_batch(build, p, controller, engine)
+            p = dict(p)
+            index = p.pop(DRAW_INDEX) if self.indexed else None
+            res = simulate_batch(build, p, controller, engine, draw_index=index)
             out = {k: getattr(res.metrics, k) for k in METRIC_INFO}
             out["diverged"] = res.diverged
             out["nonfinite"] = ~jax.vmap(lambda m: m.all_finite())(res.metrics)
@@ -205,6 +210,8 @@ class ChunkEvaluator:
             out["num_steps"] = jnp.asarray(res.num_steps, jnp.int32)
             out.update(jax.vmap(lambda pi, qc: _mass_bounds(example, pi, qc, t1))(
                 p, res.final_state.qc))
+            if self.indexed:
+                out["saturation_fraction_any"] = res.saturation_fraction_any
             if save_ts is not None:
                 out["e"] = res.trajectory.e
                 out["u"] = res.trajectory.u
@@ -256,7 +263,9 @@ class ChunkEvaluator:
             self.program_cache = _store_program(path, exported)
         return jax.jit(exported.call).lower(arrays).compile()
 
-    def __call__(self, params: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+    def __call__(self, params: Mapping[str, np.ndarray], indices=None) -> dict[str, np.ndarray]:
+        """The chunk's per-draw arrays; ``indices``: the draws' global indices (default 0..k−1; the
+        sampled loop's noise streams)."""
         k = len(params[self.names[0]])
         if not 0 < k <= self.size:
             raise ConfigError(f"a chunk holds 1..{self.size} draws, got {k}")
@@ -267,6 +276,10 @@ class ChunkEvaluator:
             v = np.concatenate([v, np.repeat(v[-1:], self.size - k)])
             arrays[name] = jax.make_array_from_callback((self.size,), self.sharding,
                                                         lambda idx, v=v: v[idx])
+        if self.indexed:
+            ix = np.arange(k) if indices is None else np.asarray(indices, np.int64)
+            ix = np.concatenate([ix, np.repeat(ix[-1:], self.size - k)]).astype(np.int32)
+            arrays[DRAW_INDEX] = jax.make_array_from_callback((self.size,), self.sharding, lambda idx: ix[idx])
         if self._compiled is None:
             what = (f"the sweep program ({self.engine.kind} {self.integration['method']}, {self.size} draws "
                     f"per chunk, {self.n_devices} device(s))")
@@ -376,7 +389,7 @@ def progress_bar(setup: SweepSetup, done: int, progress: bool, total: int | None
 def compute_chunk(setup: SweepSetup, ev: ChunkEvaluator, idx: np.ndarray) -> dict[str, np.ndarray]:
     """The per-draw arrays of the draws ``idx``: index, parameters, metrics, flags, mass bounds."""
     p = setup.chunk_params(idx)
-    res = ev(p)
+    res = ev(p, idx)
     return {"draw_index": idx, **{f"param_{k}": np.asarray(p[k], np.float64) for k in setup.names}, **res}
 
 
@@ -386,8 +399,10 @@ def shard_chunks(n_chunks: int, shard: tuple[int, int] | None) -> list[int]:
 
 
 def chunk_keys(setup: SweepSetup) -> tuple[str, ...]:
-    """The arrays every chunk file of this sweep holds."""
-    return (*CHUNK_KEYS, *(f"param_{k}" for k in setup.names))
+    """The arrays every chunk file of this sweep holds (a digital implementation adds the fraction of
+    samples at which some coordinate saturated, ``saturation_fraction_any``)."""
+    extra = ("saturation_fraction_any",) if isinstance(setup.engine, Sampled) else ()
+    return (*CHUNK_KEYS, *extra, *(f"param_{k}" for k in setup.names))
 
 
 def evaluate_chunks(setup: SweepSetup, store: SweepStore, *, max_chunks: int | None = None,
@@ -443,7 +458,7 @@ def compute_trajectories(setup: SweepSetup, store: SweepStore) -> dict[str, np.n
     if old is not None:
         return old
     ev = chunk_evaluator(setup, setup.trajectories, ts)
-    res = ev(setup.chunk_params(idx))
+    res = ev(setup.chunk_params(idx), idx)
     data = {"draw_index": idx, "ts": ts, "e": res["e"], "u": res["u"], "diverged": res["diverged"]}
     store.save_trajectories(data)
     return data

@@ -95,6 +95,7 @@ def run_sweep(
     shard: tuple[int, int] | str | None = None,
     client=None,
     retries: int = DEFAULT_RETRIES,
+    implementation=None,
 ) -> SweepResult:
     """Simulate ``draws`` uncertain actual systems of a paper ``example`` with one controller.
 
@@ -113,13 +114,16 @@ def run_sweep(
       ``out`` on this process's devices, reusing this shard's verified chunks; the first shard
       creates ``sweep.json``, the others must match it.  No results: :func:`merge_sweep` assembles
       them.  Shard 0 also computes the saved trajectories.  Returns ``complete=False``.
+    * ``implementation``: a digital :class:`~smcjax.closedloop.implementation.Implementation`
+      (sample period, delay, noise, actuator limits): every draw runs the sampled-data loop, noise
+      keyed by the draw's index (chunking never changes it); ``saturation_fraction_any`` per draw.
     * ``client``: a ``distributed.Client``; every chunk is a Dask task, tried ``retries`` more
       times after an error (:mod:`~smcjax.studies.sweep.distributed`).
     """
     setup = make_setup(example, controller, gains, draws=draws, spread=spread, dist=dist, seed=seed,
                        fixed=fixed, params=params, chunk=chunk, settings=settings, method=method,
                        trajectories=trajectories, traj_points=traj_points, t1=t1, dt=dt, rtol=rtol,
-                       atol=atol, solver=solver, max_steps=max_steps)
+                       atol=atol, solver=solver, max_steps=max_steps, implementation=implementation)
     tolerances = check_tolerances(tolerances)
     shard = _check_engine(shard, client, out)
     store = SweepStore.open(out, setup.config, setup.config_sha256, resume=resume, join=shard is not None)

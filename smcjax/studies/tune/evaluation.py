@@ -82,7 +82,7 @@ def _progress(log) -> Callable[[int, dict], None]:
 
 
 def _evaluate_heldout(ex, name: str, candidates: Mapping[str, Mapping], draws, sim: SolverSettings,
-                      ts: np.ndarray, spec: LossSpec, log) -> tuple[dict, dict]:
+                      ts: np.ndarray, spec: LossSpec, log, implementation=None) -> tuple[dict, dict]:
     """Simulate each gain set of ``candidates`` on the held-out ``draws``: (evaluations, scales).
 
     The loss is normalised by the *first* candidate's held-out means (the initial gains score 1).
@@ -90,7 +90,8 @@ def _evaluate_heldout(ex, name: str, candidates: Mapping[str, Mapping], draws, s
     evals, scales = {}, None
     for label, gains in candidates.items():
         t0 = time.perf_counter()
-        terms, r = evaluate(ex, name, gains, draws, save_ts=ts, **sim.simulate_kwargs())
+        terms, r = evaluate(ex, name, gains, draws, save_ts=ts, implementation=implementation,
+                            **sim.simulate_kwargs())
         wall = time.perf_counter() - t0
         diverged = np.asarray(r.diverged)
         if scales is None:
@@ -101,7 +102,7 @@ def _evaluate_heldout(ex, name: str, candidates: Mapping[str, Mapping], draws, s
             "per_coordinate_mean": {
                 f: np.mean(np.asarray(getattr(r.metrics, f)), axis=0).tolist()
                 for f in LOSS_TERMS.values()},
-            "e": np.asarray(r.trajectory.e),
+            "e": None if r.trajectory is None else np.asarray(r.trajectory.e),
         }
         m = evals[label]["metrics"]
         log(f"held-out {label:8s}: loss {m['loss']:.6g}  ise mean {m['ise']['mean']:.4g}  "
@@ -128,10 +129,37 @@ def _fresh_worst_case(ex, name: str, candidates: Mapping[str, Mapping], sim: Sol
     return out
 
 
+def implementation_flags(record: Mapping) -> str:
+    """The ``smcjax run`` options of an :meth:`Implementation.to_dict` record (`` --sample-period ...``)."""
+    def text(v):
+        return ",".join(f"{x:g}" for x in v) if isinstance(v, list) else f"{v:g}"
+
+    out = f" --sample-period {record['sample_period']:g}"
+    if record.get("delay"):
+        out += f" --delay {text(record['delay'])}"
+    for key, sigma in (record.get("noise") or {}).items():
+        if sigma is not None:
+            out += f" --noise {key}={text(sigma)}" if not isinstance(sigma, list) else "".join(
+                f" --noise {key}[{i}]={x:g}" for i, x in enumerate(sigma) if x)
+    if record.get("seed"):
+        out += f" --noise-seed {record['seed']}"
+    if record.get("velocity", "measured") != "measured":
+        out += f" --velocity {record['velocity']}"
+    for key in ("quantization", "force_limit", "rate_limit"):
+        if record.get(key) is not None:
+            out += f" --{key.replace('_', '-')} {text(record[key])}"
+    if record.get("anti_windup", "none") != "none":
+        out += f" --anti-windup {record['anti_windup']}"
+    return out
+
+
 def _tuning_report(ex, name: str, res: TuningResult, tune_wall: float, paper: dict, heldout: dict) -> dict:
     """The ``tuning.json`` content (``heldout``: draws, seed, sim, scales, params, evaluations)."""
     # a user's system is named on the command line by the spec that reproduces it (study file, MJCF, module)
     run_cmd = gains_command(getattr(ex, "source", "") or ex.name, name, res.gains)
+    impl = res.settings["engine"]["options"].get("implementation")
+    if run_cmd is not None and impl is not None:  # the gains were tuned for this digital implementation
+        run_cmd += implementation_flags(impl)
     sweep_cmd = None if run_cmd is None else (
         run_cmd.replace("smcjax run", "smcjax sweep", 1) + f" --draws 1000 --seed {heldout['seed']}")
     return {
@@ -169,6 +197,9 @@ def tune_and_evaluate(system, controller_name: str | None = None, *, out: str,
     ex = resolve_system(system) if isinstance(system, str) else system
     name = controller_name or ex.default_controller
     heldout_seed = seed + 1000 if heldout_seed is None else heldout_seed
+    if tune_kwargs.get("implementation") is not None and tune_kwargs.get("robust") is not None:
+        raise ConfigError("tune: robust='worst-case' with a digital implementation is not supported yet (the "
+                          "fresh held-out worst-case search runs the continuous loop); tune without --robust")
     if heldout_seed == seed:
         raise ConfigError("tune: the held-out seed must differ from the training seed")
     sim = heldout_settings(ex, **(heldout_sim or {}))
@@ -182,7 +213,8 @@ def tune_and_evaluate(system, controller_name: str | None = None, *, out: str,
     spec = LossSpec(**res.settings["loss"])
     ts = np.linspace(ex.problem().t0, sim.t1, band_points)
     paper = {k: float(v) for k, v in ex.gains.get(name, {}).items()}
-    evals, scales = _evaluate_heldout(ex, name, {"initial": paper, "tuned": res.gains}, hd, sim, ts, spec, log)
+    evals, scales = _evaluate_heldout(ex, name, {"initial": paper, "tuned": res.gains}, hd, sim, ts, spec, log,
+                                      tune_kwargs.get("implementation"))
     heldout = {"draws": heldout_draws, "seed": heldout_seed, "sim": sim.to_dict(), "scales": scales,
                "params": {k: np.asarray(v).tolist() for k, v in hd.items()},
                **{k: {kk: vv for kk, vv in v.items() if kk != "e"} for k, v in evals.items()}}

@@ -90,7 +90,7 @@ import optax
 
 from smcjax.batch import example_builder, simulate_batch
 from smcjax.batch.dispatch import GRADIENT_ENGINES, GradientPlan, plan_gradients
-from smcjax.batch.engine import Engine, select_engine
+from smcjax.batch.engine import Engine, Sampled, select_engine
 from smcjax.closedloop.settings import SolverSettings
 from smcjax.control.controllers import controller_gain_keys, make_controller
 from smcjax.errors import ConfigError
@@ -412,9 +412,14 @@ def make_batch_loss(system: str | PaperExample, param: GainParametrisation, spec
 def reference_scales(system: str | PaperExample, controller_name: str, gains, draws, sim_kwargs) -> dict:
     """Batch means of the loss terms for ``gains`` (the normalisation; also 'before' numbers);
     ``sim_kwargs`` as :func:`make_batch_loss` (forward keywords)."""
-    res = simulate_batch(example_builder(_example(system)), draws,
-                         make_controller(controller_name, gains), _engine(sim_kwargs, "forward"))
+    engine = _engine(sim_kwargs, "forward")
+    res = simulate_batch(example_builder(_example(system)), draws, make_controller(controller_name, gains), engine)
     if bool(jnp.any(res.diverged)):
+        if isinstance(engine, Sampled):
+            ts = engine.implementation.sample_period
+            raise ConfigError(f"tune: the initial gains diverge on some training draws at the sample period "
+                              f"{ts:g} s; start from gains that work at that rate (e.g. a wider boundary layer, "
+                              "--gain eps=...) or check the rate limit with 'smcjax sample-rate'")
         raise ConfigError("tune: the initial gains diverge on some training draws; "
                          "choose a smaller dt or other initial gains")
     terms = per_draw_terms(res.metrics)
@@ -423,7 +428,8 @@ def reference_scales(system: str | PaperExample, controller_name: str, gains, dr
 
 def training_plan(example, controller, *, t1: float, dt: float | None = None, rtol: float | None = None,
                   atol: float | None = None, solver=None, method: str = "auto", gradients: str = "auto",
-                  checkpoints: int | None = None, inputs: int | None = None) -> tuple[SolverSettings, GradientPlan]:
+                  checkpoints: int | None = None, inputs: int | None = None,
+                  implementation=None) -> tuple[SolverSettings, GradientPlan]:
     """The validated training set-up and how it is simulated and differentiated.
 
     ``dt`` alone: a fixed step; ``rtol`` and ``atol``: adaptive steps (``dt`` the first step).
@@ -438,7 +444,7 @@ def training_plan(example, controller, *, t1: float, dt: float | None = None, rt
     if solver is not None and not isinstance(solver, str):
         kw["solver"] = solver
     plan = plan_gradients(kw, example.problem(), controller, engine=method, inputs=inputs,
-                          gradients=gradients, checkpoints=checkpoints)
+                          gradients=gradients, checkpoints=checkpoints, implementation=implementation)
     return setup, plan
 
 
@@ -641,6 +647,7 @@ def tune(
     inner_starts: int = 4,
     inner_corners="auto",
     log: Callable[[str], None] | None = None,
+    implementation=None,
 ) -> TuningResult:
     """Tune ``tuned`` gains of ``controller_name`` on ``draws`` draws (seed ``seed``) with optax.
 
@@ -659,6 +666,8 @@ def tune(
     adversarial points per outer step, seeded with the box's worst corner (``inner_corners``;
     module docstring, :class:`WorstCaseAdversary`); the returned gains are then the last accepted step's.
     ``log``: a callable taking one line (the engine and its reason, compile start and end).
+    ``implementation``: a digital :class:`~smcjax.closedloop.implementation.Implementation` — train
+    through the sampled-data loop (gains that work at that rate, with that noise and force limit).
 
     Long: the signature alone, one keyword per ``smcjax tune`` option, takes 32 lines.
     """
@@ -685,7 +694,7 @@ def tune(
     setup, plan = training_plan(ex, param.controller(theta), t1=setup.t1, dt=setup.dt, rtol=setup.rtol,
                                 atol=setup.atol, solver=solver if solver is not None else setup.solver,
                                 method=method, gradients=gradients, checkpoints=checkpoints,
-                                inputs=sum(int(np.size(v)) for v in theta.values()))
+                                inputs=sum(int(np.size(v)) for v in theta.values()), implementation=implementation)
     start_gains = {k: _to_py(v) for k, v in param.gains(theta).items()}
     draw_params = sample_draws(ex, draws, seed, spread)
     scales = reference_scales(ex, name, start_gains, draw_params, plan.forward)
@@ -727,11 +736,14 @@ def _setup_record(setup: SolverSettings, plan: GradientPlan, method, gradients, 
 
 
 def evaluate(system: str | PaperExample, controller_name: str, gains: Mapping, draws, *, save_ts=None,
-             **sim_kwargs):
-    """Forward-only batch simulation for held-out evaluation: (per-draw terms, result)."""
-    res = _simulate_draws(example_builder(_example(system)), draws,
-                          make_controller(controller_name, dict(gains)), save_ts=save_ts,
-                          **sim_kwargs)
+             implementation=None, **sim_kwargs):
+    """Forward-only batch simulation for held-out evaluation: (per-draw terms, result).  With a digital
+    ``implementation`` the sampled-data engine (no saved trajectory: ``save_ts`` is ignored)."""
+    build, controller = example_builder(_example(system)), make_controller(controller_name, dict(gains))
+    if implementation is not None:
+        res = simulate_batch(build, draws, controller, select_engine(sim_kwargs, implementation=implementation)[0])
+    else:
+        res = _simulate_draws(build, draws, controller, save_ts=save_ts, **sim_kwargs)
     return {k: np.asarray(v) for k, v in per_draw_terms(res.metrics).items()}, res
 
 
