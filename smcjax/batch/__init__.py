@@ -25,6 +25,7 @@ from smcjax.batch.engine import Adaptive as Adaptive
 from smcjax.batch.engine import Diffrax as Diffrax
 from smcjax.batch.engine import Engine as Engine
 from smcjax.batch.engine import FixedStep as FixedStep
+from smcjax.batch.engine import Sampled as Sampled
 from smcjax.batch.engine import differentiated as differentiated
 from smcjax.batch.engine import select_engine as select_engine
 from smcjax.batch.fixed_step import build_batch as build_batch
