@@ -75,3 +75,15 @@ def test_the_tuned_run_command_carries_the_implementation():
                           anti_windup="conditional", seed=3)
     args = build_parser().parse_args(["run", "spherical-pendulum", *implementation_flags(impl.to_dict()).split()])
     assert implementation_from_args(args).to_dict() == impl.to_dict()
+
+
+def test_worst_case_search_through_the_sampled_loop():
+    from smcjax.studies.worst_case_search import worst_case
+
+    r = worst_case("spherical-pendulum", metric="max_abs_error", implementation=IMPL, t1=0.02, starts=2, steps=1,
+                   sweep_draws=4)
+    assert r.report["engine"]["engine"] == "sampled"
+    ref = r.report["reference"]
+    assert "sampled loop" in ref["describe"] and np.isfinite(ref["value"])
+    # the reference (sub-steps 4x finer, same Ts and noise) agrees with the search's value
+    assert ref["value"] == pytest.approx(r.report["worst"]["value"], rel=1e-3)

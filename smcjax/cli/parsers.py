@@ -300,6 +300,7 @@ def add_worst_case(subparsers) -> None:
     p.add_argument("--no-plot", action="store_true", help="do not write worst_case.png")
     p.add_argument("--out", default=None, metavar="DIR",
                    help="output folder (default worst-case-SYSTEM-CONTROLLER-METRIC)")
+    add_implementation_options(p)
     p.set_defaults(func=Lazy("smcjax.cli.worst_case", "worst_case_command"))
 
 

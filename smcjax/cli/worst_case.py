@@ -6,6 +6,7 @@ from __future__ import annotations
 import os
 import sys
 
+from smcjax.cli.implementation_options import implementation_from_args
 from smcjax.cli.options import check_output_dir, parse_key_values, resolve_run_settings
 from smcjax.errors import ConfigError
 from smcjax.plots.worst_case import save_worst_case_figure
@@ -36,7 +37,7 @@ def worst_case_command(args) -> int:
         sweep_starts=args.sweep_starts, steps=args.steps, budget=args.budget, sweep_draws=args.draws, lr=args.lr,
         corners={"auto": "auto", "yes": True, "no": False}[args.corners], verify=not args.no_verify,
         settings=s["settings"], method=args.method, checkpoint_every=args.checkpoint_every,
-        traj_points=args.traj_points, out=out, callback=_progress)
+        traj_points=args.traj_points, out=out, callback=_progress, implementation=implementation_from_args(args))
     print_worst_case(r.report)
     print(f"wrote {os.path.join(out, 'worst_case.json')}")
     if not args.no_plot:

@@ -56,12 +56,13 @@ def metric_value(metrics, name: str):
 
 
 def search_engine(settings: SolverSettings, method: str = "auto", checkpoint_every: int | None = None,
-                  problem=None, controller=None) -> Engine:
+                  problem=None, controller=None, implementation=None) -> Engine:
     """The engine of the search's forward runs: :func:`~smcjax.batch.engine.select_engine` for
     ``settings`` and ``method`` (with ``problem``/``controller`` concrete, the adaptive kernel's
     method from the step-stability guard, as ``smcjax sweep``), with ``checkpoint_every`` (the
-    fixed-step kernel's steps per gradient checkpoint)."""
-    engine, _ = select_engine(settings, problem, controller, method=method)
+    fixed-step kernel's steps per gradient checkpoint); ``implementation``: a digital implementation
+    (the sampled-data engine)."""
+    engine, _ = select_engine(settings, problem, controller, method=method, implementation=implementation)
     if checkpoint_every is not None:
         if not isinstance(engine, FixedStep):
             raise ConfigError(f"checkpoint_every applies to the fixed-step kernel, not the {engine.kind} engine")

@@ -70,7 +70,7 @@ import numpy as np
 
 from smcjax._io import write_json
 from smcjax.batch.dispatch import GRADIENT_ENGINES
-from smcjax.batch.engine import Engine
+from smcjax.batch.engine import Engine, Sampled
 from smcjax.closedloop.settings import SolverSettings
 from smcjax.closedloop.simulate import STATUS_NAMES, simulate
 from smcjax.control.controllers import make_controller
@@ -203,7 +203,8 @@ class WorstCaseSetup:
 def make_worst_case_setup(example, controller=None, gains=None, *, metric, spread=None, dist="uniform",
                           fixed=None, seed=0, starts=8, sweep_starts=None, steps=10, budget=None,
                           sweep_draws=64, lr=0.3, corners="auto", verify=True, reference=None,
-                          settings=None, method="auto", checkpoint_every=None, **solver_options) -> WorstCaseSetup:
+                          settings=None, method="auto", checkpoint_every=None, implementation=None,
+                          **solver_options) -> WorstCaseSetup:
     """Validate :func:`worst_case`'s arguments (everything is checked before any simulation)."""
     ex = resolve_system(example) if isinstance(example, str) else example
     metric = check_metric(metric)
@@ -224,7 +225,8 @@ def make_worst_case_setup(example, controller=None, gains=None, *, metric, sprea
     if checkpoint_every is not None:
         checkpoint_every = _positive_int("--checkpoint-every", checkpoint_every)
     ref = (reference or reference_settings(settings)) if verify else None
-    engine = search_engine(settings, method, checkpoint_every, ex.problem(), make_controller(name, all_gains))
+    engine = search_engine(settings, method, checkpoint_every, ex.problem(), make_controller(name, all_gains),
+                           implementation)
     return WorstCaseSetup(ex, name, all_gains, metric, uset, box, settings, ref, engine, plan, check_seed(seed),
                           float(lr))
 
@@ -243,8 +245,19 @@ def _reference_run(setup: WorstCaseSetup, params: Mapping[str, float], traj_poin
     problem = ex.problem(actual=dict(params))
     ts = np.linspace(problem.t0, setup.reference.t1, int(traj_points))
     t = time.perf_counter()
-    res = simulate(problem, make_controller(setup.controller_name, setup.gains), save_ts=jnp.asarray(ts),
-                   **setup.reference.simulate_kwargs())
+    controller = make_controller(setup.controller_name, setup.gains)
+    if isinstance(setup.engine, Sampled):  # the same digital implementation, sub-steps REFERENCE_STEP_FACTOR finer
+        res = simulate(problem, controller, t1=setup.engine.t1, dt=setup.engine.dt / REFERENCE_STEP_FACTOR,
+                       solver=setup.engine.solver, implementation=setup.engine.implementation)
+        value = float(metric_value(res.metrics, setup.metric))
+        status = int(res.status)
+        return {"value": value, "status": STATUS_NAMES[status] if 0 <= status < len(STATUS_NAMES) else str(status),
+                "diverged": bool(res.diverged), "num_steps": int(res.num_steps), "wall_s": time.perf_counter() - t,
+                "settings": {"sub_step": setup.engine.dt / REFERENCE_STEP_FACTOR,
+                             "implementation": setup.engine.implementation.to_dict()},
+                "describe": f"sampled loop, sub-steps <= {setup.engine.dt / REFERENCE_STEP_FACTOR:g} s",
+                "_trajectory": None}
+    res = simulate(problem, controller, save_ts=jnp.asarray(ts), **setup.reference.simulate_kwargs())
     value = float(metric_value(res.metrics, setup.metric))
     status = int(res.status)
     return {"value": value, "status": STATUS_NAMES[status] if 0 <= status < len(STATUS_NAMES) else str(status),
@@ -445,7 +458,7 @@ def worst_case(example, controller: str | None = None, gains: Mapping | None = N
                reference: SolverSettings | None = None, t1=None, dt=None, rtol=None, atol=None, solver=None,
                max_steps=None, settings: SolverSettings | None = None, method: str = "auto",
                checkpoint_every: int | None = None, traj_points: int = 401, out: str | None = None,
-               callback: Callable[[int, np.ndarray], None] | None = None) -> WorstCaseResult:
+               callback: Callable[[int, np.ndarray], None] | None = None, implementation=None) -> WorstCaseResult:
     """Search the actual-parameter box of ``spread`` for the worst ``metric`` (see the module docstring).
 
     * ``controller``/``gains``/``spread``/``dist``/``fixed``/``seed`` and the solver options (or one
@@ -458,12 +471,15 @@ def worst_case(example, controller: str | None = None, gains: Mapping | None = N
     * ``method``/``checkpoint_every``: :func:`~smcjax.batch.simulate_batch`'s integration path
       (``"auto"``: the fixed-step kernel for a fixed explicit step) and gradient checkpointing.
     * ``out``: write ``out/worst_case.json``; ``callback(step, values)`` after each ascent step.
+    * ``implementation``: a digital implementation — every run is the sampled-data loop (the
+      reference re-simulation too, with sub-steps ``REFERENCE_STEP_FACTOR`` finer; no e(t) saved).
     """
     setup = make_worst_case_setup(
         example, controller, gains, metric=metric, spread=spread, dist=dist, fixed=fixed, seed=seed,
         starts=starts, sweep_starts=sweep_starts, steps=steps, budget=budget, sweep_draws=sweep_draws, lr=lr,
         corners=corners, verify=verify, reference=reference, settings=settings, method=method,
-        checkpoint_every=checkpoint_every, t1=t1, dt=dt, rtol=rtol, atol=atol, solver=solver, max_steps=max_steps)
+        checkpoint_every=checkpoint_every, t1=t1, dt=dt, rtol=rtol, atol=atol, solver=solver, max_steps=max_steps,
+        implementation=implementation)
     t0 = time.perf_counter()
     run = _search(setup, callback)
     best = _best(run.candidates())
@@ -484,7 +500,7 @@ def worst_case(example, controller: str | None = None, gains: Mapping | None = N
     trajectory = None
     if setup.reference is not None:
         ref = _reference_run(setup, worst["params"], traj_points)
-        trajectory = ref.pop("_trajectory")
+        trajectory = ref.pop("_trajectory")  # None for the sampled loop (it saves no e(t))
         ref["search_value"] = worst["value"]
         ref["relative_difference"] = (ref["value"] - worst["value"]) / abs(worst["value"]) if worst["value"] else None
         report["reference"] = ref
