@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 
+from smcjax.cli.options import parse_key_values
 from smcjax.cli.parsers import add_implementation_options as add_implementation_options
 from smcjax.closedloop.implementation import Implementation
 from smcjax.errors import ConfigError
@@ -36,19 +37,8 @@ def _numbers(text: str | None, option: str):
 
 
 def _noise(items) -> dict | None:
-    out: dict[str, float] = {}
-    for item in items or []:
-        key, sep, value = item.partition("=")
-        key = key.strip()
-        if not sep or not key:
-            raise ConfigError(f"--noise expects KEY=SIGMA (KEY q, qd, q[i], qd[i]), got {item!r}")
-        if key in out:
-            raise ConfigError(f"--noise {key} is given twice; give it once")
-        try:
-            out[key] = float(value)
-        except ValueError:
-            raise ConfigError(f"--noise {key}: {value!r} is not a number") from None
-    return out or None
+    """``--noise KEY=SIGMA`` (KEY q, qd, q[i], qd[i]; each once) as the ``noise`` mapping."""
+    return parse_key_values(items, "--noise") or None
 
 
 def implementation_from_args(args) -> Implementation | None:
