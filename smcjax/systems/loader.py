@@ -49,6 +49,7 @@ from smcjax.systems.task_space import (
     JointSinusoid,
     JointSpline,
     KinematicChain,
+    chain_pose_at,
     default_circle,
     end_effector,
     joint_space_constraint,
@@ -428,8 +429,7 @@ def task_and_summary(system: MjcfSystem, task: Mapping[str, Any] | None, q0) -> 
     if wrong:
         raise ConfigError(f"[task] {', '.join(wrong)}: only for kind = \"joints\" (kind is {kind!r})")
     point = task.get("point") or end_effector(system)
-    pose = KinematicChain.of(system, point)
-    p0, R0 = (np.asarray(x) for x in pose(q0))
+    p0, R0 = (np.asarray(x) for x in chain_pose_at(KinematicChain.of(system, point), jnp.asarray(q0, dtype=float)))
     axes = task.get("axes")
     summary: dict[str, Any] = {"kind": kind, "point": point}
     if kind == "circle":

@@ -31,8 +31,11 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 
+import jax
 import jax.numpy as jnp
 import numpy as np
+
+from smcjax.model.problem import CHECK_COMPILER_OPTIONS
 
 #: mjtJoint values (MuJoCo's C enum): the joint types the tree admits
 SLIDE, HINGE = 2, 3
@@ -128,7 +131,9 @@ class RigidBodyTree:
     def _origin(self, mj, chosen, qpos_ref) -> np.ndarray:
         """o: the first chosen joint's body position at the reference pose (keeps |c − o| small)."""
         q = np.asarray(qpos_ref)[[int(mj.jnt_qposadr[j]) for j in chosen]]
-        pos = poses(self, jnp.asarray(q), origin=np.zeros(3))[0]
+        # one small compiled call (set-up only), cheaper than op-by-op dispatch of the chain
+        at = jax.jit(lambda q_: poses(self, q_, origin=np.zeros(3))[0], compiler_options=CHECK_COMPILER_OPTIONS)
+        pos = at(jnp.asarray(q))
         return np.asarray(pos[self.dof_body[0]])
 
     def _support(self) -> np.ndarray:

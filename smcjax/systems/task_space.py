@@ -15,6 +15,7 @@ redundancy resolution is needed.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
 
 import equinox as eqx
@@ -25,6 +26,7 @@ from jaxtyping import Array
 
 from smcjax.errors import ConfigError
 from smcjax.model.constraints import Gain, HolonomicConstraint
+from smcjax.model.problem import CHECK_COMPILER_OPTIONS
 from smcjax.systems.mjcf import HINGE, MjcfSystem
 from smcjax.systems.rigid_body import quat_to_mat
 
@@ -279,9 +281,16 @@ def position_jacobian(system: MjcfSystem, point: str, q) -> Array:
     return _jacobian(KinematicChain.of(system, point), jnp.asarray(q, dtype=float))
 
 
-@eqx.filter_jit
+@functools.partial(eqx.filter_jit, compiler_options=CHECK_COMPILER_OPTIONS)
 def _jacobian(chain: KinematicChain, q):
     return jax.jacfwd(lambda q_: chain(q_)[0])(q)
+
+
+@functools.partial(eqx.filter_jit, compiler_options=CHECK_COMPILER_OPTIONS)
+def chain_pose_at(chain: KinematicChain, q):
+    """``chain(q)`` (position, rotation) in one small compiled call: host-side set-up evaluations,
+    cheaper than op-by-op dispatch (XLA options of :data:`~smcjax.model.problem.CHECK_COMPILER_OPTIONS`)."""
+    return chain(q)
 
 
 def default_circle(system: MjcfSystem, point: str, q0, *, radius: float | None = None, period: float = 2.0,
@@ -302,7 +311,7 @@ def default_circle(system: MjcfSystem, point: str, q0, *, radius: float | None =
             f"{system.source}: {point!r} cannot move in two directions at q0 = {np.asarray(q0).tolist()} (a "
             f"singular configuration: Jacobian singular values {np.round(sv, 6).tolist()}); start from another "
             f"configuration (a keyframe, q0=..., or a study file's [initial] q0)")
-    p0 = np.asarray(KinematicChain.of(system, point)(q0)[0])
+    p0 = np.asarray(chain_pose_at(KinematicChain.of(system, point), q0)[0])
     if radius is None:
         radius = 0.2 * float(np.linalg.norm(p0 - _first_anchor(system, q0)))
         if not radius > 0:
@@ -318,7 +327,7 @@ def _first_anchor(system: MjcfSystem, q) -> np.ndarray:
     """World position of the first chosen joint's anchor."""
     j = system.joint_ids[0]
     body = system.body_names[int(np.asarray(system.model.jnt_bodyid)[j])]
-    pos, R = KinematicChain.of(system, f"body:{body}")(q)
+    pos, R = chain_pose_at(KinematicChain.of(system, f"body:{body}"), jnp.asarray(q, dtype=float))
     return np.asarray(pos + R @ jnp.asarray(np.asarray(system.model.jnt_pos)[j]))
 
 
