@@ -24,7 +24,7 @@ def test_paper_systems_are_described():
     tri = describe_system("triple-pendulum")
     assert tri["unit"] == "rad" and tri["controller"]["default"] == "matrix-smc"
     assert tri["engine"]["engine"] == "adaptive" and tri["engine"]["method"] == "rodas5p"
-    assert "choose_method" in tri["engine"]["reason"]
+    assert "stiff" in tri["engine"]["reason"]
 
 
 def test_cli_describe_prints_and_writes_json(capsys, tmp_path):
@@ -64,4 +64,4 @@ def test_an_mjcf_study_file_is_described():
     assert design["corners"] == 16 and design["samples"] == 41  # 4 spread parameters: all 2^4 corners
     assert c["gains"]["gamma"] == pytest.approx(max(1.0, float(f"{1.5 * design['max_uncertainty']:.2g}")))
     assert c["gains"]["lambda_max"] == pytest.approx(float(f"{1.5 * design['max_mass_eigenvalue']:.3g}"))
-    assert d["engine"]["engine"] == "adaptive" and "choose_method" in d["engine"]["reason"]
+    assert d["engine"]["engine"] == "adaptive" and "the per-draw adaptive kernel" in d["engine"]["reason"]

@@ -2,8 +2,7 @@
 
 Joints (type, range, actuator, force limit), uncertain parameters (nominal value, the default actual
 draw, the default spread), the task, the default controller and gains with how they were derived,
-and the engine a default ``smcjax sweep`` would take (the adaptive-kernel choice of
-:func:`smcjax.batch.adaptive.choose_method`, read-only).
+and the engine a default ``smcjax sweep`` would take (:func:`smcjax.batch.engine.select_engine`).
 """
 
 from __future__ import annotations
@@ -16,8 +15,7 @@ from typing import Any
 import numpy as np
 
 from smcjax._io import write_json
-from smcjax.batch.adaptive import choose_method
-from smcjax.batch.dispatch import adaptive_eligible, fixed_step_eligible
+from smcjax.batch.engine import select_engine
 from smcjax.cli.options import check_output_file
 from smcjax.closedloop.settings import SolverSettings
 from smcjax.control.controllers import make_controller
@@ -108,22 +106,11 @@ def _parameters(ex) -> list[dict[str, Any]]:
 
 
 def _engine(ex, name: str, gains: dict) -> dict[str, Any]:
-    """The engine a default ``smcjax sweep`` takes: the fixed-step kernel for a fixed step, else the
-    adaptive kernel with :func:`~smcjax.batch.adaptive.choose_method`'s method (the adaptive choice)."""
+    """The engine a default ``smcjax sweep`` takes: :func:`smcjax.batch.engine.select_engine` on the
+    system's set-up, its nominal problem and the default controller (the one rule), with its reason."""
     settings = SolverSettings.resolve(ex)
-    kwargs = settings.simulate_kwargs()
-    ok, why = fixed_step_eligible(kwargs)
-    if ok:
-        return {"engine": "fixed-step", "method": settings.solver,
-                "reason": f"a fixed step dt = {settings.dt:g} s with an explicit Runge-Kutta solver"}
-    ok, why_not = adaptive_eligible(kwargs)
-    if not ok:
-        return {"engine": "diffrax", "method": settings.solver, "reason": f"{why}; {why_not}"}
-    problem = ex.problem()
-    controller = make_controller(name, gains)
-    method, reason = choose_method(problem, controller, settings.t1, settings.rtol, settings.atol)
-    return {"engine": "adaptive", "method": method,
-            "reason": f"the adaptive kernel's choice (smcjax.batch.adaptive.choose_method): {reason}"}
+    engine, reason = select_engine(settings, ex.problem(), make_controller(name, gains))
+    return {**engine.to_dict(), "reason": reason}
 
 
 def _fmt(v) -> str:
