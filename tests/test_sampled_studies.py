@@ -87,3 +87,27 @@ def test_worst_case_search_through_the_sampled_loop():
     assert "sampled loop" in ref["describe"] and np.isfinite(ref["value"])
     # the reference (sub-steps 4x finer, same Ts and noise) agrees with the search's value
     assert ref["value"] == pytest.approx(r.report["worst"]["value"], rel=1e-3)
+
+
+def test_a_study_file_can_ask_for_a_digital_implementation(tmp_path):
+    """``[implementation]`` in a study file: the same keys as the CLI options; refusals name the table."""
+    import shutil
+
+    from smcjax.systems import default_implementation, resolve_system
+    from smcjax.systems.loader import package_file
+
+    study = package_file("smcjax", "systems/models/two_link_arm.toml")
+    shutil.copy(package_file("smcjax", "systems/models/two_link_arm.xml"), tmp_path)
+    text = open(study).read()
+    good = tmp_path / "digital.toml"
+    good.write_text(text + '\n[implementation]\nsample_period = 1e-3\ndelay = 1e-3\nnoise = {q = 1e-5}\n'
+                    'force_limit = 20.0\nanti_windup = "conditional"\n')
+    impl = default_implementation(resolve_system(str(good)))
+    assert impl.to_dict() == Implementation(1e-3, delay=1e-3, noise={"q": 1e-5}, force_limit=20.0,
+                                            anti_windup="conditional").to_dict()
+    for bad, match in (("delay = 1e-3\n", "give sample_period"), ("sample_period = 1e-3\nlag = 1\n", "unknown key"),
+                       ("sample_period = -1.0\n", r"\[implementation\].*sample_period")):
+        path = tmp_path / "bad.toml"
+        path.write_text(text + "\n[implementation]\n" + bad)
+        with pytest.raises(ConfigError, match=match):
+            resolve_system(str(path))

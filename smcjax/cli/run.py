@@ -28,6 +28,7 @@ from smcjax.closedloop.settings import SolverSettings
 from smcjax.closedloop.simulate import simulate
 from smcjax.closedloop.stability import StepStabilityWarning
 from smcjax.errors import ConfigError
+from smcjax.systems import default_implementation
 
 #: saved points at which the control force is compared with the model's actuator limits
 FORCE_SAMPLES: int = 401
@@ -95,6 +96,7 @@ def run_command(args) -> int:
     settings: SolverSettings = s["settings"]
     ex = s["example"]
     limits = actuator_limits(ex)
+    implementation = default_implementation(ex) if implementation is None else implementation
     if implementation is not None:
         implementation.check_dimension(s["problem"].n)
         if getattr(args, "max_steps", None) is not None:

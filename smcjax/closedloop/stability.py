@@ -251,6 +251,10 @@ def _corners(bounds: Mapping[str, tuple[float, float]] | None) -> list[dict[str,
 
 
 def _with_params(system, params: Mapping[str, float]):
+    """``system`` with ``params`` replaced: through its own ``with_parameters`` (MJCF robots, whose
+    parameters are named ``mass:BODY``, ...) or as attributes (the paper's pendulums)."""
+    if params and hasattr(system, "with_parameters"):
+        return system.with_parameters(dict(params))
     for k, v in params.items():
         if not hasattr(system, k):
             raise ConfigError(f"bounds: the actual system {type(system).__name__} has no parameter {k!r}")

@@ -5,6 +5,7 @@ from smcjax.systems.identity import system_from_record as system_from_record
 from smcjax.systems.identity import system_key as system_key
 from smcjax.systems.identity import system_record as system_record
 from smcjax.systems.loader import SystemExample as SystemExample
+from smcjax.systems.loader import default_implementation as default_implementation
 from smcjax.systems.loader import load_study as load_study
 from smcjax.systems.loader import make_example as make_example
 from smcjax.systems.loader import mjcf_example as mjcf_example

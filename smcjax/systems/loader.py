@@ -36,6 +36,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from smcjax.closedloop.implementation import Implementation
 from smcjax.errors import ConfigError
 from smcjax.model.constraints import Constraint
 from smcjax.model.fecm import constraint_force
@@ -87,6 +88,8 @@ class SystemExample(PaperExample):
     task: Mapping[str, Any] = dataclasses.field(default_factory=dict)
     #: the MJCF system (nominal parameters) behind the example, None for other examples
     system: Any = None
+    #: the digital implementation of a study file's ``[implementation]`` table (None: continuous)
+    implementation: Any = None
 
 
 # ----------------------------------------------------------------------------------------------
@@ -720,7 +723,11 @@ def _design_data_jit(build, nominal, corners, t1, samples, substeps):
 # ----------------------------------------------------------------------------------------------
 
 _STUDY_KEYS = ("name", "description", "system", "initial", "task", "nominal", "actual", "actual_factor",
-               "spread", "controller", "simulation")
+               "spread", "controller", "simulation", "implementation")
+#: keys of a study file's ``[implementation]`` table (the CLI's --sample-period ... options, and the
+#: :class:`~smcjax.closedloop.implementation.Implementation` arguments)
+_IMPLEMENTATION_KEYS = ("sample_period", "delay", "noise", "seed", "velocity", "quantization", "force_limit",
+                        "rate_limit", "anti_windup")
 _SIMULATION_KEYS = ("t1", "dt", "rtol", "atol")
 
 
@@ -752,6 +759,9 @@ def load_study(path: str) -> SystemExample:
         b = 10.0
         [simulation]
         t1 = 1.0                             # rtol, atol (adaptive, default 1e-6, 1e-9) or dt (fixed)
+        [implementation]                     # a digital controller (default: continuous): the keys of the
+        sample_period = 1e-3                 # CLI's --sample-period ... options: delay, noise = {q = 1e-5},
+                                             # seed, velocity, quantization, force_limit, rate_limit, anti_windup
 
     Unknown tables or keys are refused (a typo never passes silently).
     """
@@ -774,7 +784,8 @@ def load_study(path: str) -> SystemExample:
     simulation = _table(label, data, "simulation")
     _check_keys(f"{label} [simulation]", simulation, _SIMULATION_KEYS)
     stepping = _stepping(label, simulation)
-    return mjcf_example(
+    implementation = _implementation(label, _table(label, data, "implementation"))
+    example = mjcf_example(
         mjcf_path, name=data.get("name") or os.path.splitext(os.path.basename(path))[0], system_options=system,
         q0=initial.get("q0"), qd0=initial.get("qd0"), task=_table(label, data, "task"),
         nominal=_table(label, data, "nominal"), actual=data.get("actual"), actual_factor=data.get("actual_factor"),
@@ -782,6 +793,24 @@ def load_study(path: str) -> SystemExample:
         controller=controller.get("default", "matrix-smc"), gains=controller.get("gains"),
         t1=float(simulation.get("t1", 2.0)), description=str(data.get("description", "")),
         source=os.path.abspath(path), **stepping)
+    return example if implementation is None else dataclasses.replace(example, implementation=implementation)
+
+
+def _implementation(label: str, table: Mapping) -> Implementation | None:
+    """A study file's ``[implementation]`` table (sample_period = 1e-3, delay, noise = {q = 1e-5}, ...)
+    as an :class:`Implementation`; an empty table is the continuous loop."""
+    if not table:
+        return None
+    _check_keys(f"{label} [implementation]", table, _IMPLEMENTATION_KEYS)
+    if "sample_period" not in table:
+        raise ConfigError(f"{label} [implementation]: give sample_period (s); the other keys refine it")
+    noise = table.get("noise")
+    if noise is not None and not isinstance(noise, Mapping):
+        raise ConfigError(f"{label} [implementation]: noise must be a table like {{q = 1e-5, qd = 1e-3}}")
+    try:
+        return Implementation(**{k: v for k, v in table.items()})
+    except (ConfigError, TypeError, ValueError) as err:
+        raise ConfigError(f"{label} [implementation]: {err}") from None
 
 
 def study_mjcf_path(path: str, mjcf: str) -> str:
@@ -816,6 +845,13 @@ def _check_keys(label: str, table: Mapping, allowed: Sequence[str]) -> None:
         raise ConfigError(f"{label}: unknown key(s) {', '.join(bad)}; allowed: {', '.join(allowed)}")
 
 
+def default_implementation(example: PaperExample) -> Implementation | None:
+    """The digital implementation a system's own description asks for (a study file's
+    ``[implementation]`` table), used by run, sweeps, tuning and the worst-case search whenever
+    none is given; ``None``: the continuous loop."""
+    return getattr(example, "implementation", None)
+
+
 def resolved_examples() -> dict[str, PaperExample]:
     """The paper's examples and every example resolved so far, by name."""
     return {**PAPER_EXAMPLES, **_RESOLVED}
@@ -823,7 +859,7 @@ def resolved_examples() -> dict[str, PaperExample]:
 
 __all__ = ["CORNER_LIMIT", "DEFAULT_MASS_ERROR", "DEFAULT_MJCF_SPREAD", "DerivedGains", "EXAMPLE_ATTRIBUTES",
            "GAIN_SAMPLES", "GAMMA_MARGIN", "LAMBDA_MARGIN", "MATRIX_SMC_GAINS_SOURCE", "SystemExample",
-           "TASK_KINDS", "check_example", "example_from_module", "expand_patterns", "load_study", "make_example",
-           "matrix_smc_design", "matrix_smc_gains", "mjcf_example", "package_file", "resolve_system",
-           "resolved_examples", "spread_corners", "study_mjcf_path", "task_and_summary",
+           "TASK_KINDS", "check_example", "default_implementation", "example_from_module", "expand_patterns",
+           "load_study", "make_example", "matrix_smc_design", "matrix_smc_gains", "mjcf_example", "package_file",
+           "resolve_system", "resolved_examples", "spread_corners", "study_mjcf_path", "task_and_summary",
            "task_constraint"]

@@ -25,7 +25,7 @@ from smcjax.closedloop.settings import SolverSettings
 from smcjax.control.controllers import Controller, make_controller
 from smcjax.errors import ConfigError
 from smcjax.studies.uncertainty import UncertaintySet, check_seed, default_spread
-from smcjax.systems import PaperExample, resolve_system, system_from_record, system_record
+from smcjax.systems import PaperExample, default_implementation, resolve_system, system_from_record, system_record
 
 #: version of the sweep folder's layout; /2: chunks sized from the work (:class:`ChunkLayout`),
 #: chunk files carrying the configuration hash, their index and a checksum of their arrays
@@ -240,6 +240,7 @@ def make_setup(example, controller=None, gains=None, *, draws=None, spread=None,
     trajectories = int(min(max(int(trajectories), 0), layout.draws))
     if trajectories and int(traj_points) < 2:
         raise ConfigError(f"traj_points must be >= 2, got {traj_points}")
+    implementation = default_implementation(ex) if implementation is None else implementation
     engine, why = select_engine(settings, ex.problem(), ctrl, method="auto" if method is None else method,
                                 implementation=implementation)
     if implementation is not None and trajectories:

@@ -43,7 +43,7 @@ from smcjax.studies.tune.training import (
     tune,
 )
 from smcjax.studies.worst_case_search.search import worst_case
-from smcjax.systems import resolve_system
+from smcjax.systems import default_implementation, resolve_system
 
 
 def heldout_settings(example, t1=None, dt=None, rtol=None, atol=None, solver=None,
@@ -196,6 +196,8 @@ def tune_and_evaluate(system, controller_name: str | None = None, *, out: str,
     """
     ex = resolve_system(system) if isinstance(system, str) else system
     name = controller_name or ex.default_controller
+    if tune_kwargs.get("implementation") is None and default_implementation(ex) is not None:
+        tune_kwargs["implementation"] = default_implementation(ex)
     heldout_seed = seed + 1000 if heldout_seed is None else heldout_seed
     if tune_kwargs.get("implementation") is not None and tune_kwargs.get("robust") is not None:
         raise ConfigError("tune: robust='worst-case' with a digital implementation is not supported yet (the "

@@ -94,7 +94,7 @@ from smcjax.studies.worst_case_search.objective import (
     objective_for,
     search_engine,
 )
-from smcjax.systems import PaperExample, resolve_system
+from smcjax.systems import PaperExample, default_implementation, resolve_system
 
 FORMAT = "smcjax-worst-case/1"
 #: simulations counted for one value_and_grad of one draw (forward + reverse sweep): the wall time
@@ -225,6 +225,7 @@ def make_worst_case_setup(example, controller=None, gains=None, *, metric, sprea
     if checkpoint_every is not None:
         checkpoint_every = _positive_int("--checkpoint-every", checkpoint_every)
     ref = (reference or reference_settings(settings)) if verify else None
+    implementation = default_implementation(ex) if implementation is None else implementation
     engine = search_engine(settings, method, checkpoint_every, ex.problem(), make_controller(name, all_gains),
                            implementation)
     return WorstCaseSetup(ex, name, all_gains, metric, uset, box, settings, ref, engine, plan, check_seed(seed),
