@@ -61,6 +61,12 @@ def test_parser_name_lists_match_the_library():
     assert parsers.DISTRIBUTION_NAMES == tuple(DISTRIBUTIONS)
     assert parsers.LOSS_TERM_NAMES == tuple(LOSS_TERMS)
     assert parsers.WORST_CASE_METRIC_NAMES == tuple(WORST_CASE_METRICS)
+    from smcjax.closedloop.implementation import ANTI_WINDUP_MODES, VELOCITY_MODES
+    from smcjax.studies.sample_rate import DEFAULT_FACTOR, DEFAULT_RTOL
+
+    assert parsers.VELOCITY_NAMES == tuple(VELOCITY_MODES)
+    assert parsers.ANTI_WINDUP_NAMES == tuple(ANTI_WINDUP_MODES)
+    assert (parsers.SAMPLE_RATE_FACTOR, parsers.SAMPLE_RATE_RTOL) == (DEFAULT_FACTOR, DEFAULT_RTOL)
 
 
 def test_run_help_says_what_it_does_for_any_system(capsys):
