@@ -145,6 +145,13 @@ MAX_CHECKPOINTS = 128
 CHECKPOINT_BYTES = 256 * 2**20
 MIN_CHECKPOINTS = 16
 
+#: ``lower_linalg=True`` writes each draw's small matrix algebra scalar by scalar below this many
+#: joints (the paper's systems, as before) and with whole-vector formulas from it on
+#: (:func:`~smcjax.batch._lowering.lower_small_linalg` with ``vector=True``): the scalar form
+#: made the lowered closed-loop right-hand side ~6x the plain one (11,620 / 24,617 StableHLO ops
+#: against 2,002 / 3,604 for a 2- / 4-link chain, benchmarks/compile_scaling.py, issue 20)
+VECTOR_LOWERING_MIN_N = 4
+
 _STATUS = {name: i for i, name in enumerate(STATUS_NAMES)}
 
 
@@ -455,7 +462,10 @@ def _kernel(problems, axes, controller, ctrl_axis, method, ctrl, t1, dt0, max_st
             linsolve, extrema, stage_loop, reverse_steps, checkpoints):
     tab = _tableau(method)
     t0 = problems.t0
-    rhs = lower_small_linalg(flat_rhs) if lower_linalg else flat_rhs
+    # the small linear algebra scalar by scalar for the paper's sizes, whole-vector formulas for
+    # more joints (the scalar form's program grows with the flops: VECTOR_LOWERING_MIN_N)
+    rhs = (lower_small_linalg(flat_rhs, vector=problems.n >= VECTOR_LOWERING_MIN_N) if lower_linalg
+           else flat_rhs)
     dtype = jnp.result_type(float)
     floor = clip_floor(t1, dtype)
     hmin = DT_MIN_FRACTION * (t1 - t0)

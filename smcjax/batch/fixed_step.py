@@ -40,7 +40,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from smcjax.batch._lowering import evaluate_scalar, pack_scalars, scalar_objects
+from smcjax.batch._lowering import evaluate_scalar, lower_small_linalg, pack_scalars, scalar_objects
 from smcjax.closedloop.divergence import check_divergence
 from smcjax.closedloop.metrics import Metrics
 from smcjax.closedloop.signals import (
@@ -56,6 +56,15 @@ from smcjax.closedloop.tableau import Tableau, fixed_grid_steps, tableau_of
 from smcjax.control.controllers import Controller
 from smcjax.errors import ConfigError
 from smcjax.model.problem import TrackingProblem
+
+
+#: ``lower_linalg=True`` scalarises the step (one traced operation per scalar operation of a step,
+#: so the program grows with the step's flops, ~n³) up to this many joints — the paper's systems
+#: (n ≤ 3) — and above it runs the vmapped step with :func:`lower_small_linalg` applied to the
+#: right-hand side (whole-vector formulas: O(n) traced operations, no LAPACK in the loop).
+#: Measured (benchmarks/compile_scaling.py, issue 20): the scalarised DP5 program of an n-link
+#: chain had 30,072 / 89,882 StableHLO operations at n = 2 / 4
+SCALARISE_MAX_N = 3
 
 
 def lane_rhs(problem: TrackingProblem, controller: Controller, t, dyn: tuple):
@@ -122,9 +131,10 @@ def _fusion_barrier(pred, tree):
                         tree)
 
 
-def _lane_step(problem, controller, k, carry, *, tab: Tableau, n, t0, t1, barrier=True):
+def _lane_step(problem, controller, k, carry, *, tab: Tableau, n, t0, t1, barrier=True, rhs=lane_rhs):
     """One step of one draw: (dyn, monitors, k₁) at t_k -> the same at t_{k+1}; ``barrier``:
-    a fusion barrier between stages (the scalarised body needs it, the vmapped one does not)."""
+    a fusion barrier between stages (the scalarised body needs it, the vmapped one does not);
+    ``rhs``: :func:`lane_rhs` or a rewrite of it."""
     dyn, mon, k1 = carry
     dtype = dyn[0].dtype
     kf, nf = k.astype(dtype), jnp.asarray(n, dtype)
@@ -139,7 +149,7 @@ def _lane_step(problem, controller, k, carry, *, tab: Tableau, n, t0, t1, barrie
     sig = None
     for i in range(1, tab.stages):
         yi = _axpy(dyn, h, tab.a[i - 1], ks)
-        ki, sig = lane_rhs(problem, controller, tk + tab.c[i - 1] * h, yi)
+        ki, sig = rhs(problem, controller, tk + tab.c[i - 1] * h, yi)
         if barrier and i < tab.stages - 1:
             # keep XLA from re-computing each stage inside every later stage's fusions
             yi, ki = _fusion_barrier(h > 0, (yi, ki))
@@ -149,7 +159,7 @@ def _lane_step(problem, controller, k, carry, *, tab: Tableau, n, t0, t1, barrie
         k_next = ks[-1]
     else:
         dyn1 = _axpy(dyn, h, tab.b, ks)
-        k_next, sig = lane_rhs(problem, controller, tn, dyn1)
+        k_next, sig = rhs(problem, controller, tn, dyn1)
     return dyn1, update_monitors(mon, sig), k_next
 
 
@@ -260,15 +270,17 @@ def _scalarised_loop(problems, axes, controller, ctrl_axis, y0, step_kw):
     return _soa_step(problems, axes, controller, ctrl_axis, (dyn0, y0.monitors, k1_0), step_kw)
 
 
-def _vmapped_loop(problems, axes, controller, ctrl_axis, y0, step_kw):
-    """``(step, carry0, to_axis0)`` of ``vmap`` of the per-draw step (``lower_linalg=False``),
-    draws on the last (contiguous) axis: every per-draw scalar is one unit-stride vector."""
+def _vmapped_loop(problems, axes, controller, ctrl_axis, y0, step_kw, lane=lane_rhs):
+    """``(step, carry0, to_axis0)`` of ``vmap`` of the per-draw step (``lower_linalg=False``; or,
+    for more than :data:`SCALARISE_MAX_N` joints, with ``lane`` = :func:`lower_small_linalg` of
+    :func:`lane_rhs`), draws on the last (contiguous) axis: every per-draw scalar is one
+    unit-stride vector."""
     ax = -1
-    rhs = eqx.filter_vmap(lane_rhs, in_axes=(axes, ctrl_axis, None, ax), out_axes=ax)
+    rhs = eqx.filter_vmap(lane, in_axes=(axes, ctrl_axis, None, ax), out_axes=ax)
     dyn0 = tuple(jnp.moveaxis(getattr(y0, f), 0, ax) for f in DYNAMIC_FIELDS)
     mon0 = jax.tree_util.tree_map(lambda x: jnp.moveaxis(x, 0, ax), y0.monitors)
     k1_0, _ = rhs(problems, controller, jnp.asarray(step_kw["t0"], y0.q.dtype), dyn0)
-    vstep = eqx.filter_vmap(functools.partial(_lane_step, barrier=False, **step_kw),
+    vstep = eqx.filter_vmap(functools.partial(_lane_step, barrier=False, rhs=lane, **step_kw),
                             in_axes=(axes, ctrl_axis, None, ax), out_axes=ax)
 
     def step(k, carry):
@@ -307,7 +319,12 @@ def _kernel(problems, axes, controller, ctrl_axis, t1, dt, tab: Tableau, unroll,
     n = fixed_grid_steps(t0, t1, dt)
     y0 = eqx.filter_vmap(initial_state, in_axes=(axes, ctrl_axis))(problems, controller)
     step_kw = dict(tab=tab, n=n, t0=t0, t1=t1)
-    loop = _scalarised_loop if lower_linalg else _vmapped_loop
+    if not lower_linalg:
+        loop = _vmapped_loop
+    elif problems.n <= SCALARISE_MAX_N:
+        loop = _scalarised_loop
+    else:  # the scalarised body grows with the flops of a step (~n³): see SCALARISE_MAX_N
+        loop = functools.partial(_vmapped_loop, lane=lower_small_linalg(lane_rhs, vector=True))
     step, carry, to_axis0 = loop(problems, axes, controller, ctrl_axis, y0, step_kw)
     dyn, mon, _ = to_axis0(_run_steps(step, carry, n, unroll, checkpoint_every))
     final = ClosedLoopState(*dyn, monitors=mon)

@@ -31,6 +31,12 @@ import jax
 import jax.numpy as jnp
 
 
+#: W up to this size is eliminated with the n pivot steps unrolled (the paper's systems: d = 15 for
+#: the triple pendulum); larger W in a ``lax.fori_loop`` over the pivots, so the traced program
+#: does not grow with n (issue 20: the 4-joint arm's W is 20 × 20)
+UNROLLED_PIVOTS = 15
+
+
 def gauss_jordan_inverse(a):
     """W⁻¹ of one square (n, n) matrix by Gauss–Jordan elimination with partial pivoting.
 
@@ -39,6 +45,25 @@ def gauss_jordan_inverse(a):
     n = a.shape[0]
     m = jnp.concatenate([a, jnp.eye(n, dtype=a.dtype)], axis=1)  # [W | I], (n, 2n)
     rows = jnp.arange(n)
+
+    def step(k, m):
+        """Pivot column k (a loop index: dynamic slices; the same arithmetic as the unrolled loop)."""
+        col_k = jax.lax.dynamic_index_in_dim(m, k, axis=1, keepdims=False)
+        col = jnp.where(rows >= k, jnp.abs(col_k), -1.0)
+        p = jnp.argmax(col)  # the pivot row (>= k), per draw
+        is_p = (rows == p)[:, None]
+        row_p = jnp.sum(jnp.where(is_p, m, 0.0), axis=0)
+        row_k = jax.lax.dynamic_index_in_dim(m, k, axis=0, keepdims=False)
+        # exchange rows k and p
+        m = jnp.where(is_p, row_k[None, :], m)
+        m = jax.lax.dynamic_update_index_in_dim(m, row_p, k, axis=0)
+        pivot_row = row_p / jax.lax.dynamic_index_in_dim(row_p, k, keepdims=False)
+        factors = jnp.where(rows == k, 0.0, jax.lax.dynamic_index_in_dim(m, k, axis=1, keepdims=False))
+        m = m - factors[:, None] * pivot_row[None, :]
+        return jax.lax.dynamic_update_index_in_dim(m, pivot_row, k, axis=0)
+
+    if n > UNROLLED_PIVOTS:
+        return jax.lax.fori_loop(0, n, step, m)[:, n:]
     for k in range(n):
         col = jnp.where(rows >= k, jnp.abs(m[:, k]), -1.0)
         p = jnp.argmax(col)  # the pivot row (>= k), per draw
@@ -139,4 +164,4 @@ SOLVERS = {
 }
 
 
-__all__ = ["SOLVERS", "apply_inverse", "gauss_jordan_inverse", "lu_factor", "lu_solve"]
+__all__ = ["SOLVERS", "UNROLLED_PIVOTS", "apply_inverse", "gauss_jordan_inverse", "lu_factor", "lu_solve"]

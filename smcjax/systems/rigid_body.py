@@ -275,11 +275,13 @@ def mass_matrix(tree: RigidBodyTree, q, body_mass, body_inertia, dof_armature):
 def _crba(tree, S, inertias, dof_armature):
     composite = _subtree_sums(tree, inertias)
     F = [_apply(composite[tree.dof_body[i]], S[i]) for i in range(tree.n)]  # F_i = I^C_b(i) S_i
-    rows = []
-    for j in range(tree.n):  # M_ji = S_j · F_i where j supports i (or i supports j: M_ij), else 0
-        rows.append([_dot(S[j], F[i]) if tree.support[j, i] else _dot(S[i], F[j]) if tree.support[i, j]
-                     else jnp.zeros((), S[j][0].dtype) for i in range(tree.n)])
-    M = jnp.stack([jnp.stack(r) for r in rows])
+    # M_ji = S_j · F_i where j supports i (or i supports j: M_ij), else 0 — one (n, n, 6) product
+    # and a masked select (O(1) traced operations; n² separate dot products grew as n²)
+    Sm = jnp.stack([jnp.concatenate(s) for s in S])
+    Fm = jnp.stack([jnp.concatenate(f) for f in F])
+    P = jnp.sum(Sm[:, None, :] * Fm[None, :, :], axis=-1)  # P[j, i] = S_j · F_i
+    sup = np.asarray(tree.support)
+    M = jnp.where(sup, P, jnp.where(sup.T, P.T, jnp.zeros((), P.dtype)))
     M = 0.5 * (M + M.T)  # exactly symmetric (two joints of one body: both entries, equal to rounding)
     return M + jnp.diag(dof_armature[tree.dof_index])
 

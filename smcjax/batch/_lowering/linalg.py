@@ -24,12 +24,24 @@ from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from smcjax.batch._lowering.trace import bind_unchanged, inlined_jaxpr, interpret, trace_flat
 
 MAX_DOT_CONTRACTION = 8  # unroll dot_general when the contracted size is at most this
 MAX_DOT_OUTPUT = 64  # ... and the per-draw output has at most this many elements
-MAX_FACTOR_SIZE = 4  # unrolled Cholesky / triangular solve up to n×n
+MAX_FACTOR_SIZE = 16  # Cholesky / triangular solve rewritten up to n×n (else bound unchanged)
+#: up to this n the factorisations are unrolled scalar by scalar (O(n³) traced operations: the
+#: paper's systems, n ≤ 3, exactly as before); above it they are written column by column with
+#: whole-vector operations (O(n) traced operations, still elementwise under vmap, no LAPACK)
+MAX_SCALAR_FACTOR = 3
+#: a dot_general with more multiply-adds than this (per draw and batch entry: free × free ×
+#: contracted) is not unrolled into scalar sums but written as one broadcast multiply and one sum
+#: over the contracted axis — still elementwise under vmap (no batched GEMM), and O(1) traced
+#: operations instead of O(n³): unrolled, the closed loop's n×n products made the Rodas5P sweep
+#: program grow ~n³ (issue 20; benchmarks/compile_scaling.py).  27 keeps the paper's systems
+#: (n ≤ 3: a 3×3 product is 27 multiply-adds) exactly as before
+MAX_UNROLLED_MACS = 27
 
 
 def _shape(eqn, i=0):
@@ -53,8 +65,10 @@ def _dot_supported(eqn):
     return csize <= MAX_DOT_CONTRACTION and math.prod(eqn.outvars[0].aval.shape) <= MAX_DOT_OUTPUT
 
 
-def _dot_general(eqn, x, y):
-    """out[b, i, j] = Σ_k x[b, i, k] y[b, j, k], one scalar sum of products per output element."""
+def _dot_general(eqn, x, y, vector=False):
+    """out[b, i, j] = Σ_k x[b, i, k] y[b, j, k], one scalar sum of products per output element
+    (``vector`` or more than :data:`MAX_UNROLLED_MACS` multiply-adds: one broadcast multiply and
+    one sum over k)."""
     lc, rc, lb, rb = _dot_dims(eqn)
     out_aval = eqn.outvars[0].aval
     csize = math.prod(x.shape[i] for i in lc)
@@ -67,6 +81,10 @@ def _dot_general(eqn, x, y):
         return [jnp.zeros(out_aval.shape, dtype)]
     xt = jnp.transpose(x, lb + lf + lc).reshape((nb, nl, csize)).astype(dtype)
     yt = jnp.transpose(y, rb + rf + rc).reshape((nb, nr, csize)).astype(dtype)
+    if vector or nl * nr * csize > MAX_UNROLLED_MACS:
+        # one multiply and one sum (O(1) operations; the same products, summed by XLA)
+        out = jnp.sum(xt[:, :, None, :] * yt[:, None, :, :], axis=-1)
+        return [out.reshape(out_aval.shape)]
     # fully scalarised: after vmap each term is one elementwise op over the draw axis
     out = []
     for b in range(nb):
@@ -124,9 +142,30 @@ def _factor_supported(eqn):
     return len(shape) == 2 and shape[-1] <= MAX_FACTOR_SIZE and _real(eqn)
 
 
-def _cholesky(eqn, x):
-    """Unrolled L Lᵀ = x (lower triangle); not positive definite: all NaN, as LAPACK's."""
+def _cholesky_columns(x):
+    """L Lᵀ = x column by column with whole-vector operations (n steps of O(1) operations):
+    L[:, j] = (x[:, j] − L Lᵀ[j]ᵀ masked to rows ≥ j) / √(...)_jj, the columns > j still zero."""
     n = x.shape[-1]
+    rows = jnp.arange(n)
+    L = jnp.zeros_like(x)
+    ok = jnp.ones((), bool)
+    for j in range(n):
+        # s_i = x[i, j] − Σ_{k<j} L[i, k] L[j, k] (columns ≥ j of L are still zero)
+        s = x[:, j] - jnp.sum(L * L[j][None, :], axis=1)
+        d = s[j]
+        ok = ok & (d > 0)
+        r = jnp.sqrt(d)
+        col = jnp.where(rows == j, r, jnp.where(rows > j, s / r, 0.0))
+        L = L.at[:, j].set(col)
+    return [jnp.where(ok, L, jnp.where(rows[:, None] >= rows[None, :], jnp.nan, 0.0)).astype(x.dtype)]
+
+
+def _cholesky(eqn, x, vector=False):
+    """Unrolled L Lᵀ = x (lower triangle); not positive definite: all NaN, as LAPACK's
+    (``vector`` or n > :data:`MAX_SCALAR_FACTOR`: column by column, :func:`_cholesky_columns`)."""
+    n = x.shape[-1]
+    if vector or n > MAX_SCALAR_FACTOR:
+        return _cholesky_columns(x)
     L = [[None] * n for _ in range(n)]
     zero = jnp.zeros((), x.dtype)
     ok = jnp.ones((), bool)
@@ -151,7 +190,7 @@ def _triangular_supported(eqn):
     return _factor_supported(eqn) and len(_shape(eqn, 1)) == 2
 
 
-def _triangular_solve(eqn, a, b):
+def _triangular_solve(eqn, a, b, vector=False):
     """Forward/back substitution of op(A) X = B (or X op(A) = B), reading one triangle of A."""
     p = eqn.params
     m = a.shape[-1]
@@ -160,6 +199,16 @@ def _triangular_solve(eqn, a, b):
         A, lower = A.T, not lower
     if not p["left_side"]:  # X A = B  <=>  Aᵀ Xᵀ = Bᵀ
         A, lower, B = A.T, not lower, B.T
+    if vector or m > MAX_SCALAR_FACTOR:
+        # row by row with whole-row operations: X[i] = (B[i] − Σ_j A[i, j] X[j]) / A[i, i] over
+        # the rows j already solved (the others of X are still zero), O(m) traced operations
+        X = jnp.zeros(B.shape, jnp.result_type(A, B))
+        tri = np.tril(np.ones((m, m), bool), -1) if lower else np.triu(np.ones((m, m), bool), 1)
+        Am = jnp.where(tri, A, 0.0)
+        for i in (range(m) if lower else range(m - 1, -1, -1)):
+            acc = B[i] - jnp.sum(Am[i].reshape((m,) + (1,) * (B.ndim - 1)) * X, axis=0)
+            X = X.at[i].set(acc if p["unit_diagonal"] else acc / A[i, i])
+        return [(X if p["left_side"] else X.T).astype(b.dtype)]
     x = [None] * m
     for i in (range(m) if lower else range(m - 1, -1, -1)):
         acc = B[i]
@@ -209,26 +258,39 @@ def linalg_rule(eqn) -> Rule | None:
     return rule
 
 
-def _lower_equation(eqn, invals):
+#: the rules with a whole-vector form (``lower_small_linalg(..., vector=True)``)
+VECTOR_FORMS = frozenset({"dot_general", "cholesky", "triangular_solve"})
+
+
+def _lower_equation(eqn, invals, vector=False):
     inner = inlined_jaxpr(eqn)
     if inner is not None:
-        return interpret(inner.jaxpr, inner.consts, invals, _lower_equation)
+        return interpret(inner.jaxpr, inner.consts, invals,
+                         lambda e, v: _lower_equation(e, v, vector))
     rule = linalg_rule(eqn)
     if rule is not None:
+        if vector and eqn.primitive.name in VECTOR_FORMS:
+            return rule.formula(eqn, *invals, vector=True)
         return rule.formula(eqn, *invals)
     return bind_unchanged(eqn, invals)
 
 
-def lower_small_linalg(fun: Callable) -> Callable:
+def lower_small_linalg(fun: Callable, *, vector: bool = False) -> Callable:
     """``fun`` with its small ``dot_general``/``eigh``/``cholesky``/``triangular_solve``/``sort``
     evaluated as unrolled elementwise arithmetic (see the module docstring).
 
+    ``vector``: write every ``dot_general`` as one broadcast multiply and one sum, and the
+    factorisations column by column with whole-vector operations, instead of scalar by scalar —
+    still elementwise under ``vmap`` (no batched GEMM or LAPACK call), with O(1) traced
+    operations per product instead of one per multiply-add (the scalar form made the closed
+    loop's program ~6x the plain one: issue 20, benchmarks/compile_scaling.py).
     Non-array arguments are static.  Call it inside ``jax.vmap`` (per-draw shapes).
     """
 
     def wrapped(*args):
         closed, flat, out_shape = trace_flat(fun, args)
-        out = interpret(closed.jaxpr, closed.consts, flat, _lower_equation)
+        out = interpret(closed.jaxpr, closed.consts, flat,
+                        lambda e, v: _lower_equation(e, v, vector))
         return jax.tree_util.tree_unflatten(jax.tree_util.tree_structure(out_shape), out)
 
     return wrapped
