@@ -190,7 +190,7 @@ def measure(spec: str, engine: str, draws: int, t1: float, compile_: bool, run: 
             out = compiled(*args)
             jax.block_until_ready(out)
             row["run_s"] = round(time.perf_counter() - t, 3)
-            row["result"] = [float(x) for x in jax.tree_util.tree_leaves(out)[0].reshape(-1)[:4]]
+            row["result"] = [[float(v) for v in x.reshape(-1)] for x in jax.tree_util.tree_leaves(out)]
     return row
 
 
