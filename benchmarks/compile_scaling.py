@@ -55,12 +55,12 @@ def chain_xml(n: int) -> str:
     one a roll about x; links 0.3 m → 0.1 m, masses 1.5 kg → 0.3 kg; tip site ``tip``."""
     axes = ["0 0 1"] + ["1 0 0" if k % 3 == 0 else "0 1 0" for k in range(1, n)]
     lengths = [0.1] + [max(0.1, 0.4 - 0.05 * k) for k in range(1, n)]
-    body = '<site name="tip" pos="{:.3f} 0 0"/>'.format(lengths[-1])
+    body = f'<site name="tip" pos="{lengths[-1]:.3f} 0 0"/>'
     for k in reversed(range(n)):
         L = lengths[k]
-        frm = "0 0 0 0 0 {:.3f}".format(L) if k == 0 else "0 0 0 {:.3f} 0 0".format(L)
-        pos = "0 0 0.1" if k == 0 else ("0 0 {:.3f}".format(lengths[0]) if k == 1 else
-                                         "{:.3f} 0 0".format(lengths[k - 1]))
+        frm = f"0 0 0 0 0 {L:.3f}" if k == 0 else f"0 0 0 {L:.3f} 0 0"
+        pos = "0 0 0.1" if k == 0 else (f"0 0 {lengths[0]:.3f}" if k == 1 else
+                                         f"{lengths[k - 1]:.3f} 0 0")
         mass = max(0.3, 1.5 - 0.2 * k)
         body = (f'<body name="link{k}" pos="{pos}"><joint name="j{k}" axis="{axes[k]}"/>'
                 f'<geom fromto="{frm}" mass="{mass:.2f}"/>{body}</body>')

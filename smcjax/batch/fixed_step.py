@@ -57,7 +57,6 @@ from smcjax.control.controllers import Controller
 from smcjax.errors import ConfigError
 from smcjax.model.problem import TrackingProblem
 
-
 #: ``lower_linalg=True`` scalarises the step (one traced operation per scalar operation of a step,
 #: so the program grows with the step's flops, ~n³) up to this many joints — the paper's systems
 #: (n ≤ 3) — and above it runs the vmapped step with :func:`lower_small_linalg` applied to the

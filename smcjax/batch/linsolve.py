@@ -30,7 +30,6 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-
 #: W up to this size is eliminated with the n pivot steps unrolled (the paper's systems: d = 15 for
 #: the triple pendulum); larger W in a ``lax.fori_loop`` over the pivots, so the traced program
 #: does not grow with n (issue 20: the 4-joint arm's W is 20 × 20)
