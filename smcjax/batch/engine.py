@@ -17,7 +17,7 @@ the way diffrax takes ``solver=``, ``stepsize_controller=`` and ``adjoint=`` val
 
 Every engine has ``run(build, params, controller)`` (a batched
 :class:`~smcjax.closedloop.simulate.SimulationResult`), ``value_and_grad(fun)`` in its AD mode,
-``for_gradients()`` (the engine a differentiated function runs) and ``to_dict()`` (what studies
+``to_dict()`` (what studies
 record, and what a sweep's hashed configuration holds).
 
 :func:`select_engine` is the only place that applies the eligibility rules, the stiffness choice
@@ -132,9 +132,6 @@ class Engine(eqx.Module):
         global indices (only the sampled loop's noise streams use them)."""
         raise NotImplementedError
 
-    def for_gradients(self) -> Engine:
-        """The engine a differentiated function runs (same numbers, the AD-friendly variant)."""
-        return self
 
     @property
     def gradients(self) -> str:
@@ -191,9 +188,6 @@ class FixedStep(Engine):
     def run(self, build, params, controller, *, batch_controller=False, draw_index=None) -> SimulationResult:
         return simulate_fixed_step_batch_from_params(build, params, controller, batch_controller=batch_controller,
                                                      **self._kw())
-
-    def for_gradients(self) -> FixedStep:
-        return self if self.lower_linalg is not None else dataclasses.replace(self, lower_linalg=False)
 
     def to_dict(self) -> dict:
         return _record({"engine": self.kind, "method": _solver_label(self.solver), "t1": self.t1, "dt": self.dt,
@@ -258,11 +252,6 @@ class Diffrax(Engine):
             return simulate(build(p), c, t1=self.t1, **self.options)
 
         return eqx.filter_vmap(one, in_axes=(0, 0 if batch_controller else None))(params, controller)
-
-    def for_gradients(self) -> Diffrax:
-        if "adjoint" in self.options:
-            return self
-        return Diffrax(self.t1, {**self.options, "adjoint": diffrax.RecursiveCheckpointAdjoint()})
 
     def to_dict(self) -> dict:
         out = {"engine": self.kind, "method": _solver_label(self.options.get("solver")), "t1": self.t1,

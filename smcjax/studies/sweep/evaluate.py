@@ -167,7 +167,7 @@ class ChunkEvaluator:
     """
 
     def __init__(self, example, controller, sim, chunk: int, names, *, save_ts=None,
-                 method: str | None = None, program_key: str | None = None):
+                 method: str | None = None, program_key: str | None = None, reason: str = "given"):
         self.devices = jax.local_devices()
         self.n_devices = len(self.devices)
         per_device = int(math.ceil(chunk / self.n_devices / LANES)) * LANES
@@ -183,7 +183,7 @@ class ChunkEvaluator:
         self.sharding = NamedSharding(self.mesh, PartitionSpec("draws"))
         build = example_builder(example)
         if isinstance(sim, Engine):
-            engine, why = sim, "given"
+            engine, why = sim, reason
         else:
             engine, why = select_engine(sim, example.problem(), controller,
                                         method="auto" if method is None else method)
@@ -318,10 +318,9 @@ def chunk_evaluator(setup: SweepSetup, chunk: int, ts=None) -> ChunkEvaluator:
                       [str(d) for d in jax.local_devices()], str(jnp.zeros(()).astype(float).dtype)])
 
     def make() -> ChunkEvaluator:
-        ev = ChunkEvaluator(setup.example, setup.controller, engine, chunk, setup.names,
-                            save_ts=None if ts is None else jnp.asarray(ts), program_key=program_key(setup, key))
-        ev.integration["reason"] = setup.engine_reason if ts is None else "saved trajectories need diffrax"
-        return ev
+        return ChunkEvaluator(setup.example, setup.controller, engine, chunk, setup.names,
+                              save_ts=None if ts is None else jnp.asarray(ts), program_key=program_key(setup, key),
+                              reason=setup.engine_reason if ts is None else "saved trajectories need diffrax")
 
     return _EVALUATORS.get(key, make)
 
