@@ -369,6 +369,7 @@ class _Lane(NamedTuple):
     num_rejected: jax.Array
     status: jax.Array
     done: jax.Array
+    fresh: jax.Array  # Rosenbrock: the first iteration linearises at t₀ instead of stepping
 
 
 def _sizes(problem):
@@ -377,13 +378,14 @@ def _sizes(problem):
 
 
 def _attempt(problem, controller, lane: _Lane, *, tab, ctrl: StepController, t1, floor,
-             hmin, max_steps, rhs, linsolve, extrema, stage_loop) -> _Lane:
+             hmin, max_steps, rhs, linsolve, extrema, stage_loop, dt0=None) -> _Lane:
     """One attempted step of one draw, masked when the draw is finished."""
     f = lambda t, x: rhs(problem, controller, t, x)  # noqa: E731
     t, tn = lane.tprev, lane.tnext
-    # a finished draw (h = 0 at t₁) computes a discarded attempt; give it a harmless step so
-    # that nothing in it is inf/NaN (reverse mode multiplies the discarded branch's partials by 0)
-    h = jnp.where(lane.done, 1e-9 * (t1 - problem.t0), tn - t)
+    # a finished draw (h = 0 at t₁) computes a discarded attempt, and so does a fresh Rosenbrock
+    # draw (its f and J are not known yet); give it a harmless step so that nothing in it is
+    # inf/NaN (reverse mode multiplies the discarded branch's partials by 0)
+    h = jnp.where(lane.done | lane.fresh, 1e-9 * (t1 - problem.t0), tn - t)
     x, quad = lane.x, lane.quad
     if isinstance(tab, RosenbrockTableau):
         jd, jq, ft, ftq = lane.lin
@@ -391,8 +393,15 @@ def _attempt(problem, controller, lane: _Lane, *, tab, ctrl: StepController, t1,
         x1, q1, err = rosenbrock_step(tab, lambda s, y: f(s, y)[:2], t, h, x, quad, lane.f,
                                       jd, jq, ft, ftq, factor=factor, solve=solve,
                                       stage_loop=stage_loop)
-        f1, jd1, jq1, ft1, ftq1, sig, rate = _linearise(rhs, problem, controller, tn, x1)
+        # one linearisation per iteration, at the candidate point — or, in a draw's first
+        # iteration, at (t₀, x₀): the start shares the loop body's traced Jacobian (a second copy
+        # outside the loop was ~25 % of the arm's program, issue 20)
+        tz = jnp.where(lane.fresh, t, tn)
+        xz = jnp.where(lane.fresh, x, x1)
+        f1, jd1, jq1, ft1, ftq1, sig, rate = _linearise(rhs, problem, controller, tz, xz)
         lin1 = (jd1, jq1, ft1, ftq1)
+        first = _first_iteration(problem, lane, ctrl=ctrl, tab=tab, t1=t1, dt0=dt0,
+                                 lin=((f1[0], f1[1]), lin1), sig=sig, rate=rate)
     else:
         x1, q1, err, f1, sig = _pair_step(tab, f, t, tn, h, x, quad, lane.f, stage_loop)
         lin1, rate = (), None
@@ -420,23 +429,57 @@ def _attempt(problem, controller, lane: _Lane, *, tab, ctrl: StepController, t1,
                 num_steps,
                 lane.num_accepted + accept.astype(lane.num_accepted.dtype),
                 lane.num_rejected + (~accept).astype(lane.num_rejected.dtype),
-                status, (tprev >= t1) | (status != 0))
+                status, (tprev >= t1) | (status != 0), lane.fresh)
+    if isinstance(tab, RosenbrockTableau):
+        new = jax.tree_util.tree_map(lambda a, b: jnp.where(lane.fresh, b, a), new, first)
     return jax.tree_util.tree_map(lambda a, b: jnp.where(lane.done, b, a), new, lane)
 
 
+def _first_iteration(problem, lane: _Lane, *, ctrl, tab, t1, dt0, lin, sig, rate) -> _Lane:
+    """A Rosenbrock draw's state after its first iteration: f, J and the signals at (t₀, x₀)
+    (``lin``, ``sig``, ``rate``: the loop body's linearisation there), the monitors initialised
+    from those signals (as :func:`~smcjax.closedloop.signals.initial_state`), and the first step:
+    ``dt0`` or the Hairer–Nørsett–Wanner estimate with ‖y''‖ = ‖J f₀ + ∂f/∂t‖ from the Jacobian
+    (:func:`~smcjax.batch.stepping.initial_step` with ``second_derivative``), not a second
+    evaluation of f."""
+    f0, (jd, jq, ft, ftq) = lin
+    t0, x0 = lane.tprev, lane.x
+    mon = update_monitors(lane.mon, sig)
+    mon = dataclasses.replace(mon, total_variation=jnp.zeros_like(mon.total_variation))
+    if dt0 is None:
+        ydd = jnp.sum(jd * f0[0][None, :], axis=1) + ft
+        h0 = initial_step(ctrl, tab.error_order, None, t0, x0, f0[0], second_derivative=ydd)
+    else:
+        h0 = jnp.asarray(dt0, x0.dtype)
+    finite = jnp.all(jnp.isfinite(x0)) & jnp.all(jnp.isfinite(f0[0])) & jnp.isfinite(h0)
+    status = jnp.where(finite, 0, _STATUS["nonfinite"]).astype(jnp.int32)
+    return lane._replace(tnext=jnp.minimum(t0 + h0, t1), mon=mon, f=f0, lin=(jd, jq, ft, ftq),
+                         edge=_edge(sig, rate), status=status, done=~finite,
+                         fresh=jnp.zeros_like(lane.fresh))
+
+
 def _start(problem, controller, *, tab, ctrl, t0, t1, dt0, rhs) -> _Lane:
-    """The loop state at t₀: initial state, monitors, f (and J) at t₀, the first step."""
+    """The loop state at t₀: initial state, monitors, f at t₀, the first step — for the
+    Rosenbrock methods a *fresh* lane whose first loop iteration computes f, J, the monitors and
+    the first step (:func:`_first_iteration`), so that the Jacobian is traced once."""
+    dtype = jnp.result_type(problem.q0.dtype, float)
+    tt0 = jnp.asarray(t0, dtype)
+    zero = jnp.zeros((), jnp.asarray(0).dtype)
+    one = jnp.ones((), dtype)
+    if isinstance(tab, RosenbrockTableau):
+        y0 = initial_state(problem, controller, monitors=False)
+        x0 = jnp.concatenate([y0.q, y0.qd, y0.qc, y0.qcd, y0.e_int, y0.ctrl])
+        quad0 = jnp.concatenate([y0.control_cost, y0.ise])
+        d, m, n = x0.shape[0], quad0.shape[0], problem.n
+        z = lambda *shape: jnp.zeros(shape, dtype)  # noqa: E731
+        return _Lane(tt0, tt0, x0, quad0, y0.monitors, (z(d), z(m)), (z(d, d), z(m, d), z(d), z(m)),
+                     tuple(z(n) for _ in range(5)), (one, one), zero, zero, zero,
+                     jnp.zeros((), jnp.int32), jnp.zeros((), bool), jnp.ones((), bool))
     y0 = initial_state(problem, controller)
     x0 = jnp.concatenate([y0.q, y0.qd, y0.qc, y0.qcd, y0.e_int, y0.ctrl])
     quad0 = jnp.concatenate([y0.control_cost, y0.ise])
-    dtype = x0.dtype
-    tt0 = jnp.asarray(t0, dtype)
-    if isinstance(tab, RosenbrockTableau):
-        f0, jd, jq, ft, ftq, sig, rate = _linearise(rhs, problem, controller, tt0, x0)
-        lin = (jd, jq, ft, ftq)
-    else:
-        fd, fq, sig = rhs(problem, controller, tt0, x0)
-        f0, lin, rate = (fd, fq), (), None
+    fd, fq, sig = rhs(problem, controller, tt0, x0)
+    f0, lin, rate = (fd, fq), (), None
     if dt0 is None:
         h0 = initial_step(ctrl, tab.error_order, lambda t, x: rhs(problem, controller, t, x)[0],
                           tt0, x0, f0[0])
@@ -445,10 +488,8 @@ def _start(problem, controller, *, tab, ctrl, t0, t1, dt0, rhs) -> _Lane:
     tnext = jnp.minimum(tt0 + h0, t1)
     finite = jnp.all(jnp.isfinite(x0)) & jnp.all(jnp.isfinite(f0[0])) & jnp.isfinite(h0)
     status = jnp.where(finite, 0, _STATUS["nonfinite"]).astype(jnp.int32)
-    one = jnp.ones((), dtype)
-    zero = jnp.zeros((), jnp.asarray(0).dtype)
     return _Lane(tt0, tnext, x0, quad0, y0.monitors, f0, lin, _edge(sig, rate), (one, one),
-                 zero, zero, zero, status, ~finite)
+                 zero, zero, zero, status, ~finite, jnp.zeros((), bool))
 
 
 def _final_state(problem, lane: _Lane) -> ClosedLoopState:
@@ -476,7 +517,7 @@ def _kernel(problems, axes, controller, ctrl_axis, method, ctrl, t1, dt0, max_st
     step = eqx.filter_vmap(
         lambda p, c, lane: _attempt(p, c, lane, tab=tab, ctrl=ctrl, t1=t1, floor=floor,
                                     hmin=hmin, max_steps=max_steps, rhs=rhs, linsolve=linsolve,
-                                    extrema=extrema, stage_loop=stage_loop),
+                                    extrema=extrema, stage_loop=stage_loop, dt0=dt0),
         in_axes=(axes, ctrl_axis, 0))
     def unfinished(ls):
         return jnp.any(~ls.done)
@@ -489,10 +530,12 @@ def _kernel(problems, axes, controller, ctrl_axis, method, ctrl, t1, dt0, max_st
     else:
         # bounded by max_steps with online checkpointing (the loop diffrax's
         # RecursiveCheckpointAdjoint runs on): reverse mode, no forward mode
+        # (a Rosenbrock draw spends its first iteration on the linearisation at t₀)
+        iterations = reverse_steps + int(isinstance(tab, RosenbrockTableau))
         if checkpoints is None:
-            checkpoints = default_checkpoints(lanes, reverse_steps)
-        lanes = eqxi.while_loop(unfinished, attempt_all, lanes, max_steps=reverse_steps,
-                                kind="checkpointed", checkpoints=min(int(checkpoints), reverse_steps))
+            checkpoints = default_checkpoints(lanes, iterations)
+        lanes = eqxi.while_loop(unfinished, attempt_all, lanes, max_steps=iterations,
+                                kind="checkpointed", checkpoints=min(int(checkpoints), iterations))
     final = eqx.filter_vmap(_final_state, in_axes=(axes, 0))(problems, lanes)
     metrics = eqx.filter_vmap(Metrics.from_state, in_axes=(axes, 0, None))(problems, final, t1)
     verdict = eqx.filter_vmap(check_divergence, in_axes=(axes, 0, 0, 0))(

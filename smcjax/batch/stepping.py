@@ -130,20 +130,27 @@ def next_interval(tprev, tnext, h_next, accept, t1, floor):
     return t0n, jnp.where(t1n > floor, clipped, t1n)
 
 
-def initial_step(ctrl: StepController, error_order: float, fun, t0, y0, f0):
+def initial_step(ctrl: StepController, error_order: float, fun, t0, y0, f0, *,
+                 second_derivative=None):
     """The first step h₀ for y' = f(t, y) from (t₀, y₀) with f₀ = f(t₀, y₀) (one more f call).
 
     d₀ = ‖y₀/s‖, d₁ = ‖f₀/s‖, s = atol + rtol|y₀|; h = 0.01 d₀/d₁ (1e-6 if either < 1e-5);
-    d₂ = ‖(f(t₀+h, y₀+h f₀) − f₀)/s‖/h; h₀ = min(100 h, (0.01/max(d₁, d₂))^(1/k)).
-    ``fun(t, y)`` returns the dynamic-state derivative only.
+    d₂ = ‖(f(t₀+h, y₀+h f₀) − f₀)/s‖/h; h₀ = min(100 h, (0.01/max(d₁, d₂))^(1/k))
+    (Hairer, Nørsett & Wanner, *Solving ODEs I*, Sect. II.4).  ``fun(t, y)`` returns the
+    dynamic-state derivative only.  ``second_derivative``: y'' = ∂f/∂y f₀ + ∂f/∂t where a
+    Jacobian is at hand (the Rosenbrock methods): d₂ = ‖y''/s‖, the limit h → 0 of the finite
+    difference, and ``fun`` is not called.
     """
     scale = ctrl.atol + jnp.abs(y0) * ctrl.rtol
     d0 = rms(y0 / scale)
     d1 = rms(f0 / scale)
     small = (d0 < 1e-5) | (d1 < 1e-5)
     h = jnp.where(small, 1e-6, 0.01 * (d0 / jnp.where(small, 1.0, d1)))
-    f1 = fun(t0 + h, y0 + h * f0)
-    d2 = rms((f1 - f0) / scale) / h
+    if second_derivative is None:
+        f1 = fun(t0 + h, y0 + h * f0)
+        d2 = rms((f1 - f0) / scale) / h
+    else:
+        d2 = rms(second_derivative / scale)
     dmax = jnp.maximum(d1, d2)
     h1 = jnp.where(dmax <= 1e-15, jnp.maximum(1e-6, h * 1e-3),
                    (0.01 / jnp.where(dmax <= 1e-15, 1.0, dmax)) ** (1.0 / error_order))

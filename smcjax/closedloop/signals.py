@@ -121,8 +121,10 @@ def ode_norm(y: ClosedLoopState) -> Array:
     return optx.rms_norm((y.q, y.qd, y.qc, y.qcd, y.e_int, y.ctrl))
 
 
-def initial_state(problem: TrackingProblem, controller: Controller) -> ClosedLoopState:
-    """y(t₀), with the monitors initialised from the signals at t₀."""
+def initial_state(problem: TrackingProblem, controller: Controller, *,
+                  monitors: bool = True) -> ClosedLoopState:
+    """y(t₀), with the monitors initialised from the signals at t₀ (``monitors=False``: zero
+    monitors, no evaluation of the signals — for a caller that computes them itself)."""
     n = problem.n
     dtype = jnp.result_type(problem.q0.dtype, float)
     q0 = problem.q0.astype(dtype)
@@ -132,6 +134,8 @@ def initial_state(problem: TrackingProblem, controller: Controller) -> ClosedLoo
     mon = Monitors(zeros, zeros, zeros, zeros, zeros, jnp.zeros((), dtype))
     y = ClosedLoopState(q0, qd0, qc0, qcd0, zeros, controller.init_state(n).astype(dtype),
                         zeros, zeros, mon)
+    if not monitors:
+        return y
     sig = closed_loop_signals(problem, controller, problem.t0, y)
     mon = update_monitors(mon, sig)
     mon = eqx.tree_at(lambda m: m.total_variation, mon, zeros)

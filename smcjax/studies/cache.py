@@ -8,6 +8,8 @@ never a bare name, so an edited study file gets a new program.
 
 from __future__ import annotations
 
+import contextlib
+import threading
 import time
 from collections.abc import Callable, Hashable
 from typing import Any
@@ -35,17 +37,41 @@ class ProgramCache:
         self._items.clear()
 
 
-def timed_compile(jitted, *args, log: Callable[[str], None] | None = None, what: str = "program"):
-    """``jitted.lower(*args).compile()`` and its wall time in seconds; with ``log``, a line when the
-    compile starts and one when it ends (compiles of the closed loop take seconds to minutes)."""
+#: seconds between the "still compiling" lines of :func:`announced_compile`
+HEARTBEAT_S = 30.0
+
+
+@contextlib.contextmanager
+def announced_compile(log: Callable[[str], None] | None, what: str, *, every: float = HEARTBEAT_S):
+    """Announce a compile: a line when it starts, one every ``every`` seconds while it runs
+    (``still compiling ...: 60 s``; XLA's compiles of a robot's closed loop take minutes and print
+    nothing), and one when it ends.  Yields a dict whose ``"seconds"`` is set on exit."""
+    timing: dict[str, float] = {}
+    stop = threading.Event()
+    t = time.perf_counter()
     if log is not None:
         log(f"compiling {what} ...")
-    t = time.perf_counter()
-    compiled = jitted.lower(*args).compile()
-    seconds = time.perf_counter() - t
+
+        def beat():
+            while not stop.wait(every):
+                log(f"  still compiling {what}: {time.perf_counter() - t:.0f} s")
+
+        threading.Thread(target=beat, daemon=True, name="smcjax-compile-heartbeat").start()
+    try:
+        yield timing
+    finally:
+        stop.set()
+        timing["seconds"] = time.perf_counter() - t
     if log is not None:
-        log(f"compiled {what} in {seconds:.1f} s")
-    return compiled, seconds
+        log(f"compiled {what} in {timing['seconds']:.1f} s")
 
 
-__all__ = ["ProgramCache", "timed_compile"]
+def timed_compile(jitted, *args, log: Callable[[str], None] | None = None, what: str = "program"):
+    """``jitted.lower(*args).compile()`` and its wall time in seconds; with ``log``, the lines of
+    :func:`announced_compile` (start, a heartbeat on long compiles, end)."""
+    with announced_compile(log, what) as timing:
+        compiled = jitted.lower(*args).compile()
+    return compiled, timing["seconds"]
+
+
+__all__ = ["HEARTBEAT_S", "ProgramCache", "announced_compile", "timed_compile"]

@@ -48,7 +48,7 @@ from smcjax.batch import example_builder, simulate_batch
 from smcjax.batch.engine import Diffrax, Engine, Sampled, engine_key, select_engine
 from smcjax.closedloop.metrics import METRIC_INFO
 from smcjax.errors import ConfigError
-from smcjax.studies.cache import ProgramCache
+from smcjax.studies.cache import ProgramCache, announced_compile
 from smcjax.studies.sweep.config import LANES, SweepSetup
 from smcjax.studies.sweep.store import SweepStore, tmp_name
 from smcjax.systems import system_key, system_record
@@ -283,13 +283,11 @@ class ChunkEvaluator:
         if self._compiled is None:
             what = (f"the sweep program ({self.engine.kind} {self.integration['method']}, {self.size} draws "
                     f"per chunk, {self.n_devices} device(s))")
+            with announced_compile(self.log, what) as timing:
+                self._compiled = self._compile(arrays)
+            self.compile_s = timing["seconds"]
             if self.log is not None:
-                self.log(f"compiling {what} ...")
-            t = time.perf_counter()
-            self._compiled = self._compile(arrays)
-            self.compile_s = time.perf_counter() - t
-            if self.log is not None:
-                self.log(f"compiled in {self.compile_s:.1f} s (program cache: {self.program_cache})")
+                self.log(f"  (program cache: {self.program_cache})")
         t = time.perf_counter()
         out = self._compiled(arrays)
         out = {name: np.asarray(v)[:k] for name, v in out.items()}
