@@ -15,7 +15,8 @@ import importlib
 #: the paper's systems (smcjax.systems.PAPER_EXAMPLES)
 PAPER_SYSTEMS = ("spherical-pendulum", "triple-pendulum")
 #: smcjax.control.controllers.CONTROLLERS
-CONTROLLER_NAMES = ("none", "pid", "sign-smc", "diag-smc", "matrix-smc", "boundary-layer-smc", "super-twisting")
+CONTROLLER_NAMES = ("none", "pid", "sign-smc", "diag-smc", "matrix-smc", "boundary-layer-smc", "super-twisting",
+                    "adaptive-diag-smc", "adaptive-matrix-smc")
 #: smcjax.closedloop.settings.SOLVERS
 SOLVER_NAMES = ("dopri5", "tsit5", "dopri8", "bosh3", "heun", "euler", "kvaerno3", "kvaerno5")
 #: smcjax.studies.uncertainty.DISTRIBUTIONS

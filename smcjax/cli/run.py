@@ -190,3 +190,6 @@ def _print_summary(ex, controller_name: str, settings: SolverSettings, solver: d
     print(f"  {'max_uncertainty_inf_norm':<26} {_fmt(metrics['max_uncertainty_inf_norm'])}  "
           f"[{', '.join(sorted(set(units['max_abs_control'])))}]  (Γ estimate, Eq. (20))")
     print(f"  {'final_constraint_residual':<26} {_fmt(metrics['final_constraint_residual'])}")
+    if controller_name.startswith("adaptive-"):
+        print(f"  {'adapted_gain_max/final':<26} {_fmt(metrics['adapted_gain_max'])} / "
+              f"{_fmt(metrics['adapted_gain_final'])}  (Γ̂ on s, issue 23)")

@@ -22,6 +22,9 @@ METRIC_INFO: dict[str, tuple[str, bool]] = {
     "final_abs_error": ("|e_i(t1)| (coordinate units)", True),
     "max_uncertainty_inf_norm": ("max_t ‖δq̈‖∞, Eq. (20): the Γ estimate of Fig. 7", False),
     "final_constraint_residual": ("φ_j(q(t1), q̇(t1), t1), nominal system, one per constraint", False),
+    "adapted_gain_max": ("max_t Γ̂(t), the adapted gain on s of the adaptive SMCs (Γ, λ_M Γ fixed: the bound; "
+                         "0: none)", False),
+    "adapted_gain_final": ("Γ̂(t1) (as adapted_gain_max)", False),
 }
 
 
@@ -37,6 +40,8 @@ class Metrics(eqx.Module):
     final_abs_error: Array
     max_uncertainty_inf_norm: Array  # scalar
     final_constraint_residual: Array  # one per constraint
+    adapted_gain_max: Array  # scalar: max_t Γ̂(t) (Controller.adapted_gain)
+    adapted_gain_final: Array  # scalar: Γ̂(t1)
 
     @classmethod
     def from_state(cls, problem, y, t1) -> Metrics:
@@ -52,6 +57,8 @@ class Metrics(eqx.Module):
             final_abs_error=jnp.abs(y.qc - y.q),
             max_uncertainty_inf_norm=mon.max_uncertainty_inf_norm,
             final_constraint_residual=problem.constraint.residual(y.q, y.qd, t1),
+            adapted_gain_max=mon.adapted_gain_max,
+            adapted_gain_final=mon.adapted_gain_last,
         )
 
     def all_finite(self) -> Array:

@@ -248,7 +248,8 @@ def sampled_core(problem: TrackingProblem, controller: Controller, impl: Impleme
     _, _, _, Qc0 = _nominal_reference(problem, q0, qd0, t0)
     hist0 = jnp.broadcast_to(Qc0.astype(dtype), (impl.delay_slots + 1, n))
     _, obs0 = held_rhs(problem, t0, (q0, qd0, qc0, qcd0, zeros), Qc0)
-    mon0 = _monitor(Monitors(zeros, zeros, zeros, zeros, zeros, jnp.zeros((), dtype)), obs0)
+    g0 = controller.adapted_gain(z0).astype(dtype)  # the gain on s (Γ̂ of an adaptive SMC): sampled with z
+    mon0 = _monitor(Monitors(zeros, zeros, zeros, zeros, zeros, jnp.zeros((), dtype), g0, g0), obs0)
     Ts_a = jnp.asarray(Ts, dtype)
     delay_ratio = jnp.asarray(impl.delay, dtype) / Ts_a
     if impl.fractional_delay:
@@ -272,10 +273,12 @@ def sampled_core(problem: TrackingProblem, controller: Controller, impl: Impleme
                                      Ts_a)
         I1, z1 = I + dI, z + dz
         cost1 = cost + length * jnp.abs(u)
+        g1 = controller.adapted_gain(z1).astype(dtype)
         mon = eqx.tree_at(
-            lambda m: (m.max_abs_control, m.total_variation, m.u_prev), mon,
+            lambda m: (m.max_abs_control, m.total_variation, m.u_prev, m.adapted_gain_max, m.adapted_gain_last), mon,
             (jnp.maximum(mon.max_abs_control, jnp.abs(u)),
-             mon.total_variation + jnp.where(k > 0, jnp.abs(u - mon.u_prev), 0.0), u))
+             mon.total_variation + jnp.where(k > 0, jnp.abs(u - mon.u_prev), 0.0), u,
+             jnp.maximum(mon.adapted_gain_max, g1), g1))
         hist = jnp.concatenate([F[None], hist[:-1]])
         # 5. zero-order hold with the delay
         if impl.fractional_delay:

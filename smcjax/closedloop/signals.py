@@ -8,7 +8,8 @@ state (Eq. (8)):
 
 plus the quadratures ∫e (the controllers' integral term), ΔE_i = ∫|u_i| dt (Eq. (58)) and
 ∫e_i² dt, and the running monitors (max|e_i|, max|ė_i|, max|u_i|, the total variation
-Σ|u_i(t_{k+1}) − u_i(t_k)| and max ‖δq̈‖∞ of Eq. (20)), updated after every accepted step by
+Σ|u_i(t_{k+1}) − u_i(t_k)|, max ‖δq̈‖∞ of Eq. (20) and the max and latest value of the gain on s,
+Γ̂(t) for the adaptive SMCs), updated after every accepted step by
 whichever integrator advances the state (:mod:`smcjax.closedloop.simulate`, :mod:`smcjax.batch`).
 """
 
@@ -39,6 +40,8 @@ class Monitors(eqx.Module):
     total_variation: Array
     u_prev: Array
     max_uncertainty_inf_norm: Array
+    adapted_gain_max: Array  # max_t of the controller's gain on s (Controller.adapted_gain)
+    adapted_gain_last: Array  # its value at the latest accepted step
 
 
 class ClosedLoopState(eqx.Module):
@@ -67,6 +70,7 @@ class Signals(NamedTuple):
     Qc: Array  # Eq. (8)
     Qu: Array  # Q^u = M u
     dqdd: Array  # δq̈, Eq. (20)
+    adapted_gain: Array  # the gain on s: Γ̂(t) of an adaptive SMC, else fixed (Controller.adapted_gain)
 
 
 def closed_loop_signals(problem: TrackingProblem, controller: Controller, t, y: ClosedLoopState) -> Signals:
@@ -87,7 +91,7 @@ def closed_loop_signals(problem: TrackingProblem, controller: Controller, t, y: 
     a_a = Ma_inv @ Q_a
     qcdd = a_a + Ma_inv @ (Qc + Qu)
     dqdd = (a_a - a) + (Ma_inv - M_inv) @ Qc
-    return Signals(qdd, qcdd, e, e_dot, u, ctrl_dot, Qc, Qu, dqdd)
+    return Signals(qdd, qcdd, e, e_dot, u, ctrl_dot, Qc, Qu, dqdd, controller.adapted_gain(y.ctrl).astype(u.dtype))
 
 
 def state_derivatives(y: ClosedLoopState, sig: Signals) -> tuple:
@@ -113,6 +117,8 @@ def update_monitors(mon: Monitors, sig: Signals) -> Monitors:
         max_uncertainty_inf_norm=jnp.maximum(
             mon.max_uncertainty_inf_norm, jnp.max(jnp.abs(sig.dqdd))
         ),
+        adapted_gain_max=jnp.maximum(mon.adapted_gain_max, sig.adapted_gain),
+        adapted_gain_last=sig.adapted_gain,
     )
 
 
@@ -129,7 +135,8 @@ def initial_state(problem: TrackingProblem, controller: Controller) -> ClosedLoo
     qd0 = problem.qd0.astype(dtype)
     qc0, qcd0 = (v.astype(dtype) for v in problem.actual_initial_state())
     zeros = jnp.zeros(n, dtype)
-    mon = Monitors(zeros, zeros, zeros, zeros, zeros, jnp.zeros((), dtype))
+    scalar = jnp.zeros((), dtype)
+    mon = Monitors(zeros, zeros, zeros, zeros, zeros, scalar, scalar - jnp.inf, scalar)
     y = ClosedLoopState(q0, qd0, qc0, qcd0, zeros, controller.init_state(n).astype(dtype),
                         zeros, zeros, mon)
     sig = closed_loop_signals(problem, controller, problem.t0, y)

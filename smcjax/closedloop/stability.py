@@ -189,7 +189,7 @@ def _no_linear_rate(controller) -> str | None:
 def _feedback_jacobians(controller, M, M_inv):
     """(N_P, N_I, N_D) = ∂u/∂(e, ∫e, ė) at e = ė = ∫e = 0 for one (n, n) mass matrix (JAX arrays)."""
     n = M.shape[-1]
-    z = controller.init_state(n).astype(M.dtype)
+    z = controller.linearisation_state(n).astype(M.dtype)  # adaptive SMCs: at Γ̂ = Γ_max, the stiffest
     zero = jnp.zeros(n, M.dtype)
 
     def u_of(e, ie, ed):

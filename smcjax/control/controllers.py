@@ -5,7 +5,8 @@ Every controller is an :class:`equinox.Module` whose array fields are its gains,
     u, z_dot = controller(e, e_dot, e_int, M, M_inv, z)
 
 with the tracking error e = q_c − q (Eq. (17)), its rate, its integral, the *nominal* mass matrix
-M(q, t) and its inverse, and an internal controller state z (empty except for super-twisting).
+M(q, t) and its inverse, and an internal controller state z (empty except for super-twisting and
+the adaptive SMCs, whose z = (θ,) carries the adapted gain Γ̂ = clip(θ, Γ_min, Γ_max)).
 ``u`` is an acceleration (m/s² or rad/s²): the applied force is Q^u = M u.
 
 Gains may be scalars or length-n vectors (the diagonals of B, K of Eq. (23)).  They are checked
@@ -20,9 +21,10 @@ from collections.abc import Callable
 
 import equinox as eqx
 import jax.numpy as jnp
+import numpy as np
 from jaxtyping import Array, ArrayLike, Float
 
-from smcjax._validation import require, require_less, require_shape
+from smcjax._validation import is_concrete, require, require_less, require_shape
 from smcjax.errors import ConfigError
 
 Vector = Float[Array, " n"]
@@ -65,6 +67,18 @@ class Controller(eqx.Module):
     def gain_names(self) -> tuple[str, ...]:
         """The names of the gains (the CLI's ``--gain KEY=VALUE`` keys)."""
         return _gain_fields(type(self))
+
+    def adapted_gain(self, z) -> Array:
+        """The gain that multiplies s, as reported in the metrics (``adapted_gain_max``/``_final``):
+        Γ̂(t) for the adaptive SMCs, the fixed bound (Γ, or λ_M Γ for :class:`MatrixSMC`; the
+        smallest entry of a vector gain) for the fixed laws, 0 for controllers without one."""
+        gamma = getattr(self, "gamma", None)
+        return jnp.zeros(()) if gamma is None else jnp.min(gamma).astype(float)
+
+    def linearisation_state(self, n: int) -> Array:
+        """The internal state at which the step-stability guard linearises u: z(0) unless the
+        controller's feedback gain can grow (the adaptive SMCs: their largest gain Γ_max)."""
+        return self.init_state(n)
 
     def check_dimension(self, n: int) -> None:
         """Raise unless every gain is a scalar or a length-n vector."""
@@ -255,6 +269,10 @@ class MatrixSMC(Controller):
         extra = 0.0 if self.switching is None else self.switching(s)
         return -(M_inv @ (rho * s + extra)), jnp.zeros_like(z)
 
+    def adapted_gain(self, z) -> Array:
+        """λ_M Γ: the fixed counterpart of :class:`AdaptiveMatrixSMC`'s Γ̂ (Eq. (47))."""
+        return jnp.min(self.lambda_max * self.gamma).astype(float)
+
     def pid_gains(self, e, e_dot) -> tuple[Array, Array, Array]:
         """(G_P, G_I, G_D) = (−ρB, −ρK, −ρI) of Eq. (48) (diagonals), so M u = G_P e + G_I ∫e + G_D ė."""
         rho = self.rho(e, e_dot)
@@ -308,6 +326,178 @@ class SuperTwistingSMC(_DiagonalBoundsMixin, Controller):
         return ("b", "k", "gamma", "mu_min", "mu_max", "c1", "c2")
 
 
+# --- adaptive bounds (issue 23): Γ, or λ_M Γ, replaced by an adapted gain Γ̂(t) ----------------------
+
+#: the gains of the adaptation law shared by :class:`AdaptiveDiagonalSMC` and :class:`AdaptiveMatrixSMC`
+ADAPTATION_GAINS = ("gamma0", "adapt_rate", "gamma_min", "gamma_max", "band", "leak")
+
+
+def adaptation_rate(theta, s, eps, adapt_rate, band, gamma_min, gamma_max, leak) -> Array:
+    """dθ/dt of the adapted gain Γ̂ = clip(θ, Γ_min, Γ_max); ``theta`` a scalar, ``s`` of Eq. (24).
+
+    The gain law of Plestan, Shtessel, Brégeault & Poznyak (2010), "New methodologies for adaptive
+    sliding mode control", Int. J. Control 83(9), 1907–1919 (their first methodology,
+    K̇ = K̄ |σ| sgn(|σ| − ε): grow outside a band around σ = 0, shrink inside it), applied to the
+    scalar σ = ‖s‖∞ with band δ = ``band``·ε, its sgn replaced by the saturation sat(x/δ) (so the
+    right-hand side is Lipschitz and the closed loop differentiable), plus an optional σ-modification
+    (leakage, Ioannou & Kokotović 1983) and parameter projection onto [Γ_min, Γ_max] (Ioannou & Sun,
+    *Robust Adaptive Control*, 1996, Sect. 4.11.3):
+
+        r  = κ ‖s‖∞ sat((‖s‖∞ − δ)/δ) − σ_l (Γ̂ − Γ_min),     κ = ``adapt_rate``, σ_l = ``leak``
+        θ̇ = 0 if (θ ≥ Γ_max and r > 0) or (θ ≤ Γ_min and r < 0), else r
+
+    so Γ̂ grows at κ‖s‖∞ while ‖s‖∞ ≥ 2δ, decays while 0 < ‖s‖∞ < δ, and never leaves [Γ_min, Γ_max]
+    (Γ̂ is θ clipped: a step that overshoots a bound is not seen by u, and the projection stops θ
+    there).  Under measurement noise ‖s‖∞ has a floor; if it exceeds δ, Γ̂ climbs to Γ_max but no
+    further (projection) — or to the equilibrium κ‖s‖∞/σ_l with leakage: bounded either way.
+    """
+    sn = jnp.max(jnp.abs(s))
+    delta = band * eps
+    gain = jnp.clip(theta, gamma_min, gamma_max)
+    r = adapt_rate * sn * jnp.clip((sn - delta) / delta, -1.0, 1.0) - leak * (gain - gamma_min)
+    stop = ((theta >= gamma_max) & (r > 0)) | ((theta <= gamma_min) & (r < 0))
+    return jnp.where(stop, 0.0, r)
+
+
+class _AdaptationMixin(eqx.Module):
+    """State z = (θ,), Γ̂ = clip(θ, Γ_min, Γ_max); checks of the adaptation gains."""
+
+    def init_state(self, n):
+        return jnp.reshape(self.gamma0, (1,)).astype(float)
+
+    def linearisation_state(self, n):
+        return jnp.reshape(self.gamma_max, (1,)).astype(float)
+
+    def adapted_gain(self, z) -> Array:
+        """Γ̂ = clip(θ, Γ_min, Γ_max) of :func:`adaptation_rate`."""
+        return jnp.clip(z[0], self.gamma_min, self.gamma_max)
+
+    def _theta_dot(self, z, s):
+        return jnp.reshape(adaptation_rate(z[0], s, jnp.min(self.eps), self.adapt_rate, self.band, self.gamma_min,
+                                           self.gamma_max, self.leak), (1,))
+
+    def _check_adaptation(self):
+        owner = type(self).__name__
+        require(owner, "adapt_rate", self.adapt_rate, _nonnegative,
+                ">= 0 (κ of the gain law, 1/s²; 0 keeps Γ̂ = gamma0: the fixed law)")
+        require(owner, "gamma_min", self.gamma_min, _nonnegative, ">= 0 (lower projection bound of Γ̂)")
+        require(owner, "gamma_max", self.gamma_max, _positive,
+                "> 0 (upper projection bound of Γ̂; it also sets the step-stability guard's worst case)")
+        require_less(owner, "gamma_min", self.gamma_min, "gamma_max", self.gamma_max)
+        if is_concrete(self.gamma0) and is_concrete(self.gamma_min) and is_concrete(self.gamma_max):
+            g0, lo, hi = (np.asarray(x, float) for x in (self.gamma0, self.gamma_min, self.gamma_max))
+            if not (np.all(np.isfinite(g0)) and np.all(lo <= g0) and np.all(g0 <= hi)):
+                raise ConfigError(f"{owner}: 'gamma0' = {g0.tolist()} is out of range; allowed: "
+                                  f"gamma_min <= gamma0 <= gamma_max (= {lo.tolist()}, {hi.tolist()})")
+        require(owner, "band", self.band, lambda b: (b > 0) & (b <= 1),
+                "in (0, 1] (the band ‖s‖∞ < band·ε inside which Γ̂ decays; ≤ 1 keeps it inside the "
+                "paper's layer |s_i| ≤ ε, Eq. (32))")
+        require(owner, "leak", self.leak, _nonnegative, ">= 0 (σ-modification rate, 1/s)")
+
+    def check_dimension(self, n: int) -> None:
+        super().check_dimension(n)
+        for name in ADAPTATION_GAINS:  # Γ̂ is one scalar (it bounds ‖δq̈‖∞, Eq. (21))
+            if np.shape(getattr(self, name)) != ():
+                raise ConfigError(f"{type(self).__name__}: '{name}' must be a scalar (Γ̂ is one scalar gain), "
+                                  f"got shape {np.shape(getattr(self, name))}")
+
+
+class AdaptiveDiagonalSMC(_AdaptationMixin, Controller):
+    """Eq. (38) with the bound Γ replaced by the adapted gain Γ̂(t) (issue 23; the paper's Sect. 5 outlook).
+
+    u_i = −(1/m_i) [ Γ̂/(ε μ_m) s_i + (b_i ė_i + k_i e_i)/D_i + η s_i ],  D_i of Eq. (35)
+    θ̇ of :func:`adaptation_rate` (Plestan et al. 2010 with a saturated switch, projection onto
+    [Γ_min, Γ_max], optional leakage), Γ̂ = clip(θ, Γ_min, Γ_max); z = (θ,) in the closed-loop state.
+
+    Assumptions: M, M_a diagonal (Eq. (27)) with μ_m < 1/μ_i < μ_M known (Eq. (29)), and some
+    unknown Γ* ≥ sup_t ‖δq̈‖∞ (Eq. (21)) with Γ* ≤ Γ_max.  Lyapunov argument: for |s_i| > ε,
+    Eq. (36) holds with Γ̂ in place of Γ wherever Γ̂ ≥ Γ*, so V = ½sᵀs (Eq. (25)) decreases outside
+    the layer; while ‖s‖∞ ≥ 2δ (δ = band·ε ≤ ε) Γ̂ grows at least at 2κδ, so in finite time either
+    Γ̂ ≥ Γ* (and then V̇ < 0 outside the layer) or ‖s‖∞ < 2δ — the reaching argument of Plestan et al.
+    (2010, Theorem 1, with V augmented by (Γ̂ − Γ*)²/(2κ)), whose conclusion is ultimate
+    boundedness of s near the band (real sliding), not convergence to s = 0.  Γ̂ never
+    over-estimates by more than the margin the band needs, since it decays inside the band.
+    """
+
+    b: Array = _gain()
+    k: Array = _gain()
+    eps: Array = _gain()
+    mu_min: Array = _gain()
+    mu_max: Array = _gain()
+    gamma0: Array = _gain()
+    adapt_rate: Array = _gain()
+    gamma_max: Array = _gain()
+    gamma_min: Array = _gain(0.0)
+    band: Array = _gain(0.5)
+    leak: Array = _gain(0.0)
+    eta: Array = _gain(0.0)
+
+    def __check_init__(self):
+        owner = "AdaptiveDiagonalSMC"
+        require(owner, "b", self.b, _positive, "> 0 (Eq. (23): B positive definite)")
+        require(owner, "k", self.k, _nonnegative, ">= 0 (Eq. (23): K positive semi-definite)")
+        require(owner, "eps", self.eps, _positive, "> 0 (boundary |s_i| <= ε, Eq. (32))")
+        require(owner, "mu_min", self.mu_min, _positive, "> 0 (Eq. (28))")
+        require(owner, "mu_max", self.mu_max, _positive, "> 0 (Eq. (28))")
+        require_less(owner, "mu_min", self.mu_min, "mu_max", self.mu_max)
+        require(owner, "eta", self.eta, _nonnegative, ">= 0 (Eq. (37))")
+        self._check_adaptation()
+
+    def terms(self, e, e_dot, e_int, M, z) -> tuple[Array, Array, Array]:
+        """The three terms of m_i u_i (Eq. (38)): (−Γ̂ s_i/(ε μ_m), −w_i/D_i, −η s_i)."""
+        w = self.b * e_dot + self.k * e
+        s = sliding_surface(e, e_dot, e_int, self.b, self.k)
+        D = jnp.where(s * w >= 0, self.mu_min, self.mu_max)
+        return -self.adapted_gain(z) / (self.eps * self.mu_min) * s, -w / D, -self.eta * s
+
+    def __call__(self, e, e_dot, e_int, M, M_inv, z):
+        s = sliding_surface(e, e_dot, e_int, self.b, self.k)
+        g_term, w_term, f_term = self.terms(e, e_dot, e_int, M, z)
+        return (g_term + w_term + f_term) / jnp.diagonal(M), self._theta_dot(z, s)
+
+
+class AdaptiveMatrixSMC(_AdaptationMixin, Controller):
+    """Eq. (47) with λ_M Γ + λ_M ‖Bė + Ke‖∞ replaced by one adapted gain Γ̂(t) (issue 23).
+
+    u = −M⁻¹ (Γ̂/ε + η) s,  θ̇ of :func:`adaptation_rate`, Γ̂ = clip(θ, Γ_min, Γ_max)
+
+    Needs neither Γ (Eq. (21)) nor λ_M (Eq. (41)).  Assumptions: M, M_a positive definite and
+    some unknown bound Γ* ≥ sup_t λ_M (‖δq̈‖∞ + ‖Bė + Ke‖∞) along the motion with Γ* ≤ Γ_max.
+    Lyapunov argument: Eq. (40) with M u = −(Γ̂/ε + η) s and Eq. (44) gives, for |s_i| > ε,
+    V̇ < (Γ/ε)sᵀs + ‖Bė+Ke‖∞ sᵀs/ε − (Γ̂/(λ_M ε)) sᵀs − η sᵀM_a⁻¹s (the last step of Eq. (45)),
+    negative once Γ̂ ≥ λ_M (Γ + ‖Bė+Ke‖∞); the adaptation's reaching argument is that of
+    :class:`AdaptiveDiagonalSMC` (Plestan et al. 2010, Theorem 1): ultimate boundedness of s near the
+    band, Γ̂ ∈ [Γ_min, Γ_max].  Γ̂ has the unit of λ_M Γ (mass × acceleration, i.e. force).
+    """
+
+    b: Array = _gain()
+    k: Array = _gain()
+    eps: Array = _gain()
+    gamma0: Array = _gain()
+    adapt_rate: Array = _gain()
+    gamma_max: Array = _gain()
+    gamma_min: Array = _gain(0.0)
+    band: Array = _gain(0.5)
+    leak: Array = _gain(0.0)
+    eta: Array = _gain(0.0)
+
+    def __check_init__(self):
+        owner = "AdaptiveMatrixSMC"
+        require(owner, "b", self.b, _positive, "> 0 (Eq. (23))")
+        require(owner, "k", self.k, _nonnegative, ">= 0 (Eq. (23))")
+        require(owner, "eps", self.eps, _positive, "> 0")
+        require(owner, "eta", self.eta, _nonnegative, ">= 0 (Eq. (46))")
+        self._check_adaptation()
+
+    def rho(self, z) -> Array:
+        """ρ̂ = Γ̂/ε + η, the adaptive counterpart of ρ in Eq. (48)."""
+        return self.adapted_gain(z) / self.eps + self.eta
+
+    def __call__(self, e, e_dot, e_int, M, M_inv, z):
+        s = sliding_surface(e, e_dot, e_int, self.b, self.k)
+        return -(M_inv @ (self.rho(z) * s)), self._theta_dot(z, s)
+
+
 class LinearSwitching(eqx.Module):
     """f(s) = η s  (Eqs. (37), (46))."""
 
@@ -345,6 +535,8 @@ CONTROLLERS: dict[str, type[Controller]] = {
     "matrix-smc": MatrixSMC,
     "boundary-layer-smc": BoundaryLayerSMC,
     "super-twisting": SuperTwistingSMC,
+    "adaptive-diag-smc": AdaptiveDiagonalSMC,
+    "adaptive-matrix-smc": AdaptiveMatrixSMC,
 }
 
 

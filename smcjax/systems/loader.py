@@ -336,6 +336,9 @@ def mjcf_example(path: str, *, name: str | None = None, system_options: Mapping[
         derived["matrix-smc"] = lambda: matrix_smc_design(build, nom, spread_, t1)
         all_gains["matrix-smc"] = {}  # placeholder for make_example's check; derived on first use
         gains_from["matrix-smc"] = MATRIX_SMC_GAINS_SOURCE
+    if "adaptive-matrix-smc" not in all_gains:  # issue 23: needs no Γ or λ_M, so nothing to derive
+        all_gains["adaptive-matrix-smc"] = dict(ADAPTIVE_MATRIX_SMC_GAINS)
+        gains_from["adaptive-matrix-smc"] = "smcjax choice (matrix-smc's B, K, ε, η; Γ̂ adapted from 1 N)"
     unit = "rad" if all(_is_hinge(base, j) for j in base.joint_ids) else ""
     example = make_example(
         name, build, nom, act, gains=all_gains, default_controller=controller, coordinates=base.joint_names,
@@ -582,6 +585,8 @@ GAIN_SAMPLES: int = 41
 GAIN_SUBSTEPS: int = 10
 #: the fixed gains of the default matrix SMC
 MATRIX_SMC_FIXED = {"b": 10.0, "k": 5.0, "eps": 0.05, "eta": 0.0}
+#: default gains of adaptive-matrix-smc on an MJCF robot (issue 23): B, K, ε, η of matrix-smc, Γ̂ from 1 (N or N m)
+ADAPTIVE_MATRIX_SMC_GAINS = {**MATRIX_SMC_FIXED, "gamma0": 1.0, "adapt_rate": 1e3, "gamma_max": 1e3}
 
 MATRIX_SMC_GAINS_SOURCE = (
     f"smcjax choice: Γ = {GAMMA_MARGIN:g} × max ‖δq̈‖∞ (Eqs. (20)-(21)) and λ_M = {LAMBDA_MARGIN:g} × max "

@@ -74,6 +74,8 @@ METRIC_UNITS: dict[str, str] = {
     "max_abs_error": "{u}", "max_abs_error_rate": "{u}/s", "control_cost": "{u}/s", "max_abs_control": "{u}/s^2",
     "total_variation": "{u}/s^2", "integral_squared_error": "{u}^2 s", "final_abs_error": "{u}",
     "max_uncertainty_inf_norm": "{u}/s^2", "final_constraint_residual": "the constraint's own unit",
+    "adapted_gain_max": "{u}/s^2 (adaptive-diag-smc; mass x {u}/s^2 for adaptive-matrix-smc)",
+    "adapted_gain_final": "{u}/s^2 (adaptive-diag-smc; mass x {u}/s^2 for adaptive-matrix-smc)",
 }
 
 
@@ -234,7 +236,9 @@ def print_summary(summary: dict, wall: float | None = None) -> None:
     print(f"  {'metric (max over coords)':<28}{'q50':>11}{'q95':>11}{'q99':>11}{'max':>11}{'cvar95':>11}"
           f"   95 % bootstrap CI of q99 | cvar95")
     for k in ("max_abs_error", "final_abs_error", "control_cost", "max_abs_control",
-              "total_variation", "max_uncertainty_inf_norm"):
+              "total_variation", "max_uncertainty_inf_norm", "adapted_gain_max", "adapted_gain_final"):
+        if k not in summary["metrics"]:  # a summary written before the metric existed
+            continue
         m = summary["metrics"][k]
         d = m.get("max_over_components") or {s: v[0] for s, v in m["per_component"].items()}
         cis = [d.get(f"{s}_ci95") for s in ("q99", "cvar95")]

@@ -116,6 +116,8 @@ DEFAULT_TUNED: dict[str, tuple[str, ...]] = {
     "sign-smc": ("b", "k", "gamma"),
     "super-twisting": ("b", "k", "gamma"),
     "pid": ("kp", "ki", "kd"),
+    "adaptive-diag-smc": ("b", "k", "eps", "adapt_rate"),
+    "adaptive-matrix-smc": ("b", "k", "eps", "adapt_rate"),
 }
 
 #: Relative half-widths of the uniform draws around the nominal parameters: the project's
@@ -140,7 +142,7 @@ ROBUST_INNER_LR = 0.3
 
 _THETA_BOUND = 300.0  # |θ| is clipped here so that exp(θ) neither overflows nor underflows
 _MU_GAP = 1e-9  # μ_M ≥ μ_m (1 + 1e-9) so that μ_m < μ_M survives rounding
-_POSITIVE = ("b", "k", "gamma", "mu_min", "lambda_max", "c1", "c2")
+_POSITIVE = ("b", "k", "gamma", "mu_min", "lambda_max", "c1", "c2", "adapt_rate", "gamma_max", "band", "leak")
 _NONPOSITIVE = ("kp", "ki", "kd")
 
 
