@@ -35,6 +35,8 @@ if TYPE_CHECKING:  # the explicit re-exports; at run time they load on first acc
     from smcjax.closedloop.simulate import simulate as simulate
     from smcjax.control.controllers import CONTROLLERS as CONTROLLERS
     from smcjax.control.controllers import PID as PID
+    from smcjax.control.controllers import AdaptiveDiagonalSMC as AdaptiveDiagonalSMC
+    from smcjax.control.controllers import AdaptiveMatrixSMC as AdaptiveMatrixSMC
     from smcjax.control.controllers import BoundaryLayerSMC as BoundaryLayerSMC
     from smcjax.control.controllers import Controller as Controller
     from smcjax.control.controllers import CubicSwitching as CubicSwitching
@@ -83,6 +85,8 @@ _LAZY: dict[str, str] = {
     "PID": "smcjax.control.controllers",
     "BoundaryLayerSMC": "smcjax.control.controllers",
     "Controller": "smcjax.control.controllers",
+    "AdaptiveDiagonalSMC": "smcjax.control.controllers",
+    "AdaptiveMatrixSMC": "smcjax.control.controllers",
     "CubicSwitching": "smcjax.control.controllers",
     "DiagonalSMC": "smcjax.control.controllers",
     "LinearSwitching": "smcjax.control.controllers",
