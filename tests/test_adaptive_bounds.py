@@ -205,7 +205,8 @@ def test_stability_guard_linearises_at_gamma_max():
 
 # --- the CLI on both paper systems ---------------------------------------------------------------
 
-@pytest.mark.parametrize("system", ["spherical-pendulum", "triple-pendulum"])
+@pytest.mark.parametrize("system", ["spherical-pendulum",
+                                    pytest.param("triple-pendulum", marks=pytest.mark.slow)])  # ~20 s each
 @pytest.mark.parametrize("controller", ["adaptive-diag-smc", "adaptive-matrix-smc"])
 def test_cli_run(tmp_path, system, controller):
     out = tmp_path / "r.json"
@@ -215,4 +216,5 @@ def test_cli_run(tmp_path, system, controller):
     assert "adapted_gain_max/final" in p.stdout
     m = json.loads(out.read_text())
     g = s.get_example(system).gains[controller]
-    assert g["gamma0"] <= m["adapted_gain_final"] <= m["adapted_gain_max"] <= g["gamma_max"]
+    assert g.get("gamma_min", 0.0) <= m["adapted_gain_final"] <= m["adapted_gain_max"] <= g["gamma_max"]
+    assert m["adapted_gain_max"] >= g["gamma0"]  # (it may decay below Γ̂(0) inside the band)
