@@ -132,6 +132,16 @@ def _monitor(mon: Monitors, obs) -> Monitors:
          jnp.maximum(mon.max_uncertainty_inf_norm, dq)))
 
 
+def _sample_monitor(mon: Monitors, k, u, gain) -> Monitors:
+    """The per-sample monitors: max|u_i|, the total variation over the samples and the gain on s
+    (Γ̂ of an adaptive SMC, after the sample's forward-Euler update of z)."""
+    return eqx.tree_at(
+        lambda m: (m.max_abs_control, m.total_variation, m.u_prev, m.adapted_gain_max, m.adapted_gain_last), mon,
+        (jnp.maximum(mon.max_abs_control, jnp.abs(u)),
+         mon.total_variation + jnp.where(k > 0, jnp.abs(u - mon.u_prev), 0.0), u,
+         jnp.maximum(mon.adapted_gain_max, gain), gain))
+
+
 def _integrate(problem, tab: Tableau, n_sub: int, ta, length, dyn, mon, F):
     """``n_sub`` explicit RK steps of length/n_sub from ``ta`` with the force F held; the
     monitors after every step (an FSAL tableau's last stage is the next step's first)."""
@@ -273,12 +283,7 @@ def sampled_core(problem: TrackingProblem, controller: Controller, impl: Impleme
                                      Ts_a)
         I1, z1 = I + dI, z + dz
         cost1 = cost + length * jnp.abs(u)
-        g1 = controller.adapted_gain(z1).astype(dtype)
-        mon = eqx.tree_at(
-            lambda m: (m.max_abs_control, m.total_variation, m.u_prev, m.adapted_gain_max, m.adapted_gain_last), mon,
-            (jnp.maximum(mon.max_abs_control, jnp.abs(u)),
-             mon.total_variation + jnp.where(k > 0, jnp.abs(u - mon.u_prev), 0.0), u,
-             jnp.maximum(mon.adapted_gain_max, g1), g1))
+        mon = _sample_monitor(mon, k, u, controller.adapted_gain(z1).astype(dtype))
         hist = jnp.concatenate([F[None], hist[:-1]])
         # 5. zero-order hold with the delay
         if impl.fractional_delay:
