@@ -169,8 +169,12 @@ def table1(args) -> None:
         g_term = -g / (gains["eps"] * gains["mu_min"]) * sv / m  # the Γ-term of u (Eq. (38)), an acceleration
         w_term = -w / D / m  # the r/D term
         integ = lambda x: np.sum(0.5 * (np.abs(x[1:]) + np.abs(x[:-1])) * h, axis=0)  # noqa: E731
+        # the equivalent control: ë = δq̈ + (m/m_a) u (Eq. (19) with M = m I) vanishes for u_eq = −(m_a/m) δq̈
+        u_eq = -float(ex.actual_params["m"]) / m * np.asarray(tr.dqdd)
         split[g] = {"dE_total": integ(u).tolist(), "dE_gamma_term": integ(g_term).tolist(),
-                    "dE_rD_term": integ(w_term).tolist(), "max_abs_s": np.max(np.abs(sv), axis=0).tolist(),
+                    "dE_rD_term": integ(w_term).tolist(), "dE_equivalent_control": integ(u_eq).tolist(),
+                    "max_abs_u_minus_u_eq": float(np.max(np.abs(u - u_eq)[len(u) // 10:])),
+                    "max_abs_s": np.max(np.abs(sv), axis=0).tolist(),
                     "rms_s": np.sqrt(np.mean(sv ** 2, axis=0)).tolist(),
                     "u_minus_terms_max": float(np.max(np.abs(u - g_term - w_term)))}
     out = {"set_up": {"t1": t1, "dt": dt, "gains": gains, "actual": dict(ex.actual_params)},
@@ -185,10 +189,12 @@ def table1(args) -> None:
     lines += [f"| {g:g} | " + " | ".join(f"{x:.6g}" for x in row) + f" | {row.sum():.6g} | {em:.3g} |"
               for g, row, em in zip(gammas, dE, emax, strict=True)]
     lines += ["", "dΔE_total/dΓ (forward-mode autodiff): " + ", ".join(f"Γ={k:g}: {v:.4g}" for k, v in grads.items()),
-              "", "| Γ | ΔE_total (u) | ∫|Γ-term| | ∫|r/D term| | max|s_i| | rms s_i |", "|---|---|---|---|---|---|"]
+              "", "| Γ | ΔE_total (u) | ∫|Γ-term| | ∫|r/D term| | ∫|u_eq| | max|u − u_eq| (t > t1/10) | max|s_i| "
+              "| rms s_i |", "|---|---|---|---|---|---|---|---|"]
     for g, d in split.items():
         lines.append(f"| {g:g} | {sum(d['dE_total']):.5g} | {sum(d['dE_gamma_term']):.5g} | "
-                     f"{sum(d['dE_rD_term']):.5g} | {_g(d['max_abs_s'])} | {_g(d['rms_s'])} |")
+                     f"{sum(d['dE_rD_term']):.5g} | {sum(d['dE_equivalent_control']):.5g} | "
+                     f"{d['max_abs_u_minus_u_eq']:.3g} | {_g(d['max_abs_s'])} | {_g(d['rms_s'])} |")
     with open(os.path.join(args.out, "table1.md"), "w") as f:
         f.write("\n".join(lines) + "\n")
     print("\n".join(lines))

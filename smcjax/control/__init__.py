@@ -1,8 +1,9 @@
 """Layer 2 — the compensators u(e, ė, ∫e): PID Eq. (57), sign SMC Eqs. (30)–(31), diagonal
-continuous SMC Eqs. (34)–(39), matrix SMC Eqs. (42)–(48), boundary-layer, super-twisting; the adaptive-bound SMCs of issue 23."""
+continuous SMC Eqs. (34)–(39), matrix SMC Eqs. (42)–(48), boundary-layer, super-twisting; the
+adaptive-bound SMCs of issue 23 (Eqs. (38), (47) with Γ̂(t) adapted)."""
 
-from smcjax.control.controllers import CONTROLLERS as CONTROLLERS
 from smcjax.control.controllers import ADAPTATION_GAINS as ADAPTATION_GAINS
+from smcjax.control.controllers import CONTROLLERS as CONTROLLERS
 from smcjax.control.controllers import PID as PID
 from smcjax.control.controllers import AdaptiveDiagonalSMC as AdaptiveDiagonalSMC
 from smcjax.control.controllers import AdaptiveMatrixSMC as AdaptiveMatrixSMC
