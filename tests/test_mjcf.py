@@ -286,6 +286,22 @@ def test_task_space_constraint_matrices():
         default_circle(s, "hand", jnp.zeros(2))
 
 
+def test_default_circle_stays_within_the_starts_reach():
+    """The default circle (bare MJCF: radius 0.2 × the reach) is centred towards the shoulder: every point
+    of it is no farther from the first joint than the start, so the two-link arm (0.5 + 0.4 m links,
+    start 0.745 m out) can follow it; centred sideways it asked for 0.93 m and the default gains' design
+    motion was not finite (``smcjax describe two_link_arm.xml`` exited 2)."""
+    from smcjax.systems.task_space import _first_anchor
+
+    s = MjcfSystem.from_xml(ARM)
+    circle, axes = default_circle(s, "hand", s.q0)
+    anchor = _first_anchor(s, s.q0)
+    d = [float(np.linalg.norm(np.asarray(circle(t)) - anchor)) for t in np.linspace(0.0, circle.period, 101)]
+    np.testing.assert_allclose(d[0], max(d), rtol=1e-12)
+    assert min(d) > 0.5 * d[0]
+    assert axes.shape == (2, 3) and abs(float(axes[0, 1])) < 1e-12 and abs(float(axes[1, 1])) < 1e-12  # x-z plane
+
+
 def test_jaco_one_step_closed_loop_signals_are_finite():
     """A 6-DOF arm (Kinova Jaco, dm_control) with a 3-D fingertip circle (p = 3 < n = 6: the FECM's
     minimum-norm force, Eq. (8)) builds and its closed-loop signals at t0 are finite."""

@@ -298,8 +298,12 @@ def default_circle(system: MjcfSystem, point: str, q0, *, radius: float | None =
     """A circle through the point's position at q0 and the task axes it can follow there.
 
     The plane is spanned by the two directions the point moves most easily at q0 (the leading
-    left-singular vectors of ∂p/∂q) unless ``plane = (u, v)`` is given; the radius defaults to
-    0.2 × the distance from the first chosen joint's anchor to the point.  Task axes: all of x, y,
+    left-singular vectors of ∂p/∂q) unless ``plane = (u, v)`` is given; in it the centre lies from
+    the start towards the first chosen joint's anchor (along the anchor-to-point direction projected
+    on the plane), so the circle stays within the start's distance from the anchor and never asks
+    for more reach than the start has (a circle centred sideways or outwards left the two-link arm's
+    workspace: 0.93 m from the shoulder with 0.90 m of links).  The radius defaults to 0.2 × the
+    distance from the first chosen joint's anchor to the point.  Task axes: all of x, y,
     z when ∂p/∂q has rank 3 at q0, else the two plane directions (a planar arm).  A point that
     cannot move in two directions at q0 (a singular configuration) is refused.
     """
@@ -312,15 +316,28 @@ def default_circle(system: MjcfSystem, point: str, q0, *, radius: float | None =
             f"singular configuration: Jacobian singular values {np.round(sv, 6).tolist()}); start from another "
             f"configuration (a keyframe, q0=..., or a study file's [initial] q0)")
     p0 = np.asarray(chain_pose_at(KinematicChain.of(system, point), q0)[0])
+    reach = p0 - _first_anchor(system, q0)
     if radius is None:
-        radius = 0.2 * float(np.linalg.norm(p0 - _first_anchor(system, q0)))
+        radius = 0.2 * float(np.linalg.norm(reach))
         if not radius > 0:
             raise ConfigError(f"{system.source}: {point!r} sits on the first joint's axis; give a radius")
     plane = (U[:, 0], U[:, 1]) if plane is None else plane
-    circle = Circle.through(p0, radius, period, plane)
+    circle = Circle.through(p0, radius, period, _inward(plane, reach))
     full_rank = len(sv) >= 3 and sv[2] > rank_tol * sv[0]
     axes = jnp.eye(3) if full_rank else jnp.stack([circle.u, circle.v])
     return circle, axes
+
+
+def _inward(plane, reach) -> tuple[np.ndarray, np.ndarray]:
+    """The plane (u, v) turned in itself so that u is the projection of ``reach`` (anchor → start)
+    on it: :meth:`Circle.through` then puts the centre at start − r·u, towards the anchor.  Kept as
+    it is where the projection is tiny (``reach`` nearly normal to the plane)."""
+    u, v = (np.asarray(x, dtype=float) for x in _orthonormal_pair(plane))
+    w = (reach @ u) * u + (reach @ v) * v
+    if not np.linalg.norm(w) > 0.1 * np.linalg.norm(reach):
+        return u, v
+    w = w / np.linalg.norm(w)
+    return w, (u if abs(u @ w) < abs(v @ w) else v)  # the second one is orthogonalised by Circle.through
 
 
 def _first_anchor(system: MjcfSystem, q) -> np.ndarray:
