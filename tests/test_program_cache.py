@@ -8,6 +8,7 @@ path computes.
 
 import dataclasses
 import os
+import pathlib
 
 import jax
 import numpy as np
@@ -22,7 +23,8 @@ from tests.test_sweep import CONTROLLER, SETUP, SYSTEM
 def test_traced_sources_are_the_whole_package():
     """The digest covers every source file of the package (and the model files it ships), so moving
     a helper between modules can never leave a stale traced program in use."""
-    names = {str(p).split("smcjax/", 1)[-1] for p in traced_sources()}
+    package = pathlib.Path(sweep_eval.__file__).resolve().parents[2]  # .../smcjax, whatever the checkout is called
+    names = {p.resolve().relative_to(package).as_posix() for p in traced_sources()}
     for needed in ("closedloop/simulate.py", "batch/fixed_step.py", "batch/engine.py", "control/controllers.py",
                    "systems/spherical_pendulum.py", "model/problem.py", "studies/sweep/evaluate.py",
                    "studies/tune/training.py", "cli/main.py", "systems/models/two_link_arm.xml"):

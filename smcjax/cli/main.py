@@ -6,11 +6,20 @@ own module of this package (``run``, ``sweep``, ``merge``, ``reproduce``, ``tune
 ``describe``), imported only when that command runs; it turns the parsed options into plain
 settings, calls the library and prints.  Input errors of the library (:class:`smcjax.errors.SmcjaxError`)
 exit with status 2 and a one-line message; anything else is a bug and shows its traceback.
+
+Exit status, the same for every command (README: Exit status):
+
+* 0 — done; 1 — a result that failed (a diverged run, a sweep whose every draw diverged, a worst-case
+  box with diverged points, no passing sample period) or a full disk (one line: what was kept);
+* 2 — refused input (one line naming the option or study-file key and what is allowed);
+* 130 — interrupted (Ctrl-C; one line: what was kept and, for a sweep, the ``--resume`` command).
 """
 
 from __future__ import annotations
 
+import errno
 import os
+import shlex
 import sys
 from collections.abc import Sequence
 
@@ -53,20 +62,66 @@ def enable_compilation_cache() -> str | None:
     return path
 
 
+#: the exit statuses of every command (module docstring)
+EXIT_OK, EXIT_FAILED, EXIT_REFUSED, EXIT_INTERRUPTED = 0, 1, 2, 130
+#: the errno values that mean "no room left" (a full disk, a quota)
+_NO_SPACE = {errno.ENOSPC, getattr(errno, "EDQUOT", errno.ENOSPC)}
+
+
+def _no_space(err: BaseException) -> OSError | None:
+    """The ENOSPC/EDQUOT error among ``err`` and the errors it was raised from or during, if any."""
+    seen = set()
+    while err is not None and id(err) not in seen:
+        seen.add(id(err))
+        if isinstance(err, OSError) and err.errno in _NO_SPACE:
+            return err
+        err = err.__cause__ or err.__context__
+    return None
+
+
+def what_was_kept(args, argv: Sequence[str]) -> str:
+    """After an interruption or a full disk: what stays on disk, and how to go on (a sweep: ``--resume``)."""
+    out = getattr(args, "resolved_out", None)
+    if args.command != "sweep" or out is None:
+        return "no result of this command was written; run it again"
+    if not os.path.isdir(out):
+        return f"nothing was written into {out}; run the command again"
+    again = list(argv)
+    if not any(a == "--out" or a.startswith("--out=") for a in again):
+        again += ["--out", out]
+    if getattr(args, "shard", None) is None and "--resume" not in again:
+        again.append("--resume")  # a --shard process always continues the chunks of its shard
+    return (f"the chunks already written in {out} are kept (each one complete and checksummed); continue with: "
+            f"smcjax {shlex.join(again)}")
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Run one subcommand; its exit status (0, or 1 for a diverged run).
+    """Run one subcommand; its exit status (module docstring: 0, 1, 2 or 130).
 
     A :class:`~smcjax.errors.SmcjaxError` (bad input) exits with status 2 and a one-line message;
-    any other exception is a bug and propagates with its traceback.
+    Ctrl-C and a full disk print one line (what was kept, how to go on); any other exception is a
+    bug and propagates with its traceback.
     """
     parser = build_parser()
+    argv = list(sys.argv[1:] if argv is None else argv)
     args = parser.parse_args(argv)
     enable_x64()
     enable_compilation_cache()
     try:
         return int(args.func(args) or 0)
     except SmcjaxError as err:
-        parser.exit(2, f"smcjax {args.command}: error: {err}\n")
+        parser.exit(EXIT_REFUSED, f"smcjax {args.command}: error: {err}\n")
+    except KeyboardInterrupt:
+        print(f"smcjax {args.command}: interrupted (Ctrl-C); {what_was_kept(args, argv)}", file=sys.stderr)
+        return EXIT_INTERRUPTED
+    except Exception as err:  # noqa: BLE001 - only a full disk is handled here; anything else re-raises
+        full = _no_space(err)
+        if full is None:
+            raise
+        where = f" writing {full.filename}" if full.filename else ""
+        print(f"smcjax {args.command}: error: no space left on the device{where} ({full.strerror}); "
+              f"{what_was_kept(args, argv)} once there is room", file=sys.stderr)
+        return EXIT_FAILED
 
 
 if __name__ == "__main__":

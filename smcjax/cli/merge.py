@@ -5,6 +5,7 @@ from __future__ import annotations
 import os
 
 from smcjax.cli.options import parse_key_values
+from smcjax.cli.sweep import every_draw_diverged
 from smcjax.plots.sweep import save_sweep_figures
 from smcjax.studies.sweep import merge_sweep, print_summary
 
@@ -17,4 +18,4 @@ def merge_command(args) -> int:
         for path in save_sweep_figures(r, os.path.join(args.dir, "figures")):
             print(f"wrote {path}")
     print(f"wrote {args.dir}/results.npz, metadata.json, summary.json")
-    return 0
+    return every_draw_diverged(r.summary)

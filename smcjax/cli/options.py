@@ -8,10 +8,12 @@ options (:func:`parse_key_values`), checks output paths before any compute
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import re
 import sys
+import tempfile
 from collections.abc import Sequence
 
 import numpy as np
@@ -55,40 +57,76 @@ def parse_key_values(pairs: Sequence[str] | None, option: str) -> dict[str, floa
 
 
 def check_output_file(path: str | None, option: str) -> None:
-    """Refuse, before any compute, an output file that cannot be written.
+    """Refuse, before any compute, an output file that cannot be written: by trying.
 
-    ``path`` must not be a folder, and its nearest existing parent must be a writable folder
-    (missing folders in between are created when the file is written).
+    ``path`` must not be a folder; an existing file is opened for appending (its content is not
+    changed), a new one is created (with any missing folders in between) and removed again.  Asking
+    ``os.access`` is not enough: it says yes to root everywhere, and to paths under ``/proc``.
     """
     if path is None:
         return
     if os.path.isdir(path):
         raise ConfigError(f"{option} {path}: is a folder; give a file name such as {os.path.join(path, 'out.json')}")
-    if os.path.exists(path) and not os.access(path, os.W_OK):
-        raise ConfigError(f"{option} {path}: the file exists and is not writable")
-    _check_writable_parent(os.path.dirname(os.path.abspath(path)), path, option)
+    if os.path.exists(path):
+        try:
+            with open(path, "ab"):
+                pass
+        except OSError as err:
+            raise ConfigError(f"{option} {path}: the file exists and cannot be written ({err.strerror})") from None
+        return
+    folder = os.path.dirname(os.path.abspath(path))
+    made = _make_folders(folder, path, option)
+    try:
+        with open(path, "xb"):
+            pass
+        os.remove(path)
+    except OSError as err:
+        raise ConfigError(f"{option} {path}: cannot create the file ({err.strerror})") from None
+    finally:
+        _remove_folders(made)
 
 
 def check_output_dir(path: str | None, option: str) -> None:
-    """Refuse, before any compute, an output folder that is an existing file or cannot be created."""
+    """Refuse, before any compute, an output folder that is an existing file or cannot be written: a
+    probe file is created in it (the folder too, if missing) and removed again."""
     if path is None:
         return
     if os.path.exists(path) and not os.path.isdir(path):
         raise ConfigError(f"{option} {path}: is an existing file, not a folder")
-    if os.path.isdir(path):
-        if not os.access(path, os.W_OK | os.X_OK):
-            raise ConfigError(f"{option} {path}: the folder is not writable")
-        return
-    _check_writable_parent(os.path.dirname(os.path.abspath(path)), path, option)
+    made = _make_folders(os.path.abspath(path), path, option)
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".smcjax-write-probe-", dir=path)
+        os.close(fd)
+        os.remove(probe)
+    except OSError as err:
+        raise ConfigError(f"{option} {path}: cannot write into the folder ({err.strerror})") from None
+    finally:
+        _remove_folders(made)
 
 
-def _check_writable_parent(folder: str, path: str, option: str) -> None:
-    while not os.path.exists(folder):
-        folder = os.path.dirname(folder)
-    if not os.path.isdir(folder):
-        raise ConfigError(f"{option} {path}: {folder} is a file, not a folder")
-    if not os.access(folder, os.W_OK | os.X_OK):
-        raise ConfigError(f"{option} {path}: the folder {folder} is not writable")
+def _make_folders(folder: str, path: str, option: str) -> list[str]:
+    """Create ``folder`` and its missing parents; the ones created, deepest first (to remove again)."""
+    missing, at = [], folder
+    while not os.path.exists(at):
+        missing.append(at)
+        at = os.path.dirname(at)
+    if not os.path.isdir(at):
+        raise ConfigError(f"{option} {path}: {at} is a file, not a folder")
+    made = []
+    try:
+        for f in reversed(missing):
+            os.mkdir(f)
+            made.insert(0, f)
+    except OSError as err:
+        _remove_folders(made)
+        raise ConfigError(f"{option} {path}: cannot create the folder {f} ({err.strerror})") from None
+    return made
+
+
+def _remove_folders(made: list[str]) -> None:
+    for f in made:
+        with contextlib.suppress(OSError):
+            os.rmdir(f)
 
 
 #: SolverSettings field -> the command-line option that sets it
@@ -267,10 +305,14 @@ def stability_guard(args, settings: dict) -> StabilityReport | None:
         problem = settings["problem"]
     report = _checked_step(problem, controller, solver_settings.dt, solver_settings.diffrax_solver(),
                            bounds=bounds, configurations=configurations)
-    if report is None:
-        print("warning: step-stability guard: not assessed (the closed loop's linearisation at q0 is not "
-              "finite for these --gain/--actual values)", file=sys.stderr)
-        return None
+    if report is None or (report.stable is None and "not finite" in (report.note or "")):
+        what = ("the step-stability guard cannot assess --dt: the closed loop's linearisation at q0 is not "
+                "finite for these --gain/--actual values (NaN or overflow)")
+        if not getattr(args, "force", False):
+            raise ConfigError(f"{what}; give moderate --gain/--actual values, or pass --force to run anyway")
+        print(f"warning: {what} (--force: running anyway)", file=sys.stderr)
+        settings["stability_forced"] = True
+        return report
     if report.stable is False:
         if getattr(args, "force", False):
             print(f"warning: {report.message()} (--force: running anyway)", file=sys.stderr)

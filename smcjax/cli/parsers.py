@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import re
 
 #: the paper's systems (smcjax.systems.PAPER_EXAMPLES)
 PAPER_SYSTEMS = ("spherical-pendulum", "triple-pendulum")
@@ -38,6 +39,21 @@ SYSTEM_HELP = (f"a paper system ({', '.join(PAPER_SYSTEMS)}), an MJCF file (.xml
                "'smcjax describe SYSTEM' lists its joints, parameters, task and default gains")
 ACTUAL_HELP = ("actual-system parameter, repeatable: spherical m, g, cd; triple m1, m2, m3, g; an MJCF robot or "
                "study file mass:BODY, damping:JOINT, armature:JOINT, ... ('smcjax describe SYSTEM' lists them)")
+
+
+#: what a negative *value* looks like (``-1e-4``, ``-.5``, ``-inf``, ``-1/2``), so that ``--dt -1e-4`` and
+#: ``--shard -1/2`` reach the range checks (which name the option and the allowed range) instead of
+#: argparse's "expected one argument"; argparse's own pattern misses exponents and fractions
+NEGATIVE_VALUE = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?(/\d+)?$|^-(inf|infinity|nan)$", re.IGNORECASE)
+
+
+class Parser(argparse.ArgumentParser):
+    """An :class:`argparse.ArgumentParser` that takes ``-1e-4`` or ``-1/2`` after an option as its value
+    (no smcjax option looks like a negative number, so nothing is ambiguous)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._negative_number_matcher = NEGATIVE_VALUE
 
 
 class Lazy:
@@ -351,7 +367,7 @@ SUBCOMMANDS = (add_run, add_sweep, add_merge, add_reproduce, add_tune, add_worst
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``smcjax`` parser with one subparser per entry of :data:`SUBCOMMANDS` (imports no JAX)."""
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="smcjax",
         description="FECM reference control + continuous sliding-mode compensators (Cho et al. 2018)",
     )
@@ -363,6 +379,6 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 __all__ = ["ACTUAL_HELP", "ANTI_WINDUP_NAMES", "CONTROLLER_NAMES", "DISTRIBUTION_NAMES", "LOSS_TERM_NAMES",
-           "Lazy", "PAPER_SYSTEMS", "SAMPLE_RATE_DRAWS", "SAMPLE_RATE_FACTOR", "SAMPLE_RATE_RTOL", "SOLVER_NAMES",
+           "NEGATIVE_VALUE", "Lazy", "PAPER_SYSTEMS", "Parser", "SAMPLE_RATE_DRAWS", "SAMPLE_RATE_FACTOR", "SAMPLE_RATE_RTOL", "SOLVER_NAMES",
            "SUBCOMMANDS", "SYSTEM_HELP", "VELOCITY_NAMES", "WORST_CASE_METRIC_NAMES",
            "add_implementation_options", "add_problem_options", "add_sample_rate", "build_parser"]

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import os
+import sys
 import time
 
 from smcjax.cli.implementation_options import implementation_from_args
@@ -12,7 +13,7 @@ from smcjax.errors import ConfigError
 from smcjax.plots.sweep import save_sweep_figures
 from smcjax.studies.sweep import print_summary, run_sweep, use_cpu_devices
 from smcjax.studies.sweep.config import check_shard
-from smcjax.studies.sweep.distributed import check_workers, dask_client, import_distributed
+from smcjax.studies.sweep.distributed import check_scheduler, check_workers, dask_client, import_distributed
 from smcjax.studies.sweep.store import chunk_ranges
 from smcjax.systems import default_implementation
 
@@ -31,6 +32,19 @@ def check_engine_options(args) -> None:
         check_workers(args.dask_workers)
     if dask:
         import_distributed()
+    if args.scheduler is not None:
+        check_scheduler(args.scheduler)
+
+
+def check_trajectories(args, implementation) -> int:
+    """``--trajectories N``: 0 <= N <= --draws (refused, never clipped); default 64 with --plot (at most
+    --draws), else 0."""
+    if args.trajectories is None:
+        return min(64, max(args.draws, 0)) if args.plot and implementation is None else 0
+    if not 0 <= args.trajectories <= args.draws:
+        raise ConfigError(f"--trajectories must be an integer in [0, --draws {args.draws}] (the first N draws' "
+                          f"e(t), u(t)), got {args.trajectories}")
+    return args.trajectories
 
 
 def print_shard(r, out: str) -> None:
@@ -57,9 +71,9 @@ def sweep_command(args) -> int:
     out = args.out or f"sweep-{ex.name}-{name}"
     check_output_dir(out, "--out")
     implementation = default_implementation(ex) if implementation is None else implementation
-    n_traj = args.trajectories if args.trajectories is not None else (64 if args.plot and implementation is None
-                                                                      else 0)
+    n_traj = check_trajectories(args, implementation)
     check_engine_options(args)
+    args.resolved_out = out  # for the one-line message after Ctrl-C or a full disk (smcjax.cli.main)
     dask = args.scheduler is not None or args.dask_workers is not None
     t0 = time.perf_counter()
     with dask_client(args.scheduler, args.dask_workers) if dask else contextlib.nullcontext() as client:
@@ -79,4 +93,15 @@ def sweep_command(args) -> int:
         for path in save_sweep_figures(r, os.path.join(out, "figures")):
             print(f"wrote {path}")
     print(f"wrote {out}/results.npz, metadata.json, summary.json")
+    return every_draw_diverged(r.summary)
+
+
+def every_draw_diverged(summary) -> int:
+    """Exit status 1 (with a line on stderr) when every draw of the sweep diverged, else 0 (as run and
+    worst-case: a result that is no result fails)."""
+    draws, diverged = int(summary.get("draws", 0)), int(summary.get("diverged_draws", 0))
+    if draws and diverged == draws:
+        print(f"every one of the {draws} draws diverged: the sweep has no valid result (exit status 1)",
+              file=sys.stderr)
+        return 1
     return 0

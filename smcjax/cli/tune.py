@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 from smcjax.cli.implementation_options import implementation_from_args
@@ -24,10 +25,15 @@ def parse_loss_option(items: Sequence[str] | None) -> dict[str, float]:
             key, sep, val = part.strip().partition("=")
             if key not in LOSS_TERMS:
                 raise ConfigError(f"--loss: unknown term {key!r}; choose from {', '.join(LOSS_TERMS)}")
+            if key in out:  # the repeated-key rule of --gain/--actual/--spread
+                raise ConfigError(f"--loss {key} is given twice ({key}={out[key]:g} and {part.strip()!r}); give it once")
             try:
-                out[key] = float(val) if sep else 1.0
+                weight = float(val) if sep else 1.0
             except ValueError:
                 raise ConfigError(f"--loss {key}: {val!r} is not a number") from None
+            if not (math.isfinite(weight) and weight >= 0):
+                raise ConfigError(f"--loss {key}: the weight must be a finite number >= 0, got {val.strip()!r}")
+            out[key] = weight
     return out or {"ise": 1.0}
 
 
@@ -104,17 +110,43 @@ def _loss_spec(args) -> LossSpec:
                     effort_limit=_number_or_none(args.effort_limit, "--effort-limit"))
 
 
-def _names(text: str | None) -> tuple[str, ...]:
-    return tuple(s.strip() for s in (text or "").split(",") if s.strip())
+def _names(text: str | None, option: str = "--tune") -> tuple[str, ...]:
+    """``"b,k"`` -> ``("b", "k")``; a name given twice (``b,b``) or an empty list is refused, naming ``option``."""
+    names = tuple(s.strip() for s in (text or "").split(",") if s.strip())
+    twice = sorted({n for n in names if names.count(n) > 1})
+    if twice:
+        raise ConfigError(f"{option}: {', '.join(twice)} given twice in {text!r}; give each gain once")
+    if text is not None and option == "--tune" and not names:
+        raise ConfigError(f"{option}: give at least one gain name (e.g. b,k,eps), got {text!r}")
+    return names
+
+
+def check_counts(args) -> None:
+    """The counts and sizes of ``smcjax tune``, checked (and named) before the system is loaded; never clipped."""
+    for option, value, low in (("--draws", args.draws, 1), ("--steps", args.steps, 0),
+                               ("--heldout-draws", args.heldout_draws, 1)):
+        if value < low:
+            raise ConfigError(f"{option} must be an integer >= {low}, got {value}")
+    if not (math.isfinite(args.lr) and args.lr > 0):
+        raise ConfigError(f"--lr must be a finite number > 0, got {args.lr}")
+    if not (math.isfinite(args.cvar_alpha) and 0 <= args.cvar_alpha < 1):
+        raise ConfigError(f"--cvar-alpha must lie in [0, 1), got {args.cvar_alpha}")
+    if args.heldout_t1 is not None and not (math.isfinite(args.heldout_t1) and args.heldout_t1 > 0):
+        raise ConfigError(f"--heldout-t1 must be a finite number > 0, got {args.heldout_t1}")
 
 
 def tune_command(args) -> int:
     """``smcjax tune``: tune on training draws, judge on held-out draws, write ``--out``."""
+    check_counts(args)
+    tuned = None if args.tune is None else _names(args.tune)
+    per_coordinate = _names(args.per_coordinate, "--per-coordinate")
+    loss = _loss_spec(args)
+    initial_gains = parse_key_values(args.gain, "--gain")
+    spread = parse_key_values(args.spread, "--spread") or None
     ex = resolve_system(args.system)
     name = args.controller or ex.default_controller
     training = training_settings(args, ex)
     cap = "auto" if args.max_s_gain is None else _number_or_none(args.max_s_gain, "--max-s-gain")
-    spread = parse_key_values(args.spread, "--spread") or None
     if spread is not None:
         try:
             check_spread(ex, spread)
@@ -127,11 +159,10 @@ def tune_command(args) -> int:
     rep = tune_and_evaluate(
         ex, name, out=out, draws=args.draws, heldout_draws=args.heldout_draws,
         seed=args.seed, heldout_seed=args.heldout_seed, heldout_sim=_heldout_sim(args, ex),
-        steps=args.steps, optimizer=args.optimizer, lr=args.lr, loss=_loss_spec(args),
-        tuned=None if args.tune is None else _names(args.tune),
-        initial_gains=parse_key_values(args.gain, "--gain"), max_s_gain=cap, t1=training.t1,
+        steps=args.steps, optimizer=args.optimizer, lr=args.lr, loss=loss,
+        tuned=tuned, initial_gains=initial_gains, max_s_gain=cap, t1=training.t1,
         dt=training.dt, rtol=training.rtol, atol=training.atol, checkpoints=args.checkpoints,
-        per_coordinate=_names(args.per_coordinate), solver=training.solver, figures=save_tuning_figures, spread=spread,
+        per_coordinate=per_coordinate, solver=training.solver, figures=save_tuning_figures, spread=spread,
         implementation=implementation_from_args(args),
         **robust, **engine)
     tr = rep["training"]

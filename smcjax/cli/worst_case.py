@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import math
 import os
 import sys
 
@@ -19,20 +20,50 @@ def _progress(step: int, values) -> None:
           file=sys.stderr, flush=True)
 
 
+#: the files a worst-case search writes into --out (a folder holding them is not overwritten)
+RESULT_FILES = ("worst_case.json", "worst_case.png")
+
+
+def check_search_options(args) -> None:
+    """The search's counts and sizes, checked (and named) before the system is loaded; never clipped."""
+    checks = [("--starts", args.starts, 1), ("--draws", args.draws, 1), ("--steps", args.steps, 0),
+              ("--traj-points", args.traj_points, 2)]
+    checks += [(o, v, 1) for o, v in (("--budget", args.budget), ("--checkpoint-every", args.checkpoint_every),
+                                      ("--max-steps", args.max_steps)) if v is not None]
+    for option, value, low in checks:
+        if value < low:
+            raise ConfigError(f"{option} must be an integer >= {low}, got {value}")
+    if args.sweep_starts is not None and not 0 <= args.sweep_starts <= min(args.starts, args.draws):
+        raise ConfigError(f"--sweep-starts must be an integer in [0, min(--starts, --draws)] = "
+                          f"[0, {min(args.starts, args.draws)}], got {args.sweep_starts}")
+    if not (math.isfinite(args.lr) and args.lr > 0):
+        raise ConfigError(f"--lr must be a finite number > 0, got {args.lr}")
+
+
+def check_result_folder(out: str) -> None:
+    """Refuse an --out that already holds a worst-case result (as ``smcjax sweep`` refuses a sweep folder)."""
+    held = [f for f in RESULT_FILES if os.path.exists(os.path.join(out, f))]
+    if held:
+        raise ConfigError(f"--out {out} already holds a worst-case result ({', '.join(held)}); choose another "
+                          f"--out, or remove those files to replace it")
+
+
 def worst_case_command(args) -> int:
     """``smcjax worst-case``: search, print the worst point and the checks, write JSON and figure.
 
     Options are checked before any simulation (a bad --metric exits 2 naming the allowed ones).
     """
     metric = check_metric(args.metric)
-    if args.traj_points < 2:
-        raise ConfigError(f"--traj-points must be >= 2, got {args.traj_points}")
+    check_search_options(args)
+    spread = parse_key_values(args.spread, "--spread") or None
+    parse_key_values(args.actual, "--actual")
     s = resolve_run_settings(args)  # controller, gains, solver settings; step guard over the box (--draws)
     ex, name = s["example"], s["controller_name"]
     out = args.out or f"worst-case-{ex.name}-{name}-{metric}"
+    check_result_folder(out)
     check_output_dir(out, "--out")
     r = worst_case(
-        ex, name, s["gains"], metric=metric, spread=parse_key_values(args.spread, "--spread") or None,
+        ex, name, s["gains"], metric=metric, spread=spread,
         dist=args.dist, fixed=parse_key_values(args.actual, "--actual"), seed=args.seed, starts=args.starts,
         sweep_starts=args.sweep_starts, steps=args.steps, budget=args.budget, sweep_draws=args.draws, lr=args.lr,
         corners={"auto": "auto", "yes": True, "no": False}[args.corners], verify=not args.no_verify,

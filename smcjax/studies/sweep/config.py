@@ -237,7 +237,9 @@ def make_setup(example, controller=None, gains=None, *, draws=None, spread=None,
     seed = check_seed(seed)
     uset, table, n_draws = resolve_draws(ex, draws=draws, spread=spread, dist=dist, fixed=fixed, params=params)
     layout = ChunkLayout(n_draws, chunk)
-    trajectories = int(min(max(int(trajectories), 0), layout.draws))
+    if int(trajectories) != trajectories or trajectories < 0:
+        raise ConfigError(f"trajectories (--trajectories) must be an integer >= 0, got {trajectories!r}")
+    trajectories = int(min(int(trajectories), layout.draws))
     if trajectories and int(traj_points) < 2:
         raise ConfigError(f"traj_points must be >= 2, got {traj_points}")
     implementation = default_implementation(ex) if implementation is None else implementation

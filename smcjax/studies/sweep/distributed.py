@@ -63,6 +63,21 @@ def import_distributed():
     return distributed
 
 
+def check_scheduler(address: str) -> str:
+    """``--scheduler ADDRESS`` checked before any compute: ``tcp://host:port`` (or ``host:port``, ``tls://...``,
+    ``inproc://...``); a :class:`ConfigError` naming the option otherwise (not Dask's ValueError)."""
+    from distributed.comm.addressing import parse_address, parse_host_port  # optional extra smcjax[dask]
+
+    try:
+        scheme, location = parse_address(str(address))
+        if scheme in ("tcp", "tls", "ws", "wss"):
+            parse_host_port(location)
+    except (ValueError, TypeError) as err:
+        raise ConfigError(f"--scheduler {address}: not a scheduler address ({err}); give tcp://HOST:PORT, e.g. "
+                          f"tcp://10.0.0.5:8786") from None
+    return str(address)
+
+
 def check_workers(workers) -> int:
     if isinstance(workers, bool) or not isinstance(workers, (int, np.integer)) or workers < 1:
         raise ConfigError(f"--dask-workers must be an integer >= 1, got {workers!r}")
@@ -84,7 +99,7 @@ def dask_client(scheduler: str | None = None, workers: int | None = None):
     if scheduler is not None:
         try:
             client = distributed.Client(scheduler, timeout="30s")
-        except (OSError, TimeoutError) as err:
+        except (OSError, TimeoutError, ValueError) as err:
             raise ConfigError(f"--scheduler {scheduler}: cannot connect ({err})") from None
         with client:
             yield client
@@ -257,6 +272,6 @@ def compute_trajectories_dask(setup: SweepSetup, store: SweepStore, client, *,
     return data
 
 
-__all__ = ["DEFAULT_RETRIES", "EXTRA", "TASK_PREFIX", "WorkerSpec", "check_workers", "compute_trajectories_dask",
+__all__ = ["DEFAULT_RETRIES", "EXTRA", "TASK_PREFIX", "WorkerSpec", "check_scheduler", "check_workers", "compute_trajectories_dask",
            "dask_client", "evaluate_chunks_dask", "import_distributed", "run_chunk_task", "run_trajectories_task",
            "worker_cpu_devices", "worker_setup"]

@@ -343,8 +343,14 @@ class SweepStore:
         """The shard records of this sweep, by file name."""
         out = []
         for path in sorted(glob.glob(os.path.join(self.out, SHARD_DIR, "shard_*_of_*.json"))):
-            with open(path) as f:
-                rec = json.load(f)
+            try:
+                with open(path) as f:
+                    rec = json.load(f)
+                if not isinstance(rec, dict):
+                    raise ValueError(f"a JSON {type(rec).__name__}, not an object")
+            except (OSError, ValueError) as err:  # truncated, not JSON, unreadable
+                raise ConfigError(f"merge: cannot read the shard record {path} ({err}); run that shard again "
+                                  f"(smcjax sweep ... --shard K/N rewrites it) or delete the file") from None
             if rec.get("config_sha256") == self.config_sha256:
                 out.append(rec)
         return out

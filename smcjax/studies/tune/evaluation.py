@@ -153,6 +153,12 @@ def implementation_flags(record: Mapping) -> str:
     return out
 
 
+def _plain(v):
+    """A gain as a float, or a list of floats (a per-coordinate gain)."""
+    arr = np.asarray(v, dtype=float)
+    return float(arr) if arr.ndim == 0 else arr.tolist()
+
+
 def _tuning_report(ex, name: str, res: TuningResult, tune_wall: float, paper: dict, heldout: dict) -> dict:
     """The ``tuning.json`` content (``heldout``: draws, seed, sim, scales, params, evaluations)."""
     # a user's system is named on the command line by the spec that reproduces it (study file, MJCF, module)
@@ -164,7 +170,8 @@ def _tuning_report(ex, name: str, res: TuningResult, tune_wall: float, paper: di
         run_cmd.replace("smcjax run", "smcjax sweep", 1) + f" --draws 1000 --seed {heldout['seed']}")
     return {
         "system": ex.name, "controller": name, "tuned": list(res.tuned),
-        "initial_gains": paper, "gains": res.gains,
+        "initial_gains": paper, "given_gains": res.settings.get("given_gains", paper),
+        "moved_initial_gains": res.settings.get("moved_initial_gains", {}), "gains": res.gains,
         "run_command": run_cmd, "sweep_command": sweep_cmd,
         "training": {**res.settings, "scales": res.scales, "wall_s": tune_wall,
                      "seconds_per_step": res.seconds_per_step,
@@ -214,7 +221,9 @@ def tune_and_evaluate(system, controller_name: str | None = None, *, out: str,
 
     spec = LossSpec(**res.settings["loss"])
     ts = np.linspace(ex.problem().t0, sim.t1, band_points)
-    paper = {k: float(v) for k, v in ex.gains.get(name, {}).items()}
+    # the held-out "initial" row is the point training started from (the system's gains with the initial_gains
+    # overrides, after GainParametrisation.theta's moves such as eta = 0 -> 1e-3), so steps=0 gives tuned == initial
+    paper = {k: _plain(v) for k, v in res.initial_gains.items()}
     evals, scales = _evaluate_heldout(ex, name, {"initial": paper, "tuned": res.gains}, hd, sim, ts, spec, log,
                                       tune_kwargs.get("implementation"))
     heldout = {"draws": heldout_draws, "seed": heldout_seed, "sim": sim.to_dict(), "scales": scales,

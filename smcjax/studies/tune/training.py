@@ -448,6 +448,16 @@ def training_plan(example, controller, *, t1: float, dt: float | None = None, rt
     return setup, plan
 
 
+def _moved_gains(given: Mapping, start: Mapping, tuned: Sequence[str]) -> dict[str, tuple[float, float]]:
+    """The tuned scalar gains whose start differs from the given value beyond rounding: name -> (given, start)."""
+    out = {}
+    for k in tuned:
+        a, b = np.asarray(given[k], dtype=float), np.asarray(start[k], dtype=float)
+        if a.shape == () and b.shape == () and not np.isclose(a, b, rtol=1e-9, atol=0.0):
+            out[k] = (float(a), float(b))
+    return out
+
+
 def _initial_theta(param: GainParametrisation, init: Mapping, per_coordinate: Sequence[str],
                    n: int) -> dict[str, jax.Array]:
     """θ of the initial gains; the ``per_coordinate`` gains (b, k) broadcast to n entries (Eq. (23))."""
@@ -697,6 +707,12 @@ def tune(
                                 method=method, gradients=gradients, checkpoints=checkpoints,
                                 inputs=sum(int(np.size(v)) for v in theta.values()), implementation=implementation)
     start_gains = {k: _to_py(v) for k, v in param.gains(theta).items()}
+    moved = _moved_gains(init, start_gains, tuned)
+    if moved and log is not None:
+        log("note: tune starts from " + ", ".join(f"{k} = {new:g} instead of the given {old:g}" for k, (old, new)
+                                                 in moved.items())
+            + " (eta = softplus(theta) > 0 cannot start at 0); the held-out 'initial' row and steps=0 use "
+              "these start gains; give --gain eta=VALUE (> 0) to choose the start, or leave eta out of --tune")
     draw_params = sample_draws(ex, draws, seed, spread)
     scales = reference_scales(ex, name, start_gains, draw_params, plan.forward)
     loss_fn = make_batch_loss(ex, param, spec, scales, sim_kwargs=plan.gradient)
@@ -722,6 +738,8 @@ def tune(
                       optimizer=optimizer, lr=lr, seed=seed,
                       **_setup_record(setup, plan, method, gradients, checkpoints), max_s_gain=max_s_gain,
                       per_coordinate=list(per_coordinate),
+                      given_gains={k: _to_py(v) for k, v in init.items()},
+                      moved_initial_gains={k: list(v) for k, v in moved.items()},
                       loss=dataclasses.asdict(spec) | {"weights": dict(spec.weights)},
                       robust=robust, inner_steps=inner_steps, inner_starts=inner_starts,
                       inner_corners=inner_corners),

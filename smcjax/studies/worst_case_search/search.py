@@ -159,8 +159,13 @@ def plan_search(d: int, *, starts: int, sweep_draws: int, sweep_starts: int | No
     starts = _positive_int("--starts", starts)
     sweep_draws = _positive_int("--draws (the initial sweep)", sweep_draws)
     steps = _positive_int("--steps", steps, 0)
-    ks = min(starts // 2 if sweep_starts is None else _positive_int("sweep_starts", sweep_starts, 0),
-             starts, sweep_draws)
+    if sweep_starts is None:
+        ks = min(starts // 2, sweep_draws)
+    else:  # refused, never clipped, when it asks for more starts than there are (or sweep draws to take them from)
+        ks = _positive_int("--sweep-starts", sweep_starts, 0)
+        if ks > min(starts, sweep_draws):
+            raise ConfigError(f"--sweep-starts must be an integer in [0, min(--starts, --draws)] = "
+                              f"[0, {min(starts, sweep_draws)}], got {sweep_starts}")
     n_corners = 2 ** d
     use_corners = uses_corners(corners, d)
     plan = SearchPlan(starts, sweep_draws, ks, steps, steps, use_corners, n_corners, None)
