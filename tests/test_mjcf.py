@@ -136,7 +136,7 @@ def test_tree_is_the_default_and_mjx_the_fallback():
     """dynamics=None picks the tree; a model with gravity compensation (which the tree does not
     compute) falls back to MJX with a note, and dynamics='tree' refuses it, naming the reason."""
     assert MjcfSystem.from_xml(ARM).dynamics == "tree"
-    floating = _xml(f'<body gravcomp="1"><joint name="a"/>{LINK}</body>')
+    floating = _xml(f'<body gravcomp="1"><joint name="a"/>{LINK}</body>', MOTOR_A)
     s = MjcfSystem.from_xml_string(floating)
     assert s.dynamics == "mjx" and "gravity compensation" in s.describe()
     with pytest.raises(ConfigError, match="dynamics='tree' cannot compute this model.*gravcomp"):
@@ -202,6 +202,8 @@ def _xml(body: str, extra: str = "", option: str = "") -> str:
 
 
 LINK = '<geom type="capsule" fromto="0 0 0 0.3 0 0" size="0.02" mass="1" contype="0" conaffinity="0"/>'
+#: a motor on joint "a" (a model without any <actuator> is refused unless actuation="all")
+MOTOR_A = '<actuator><motor joint="a"/></actuator>'
 
 
 @pytest.mark.parametrize("xml, options, match", [
@@ -220,22 +222,24 @@ LINK = '<geom type="capsule" fromto="0 0 0 0.3 0 0" size="0.02" mass="1" contype
     (_xml(f'<body><joint name="a"/>{LINK}<body pos="0.3 0 0"><joint name="passive"/>{LINK}</body></body>',
           '<actuator><motor joint="a"/><motor joint="passive"/></actuator>'), {"joints": ["a"]},
      "joint 'passive' moves with the chosen joints"),
-    (_xml(f'<body><joint name="a" range="0.5 1" limited="true"/>{LINK}</body>'), {},
+    (_xml(f'<body><joint name="a" range="0.5 1" limited="true"/>{LINK}</body>', MOTOR_A), {},
      "joint 'a' starts at 0, outside or on its range \\[0.5, 1\\]"),
-    (_xml(f'<body><joint name="a" range="-1 1" limited="true"/>{LINK}</body>'), {"limits": "refuse"},
+    (_xml(f'<body><joint name="a" range="-1 1" limited="true"/>{LINK}</body>', MOTOR_A), {"limits": "refuse"},
      "joint 'a' is limited to \\[-1, 1\\]"),
-    (_xml(f'<body><joint name="a" frictionloss="0.5"/>{LINK}</body>'), {},
+    (_xml(f'<body><joint name="a" frictionloss="0.5"/>{LINK}</body>', MOTOR_A), {},
      "joint\\(s\\) a \\(0.5\\) have dry friction.*frictionloss='ignore'"),
     (_xml(f'<body name="b1"><joint name="a"/>{LINK}</body><body name="b2" pos="0 1 0"><joint name="c"/>{LINK}</body>',
           '<equality><connect name="tie" body1="b1" body2="b2" anchor="0 0 0"/></equality>'), {},
      "equality constraint 'tie' \\(mjEQ_CONNECT\\) is active"),
     (_xml('<body name="link"><joint name="a" axis="0 1 0"/>'
           '<geom name="rod" type="capsule" fromto="0 0 0 0 0 -0.5" size="0.02" mass="1"/></body>'
-          '<geom name="floor" type="plane" pos="0 0 -0.4" size="1 1 0.1"/>'), {},
+          '<geom name="floor" type="plane" pos="0 0 -0.4" size="1 1 0.1"/>', MOTOR_A), {},
      "contacts could act: geom 'floor' \\(body 'world'\\) and geom 'rod' \\(body 'link'\\).*contacts='disable'"),
     (_xml(f'<body><joint name="a"/>{LINK}</body>'), {"contacts": "maybe"}, "contacts must be one of refuse, disable"),
+    (_xml(f'<body><joint name="a"/>{LINK}<body pos="0.3 0 0"><joint name="b"/>{LINK}</body></body>'), {},
+     "the model has no <actuator>, so no joint is driven.*actuation = \"all\" in the study file's \\[system\\]"),
 ], ids=["free", "ball", "unknown-joint", "unactuated", "underactuated-one-step", "unchosen-in-chain",
-        "limit-at-start", "limits-refuse", "frictionloss", "equality", "contacts", "bad-option"])
+        "limit-at-start", "limits-refuse", "frictionloss", "equality", "contacts", "bad-option", "no-actuator"])
 def test_refusals_name_the_element(xml, options, match):
     with pytest.raises(ConfigError, match=match):
         MjcfSystem.from_xml_string(xml, **options)
@@ -247,15 +251,16 @@ def test_contact_filter_agrees_with_mujoco_and_can_be_disabled():
     arm = ('<body name="link"><joint name="a" axis="0 1 0"/>'
            '<geom name="rod" type="capsule" fromto="0 0 0 0 0 -0.5" size="0.02" mass="1"/></body>'
            '<geom name="floor" type="plane" pos="0 0 -0.4" size="1 1 0.1"/>')
-    m = mujoco.MjModel.from_xml_string(_xml(arm))
+    m = mujoco.MjModel.from_xml_string(_xml(arm, MOTOR_A))
     d = mujoco.MjData(m)
     mujoco.mj_forward(m, d)
     touching = {tuple(sorted((m.geom(c.geom1).name, m.geom(c.geom2).name))) for c in d.contact[: d.ncon]}
     assert touching == {("floor", "rod")}
-    s = MjcfSystem.from_xml_string(_xml(arm), contacts="disable")
+    s = MjcfSystem.from_xml_string(_xml(arm, MOTOR_A), contacts="disable")
     assert "contacts disabled" in s.describe() and "'floor'" in s.describe()
     excluded = _xml(arm.replace('<geom name="floor"', '<body name="base"><geom name="floor"').replace(
-        'size="1 1 0.1"/>', 'size="1 1 0.1"/></body>'), '<contact><exclude body1="base" body2="link"/></contact>')
+        'size="1 1 0.1"/>', 'size="1 1 0.1"/></body>'),
+        '<contact><exclude body1="base" body2="link"/></contact>' + MOTOR_A)
     MjcfSystem.from_xml_string(excluded)  # the only pair is excluded: loads
 
 

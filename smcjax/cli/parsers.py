@@ -379,6 +379,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 __all__ = ["ACTUAL_HELP", "ANTI_WINDUP_NAMES", "CONTROLLER_NAMES", "DISTRIBUTION_NAMES", "LOSS_TERM_NAMES",
-           "NEGATIVE_VALUE", "Lazy", "PAPER_SYSTEMS", "Parser", "SAMPLE_RATE_DRAWS", "SAMPLE_RATE_FACTOR", "SAMPLE_RATE_RTOL", "SOLVER_NAMES",
+           "NEGATIVE_VALUE", "Lazy", "PAPER_SYSTEMS", "Parser",
+           "SAMPLE_RATE_DRAWS", "SAMPLE_RATE_FACTOR", "SAMPLE_RATE_RTOL", "SOLVER_NAMES",
            "SUBCOMMANDS", "SYSTEM_HELP", "VELOCITY_NAMES", "WORST_CASE_METRIC_NAMES",
            "add_implementation_options", "add_problem_options", "add_sample_rate", "build_parser"]

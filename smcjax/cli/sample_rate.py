@@ -13,7 +13,7 @@ import jax.numpy as jnp
 from smcjax._io import write_json
 from smcjax.batch import example_builder
 from smcjax.cli.implementation_options import implementation_from_args, sub_step
-from smcjax.cli.options import parse_key_values, resolve_run_settings
+from smcjax.cli.options import check_output_dir, parse_key_values, resolve_run_settings
 from smcjax.cli.parsers import SAMPLE_RATE_DRAWS
 from smcjax.errors import ConfigError
 from smcjax.plots.sample_rate import sample_rate_figure
@@ -35,8 +35,9 @@ def _draws(args, ex):
 
 def sample_rate_command(args) -> int:
     """``smcjax sample-rate``: exit status 0 (1 when no tried period passes for every draw)."""
-    if args.out is not None and os.path.exists(args.out) and not os.path.isdir(args.out):
-        raise ConfigError(f"--out {args.out!r} is a file, not a folder")
+    check_output_dir(args.out, "--out")  # a write probe, before any compute
+    if args.draws is not None and args.draws < 1:
+        raise ConfigError(f"--draws must be >= 1, got {args.draws}")
     start = args.sample_period if args.sample_period is not None else DEFAULT_START
     args.sample_period = start
     implementation = implementation_from_args(args)

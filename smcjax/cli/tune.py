@@ -26,7 +26,8 @@ def parse_loss_option(items: Sequence[str] | None) -> dict[str, float]:
             if key not in LOSS_TERMS:
                 raise ConfigError(f"--loss: unknown term {key!r}; choose from {', '.join(LOSS_TERMS)}")
             if key in out:  # the repeated-key rule of --gain/--actual/--spread
-                raise ConfigError(f"--loss {key} is given twice ({key}={out[key]:g} and {part.strip()!r}); give it once")
+                raise ConfigError(f"--loss {key} is given twice ({key}={out[key]:g} and {part.strip()!r}); "
+                                  "give it once")
             try:
                 weight = float(val) if sep else 1.0
             except ValueError:

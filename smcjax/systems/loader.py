@@ -43,6 +43,17 @@ from smcjax.model.fecm import constraint_force
 from smcjax.model.problem import CHECK_COMPILER_OPTIONS, TrackingProblem
 from smcjax.systems.mjcf import HINGE, MjcfSystem
 from smcjax.systems.registry import PAPER_EXAMPLES, PaperExample, get_example
+from smcjax.systems.study_schema import (
+    IMPLEMENTATION_KEYS,
+    SIMULATION_KEYS,
+    STUDY_KEYS,
+    SYSTEM_KEYS,
+    TASK_KEYS,
+    TASK_KINDS,
+    check_corners,
+    check_physical,
+    check_study,
+)
 from smcjax.systems.task_space import (
     Circle,
     FixedPoint,
@@ -173,16 +184,29 @@ def example_from_module(spec: str) -> PaperExample:
         obj: Any = importlib.import_module(module_name)
     except ImportError as err:
         raise ConfigError(f"SYSTEM {spec}: cannot import {module_name!r} ({err})") from None
+    except Exception as err:  # noqa: BLE001 - a user's module (a SyntaxError, an error at import): say which
+        raise ConfigError(f"SYSTEM {spec}: importing {module_name!r} failed ({_describe_error(err)})") from None
     for part in attribute.split("."):
         if not hasattr(obj, part):
             raise ConfigError(f"SYSTEM {spec}: {module_name} has no attribute {attribute!r}")
         obj = getattr(obj, part)
     if callable(obj) and not isinstance(obj, PaperExample):
-        obj = obj()
+        try:
+            obj = obj()
+        except ConfigError as err:
+            raise ConfigError(f"SYSTEM {spec}: {err}") from None
+        except Exception as err:  # noqa: BLE001 - a user's function: it must take no arguments and return an example
+            raise ConfigError(f"SYSTEM {spec}: calling {attribute}() failed ({_describe_error(err)}); it must take "
+                              f"no arguments and return a smcjax.systems.PaperExample") from None
     obj = check_example(obj, spec)
     if isinstance(obj, SystemExample) and not obj.source:
         obj = dataclasses.replace(obj, source=spec)
     return obj
+
+
+def _describe_error(err: BaseException) -> str:
+    """``SyntaxError: invalid syntax (mod.py, line 3)``: the type and message of a user's error, one line."""
+    return f"{type(err).__name__}: {err}".splitlines()[0]
 
 
 def check_example(obj, spec: str = "SYSTEM") -> PaperExample:
@@ -256,11 +280,8 @@ def expand_patterns(values: Mapping[str, float] | None, names: Sequence[str], wh
 # MJCF examples
 # ----------------------------------------------------------------------------------------------
 
-_SYSTEM_KEYS = ("joints", "lock", "actuation", "contacts", "limits", "frictionloss", "keyframe", "dynamics")
-_TASK_KEYS = ("point", "kind", "radius", "period", "plane", "center", "axes", "orientation", "alpha",
-              "beta", "kinematics", "reference", "target", "joints", "amplitude", "phase", "times", "waypoints")
-#: the [task] kinds
-TASK_KINDS = ("circle", "hold", "function", "joints")
+_SYSTEM_KEYS = tuple(k for k in SYSTEM_KEYS if k != "mjcf")
+_TASK_KEYS = TASK_KEYS
 #: [task] keys of the task-space kinds and of kind = "joints"
 _POINT_ONLY = ("point", "radius", "plane", "center", "axes", "orientation", "kinematics", "target")
 _JOINTS_ONLY = ("joints", "amplitude", "phase", "times", "waypoints")
@@ -273,7 +294,8 @@ def mjcf_example(path: str, *, name: str | None = None, system_options: Mapping[
                  spread: Mapping[str, float] | None = None, controller: str = "matrix-smc",
                  gains: Mapping[str, Mapping[str, float]] | None = None,
                  t1: float = 2.0, dt: float | None = None, rtol: float | None = 1e-6,
-                 atol: float | None = 1e-9, description: str = "", source: str | None = None) -> SystemExample:
+                 atol: float | None = 1e-9, description: str = "", source: str | None = None,
+                 label: str | None = None) -> SystemExample:
     """An MJCF robot as an example (what ``smcjax run arm.xml`` simulates).
 
     * ``system_options``: :meth:`MjcfSystem.from_model`'s options (joints, lock, actuation,
@@ -286,7 +308,10 @@ def mjcf_example(path: str, *, name: str | None = None, system_options: Mapping[
       (applied before ``actual``).  Default actual system (neither given): every mass +20 %;
       default spread: ±20 % on masses and damping.
     * ``gains``: per controller; matrix-smc's defaults come from :func:`matrix_smc_gains`.
-    * ``source``: the SYSTEM spec that reproduces the example (default: the MJCF path).
+    * ``source``: the SYSTEM spec that reproduces the example (default: the MJCF path); ``label``: how
+      messages name where the values came from (a study file: ``study file PATH``; default: the MJCF path).
+    * Physical checks: masses > 0, damping and armature >= 0 at the nominal and actual values and at
+      both ends of every spread (:mod:`smcjax.systems.study_schema`), so M stays positive definite.
     * Stepping: adaptive (``rtol`` 1e-6, ``atol`` 1e-9) by default; ``smcjax sweep``'s auto engine is
       then the adaptive kernel with :func:`smcjax.batch.adaptive.choose_method`'s method (``smcjax
       describe`` says which).
@@ -307,18 +332,26 @@ def mjcf_example(path: str, *, name: str | None = None, system_options: Mapping[
     if isinstance(task, Constraint):
         constraint, task_info = task, {"kind": "constraint", "constraint": type(task).__name__}
     else:
-        constraint, task_info = task_and_summary(base, task, q0_)
+        try:
+            constraint, task_info = task_and_summary(base, task, q0_)
+        except ConfigError as err:  # "[task] radius: ..." -> "study file PATH [task] radius: ..."
+            raise (ConfigError(f"{label or path} {err}") if str(err).startswith("[task]") else err) from None
         if qd0 is None and "start_velocity" in task_info:  # a joint reference: start on it, velocity too
             qd0_ = qd0_.at[np.asarray([base.joint_names.index(n) for n in task_info["joints"]])].set(
                 jnp.asarray(task_info["start_velocity"]))
     names = base.parameter_names
-    nom = {**base.parameters(), **expand_patterns(nominal, names, "nominal")}
+    label = label or path
+    nom = {**base.parameters(), **expand_patterns(nominal, names, f"{label} [nominal]")}
     if actual is None and actual_factor is None:
         act = {**nom, **{k: v * (1 + DEFAULT_MASS_ERROR) for k, v in nom.items() if k.startswith("mass:")}}
     else:
-        factors = expand_patterns(actual_factor, names, "actual_factor")
-        act = {**{k: v * factors.get(k, 1.0) for k, v in nom.items()}, **expand_patterns(actual, names, "actual")}
-    spread_ = expand_patterns(DEFAULT_MJCF_SPREAD if spread is None else spread, names, "spread")
+        factors = expand_patterns(actual_factor, names, f"{label} [actual_factor]")
+        act = {**{k: v * factors.get(k, 1.0) for k, v in nom.items()},
+               **expand_patterns(actual, names, f"{label} [actual]")}
+    spread_ = expand_patterns(DEFAULT_MJCF_SPREAD if spread is None else spread, names, f"{label} [spread]")
+    check_physical(label, "nominal", nom)
+    check_physical(label, "actual", act)
+    check_corners(label, nom, spread_)
 
     q0_np, qd0_np = np.asarray(q0_), np.asarray(qd0_)
 
@@ -566,7 +599,11 @@ def _import_attribute(spec: str):
         for part in attribute.split("."):
             obj = getattr(obj, part)
     except (ImportError, AttributeError) as err:
-        raise ConfigError(f"{spec}: cannot import it ({err})") from None
+        raise ConfigError(f"[task] reference {spec}: cannot import it ({err})") from None
+    except Exception as err:  # noqa: BLE001 - a user's module (a SyntaxError, an error at import): say which
+        raise ConfigError(f"[task] reference {spec}: importing it failed ({_describe_error(err)})") from None
+    if not callable(obj):
+        raise ConfigError(f"[task] reference {spec}: is a {type(obj).__name__}, not a function of t")
     return obj
 
 
@@ -722,13 +759,11 @@ def _design_data_jit(build, nominal, corners, t1, samples, substeps):
 # study files (TOML)
 # ----------------------------------------------------------------------------------------------
 
-_STUDY_KEYS = ("name", "description", "system", "initial", "task", "nominal", "actual", "actual_factor",
-               "spread", "controller", "simulation", "implementation")
+_STUDY_KEYS = STUDY_KEYS
 #: keys of a study file's ``[implementation]`` table (the CLI's --sample-period ... options, and the
 #: :class:`~smcjax.closedloop.implementation.Implementation` arguments)
-_IMPLEMENTATION_KEYS = ("sample_period", "delay", "noise", "seed", "velocity", "quantization", "force_limit",
-                        "rate_limit", "anti_windup")
-_SIMULATION_KEYS = ("t1", "dt", "rtol", "atol")
+_IMPLEMENTATION_KEYS = IMPLEMENTATION_KEYS
+_SIMULATION_KEYS = SIMULATION_KEYS
 
 
 def load_study(path: str) -> SystemExample:
@@ -768,14 +803,12 @@ def load_study(path: str) -> SystemExample:
     try:
         with open(path, "rb") as f:
             data = tomllib.load(f)
-    except (OSError, tomllib.TOMLDecodeError) as err:
-        raise ConfigError(f"study file {path}: cannot read it ({err})") from None
+    except (OSError, tomllib.TOMLDecodeError, UnicodeDecodeError, ValueError) as err:
+        raise ConfigError(f"study file {path}: cannot read it as TOML ({err})") from None
     label = f"study file {path}"
-    _check_keys(label, data, _STUDY_KEYS)
+    check_study(path, data)  # types, ranges and keys of every table, before the model is loaded
     system = dict(_table(label, data, "system"))
     mjcf = system.pop("mjcf", None)
-    if not isinstance(mjcf, str):
-        raise ConfigError(f"{label}: [system] needs mjcf = \"path/to/model.xml\"")
     mjcf_path = study_mjcf_path(path, mjcf)
     initial = _table(label, data, "initial")
     _check_keys(f"{label} [initial]", initial, ("q0", "qd0"))
@@ -792,7 +825,7 @@ def load_study(path: str) -> SystemExample:
         spread=data.get("spread"),
         controller=controller.get("default", "matrix-smc"), gains=controller.get("gains"),
         t1=float(simulation.get("t1", 2.0)), description=str(data.get("description", "")),
-        source=os.path.abspath(path), **stepping)
+        source=os.path.abspath(path), label=label, **stepping)
     return example if implementation is None else dataclasses.replace(example, implementation=implementation)
 
 

@@ -49,12 +49,16 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array
 
+from smcjax._validation import require
 from smcjax.errors import ConfigError
 from smcjax.model.mechanics import MechanicalSystem
 from smcjax.systems import rigid_body
 
 #: the uncertain-parameter kinds, in the order :meth:`MjcfSystem.parameter_names` lists them
 PARAMETER_KINDS: tuple[str, ...] = ("mass", "damping", "armature", "gravity")
+#: kind -> (bound, allowed): a mass must be > 0 (its inertia is scaled with it), damping and armature >= 0
+PHYSICAL_LOWER: dict[str, tuple[float, str]] = {"mass": (0.0, "> 0 (kg)"), "damping": (0.0, ">= 0"),
+                                                "armature": (0.0, ">= 0")}
 #: what to do with contacts, joint limits and dry friction, and which joints get a force
 CONTACT_OPTIONS = ("refuse", "disable")
 LIMIT_OPTIONS = ("check", "refuse", "ignore")
@@ -201,9 +205,9 @@ class MjcfSystem(MechanicalSystem):
         * ``lock``: joints held at their reference position (welded: their constraint force
           never enters the equations of the chosen joints).
         * ``actuation``: ``"model"`` — a joint is driven when a joint actuator of the model acts
-          on it (a model without actuators: every joint); ``"all"`` — every joint has an ideal
-          joint motor.  A chosen joint that is not driven is refused: Eq. (15)'s force M u acts
-          on every coordinate (a fully actuated system).
+          on it (a model without any ``<actuator>`` is refused, as one with undriven chosen joints);
+          ``"all"`` — every joint has an ideal joint motor.  A chosen joint that is not driven is
+          refused: Eq. (15)'s force M u acts on every coordinate (a fully actuated system).
         * ``contacts``: ``"refuse"`` (default) refuses a model in which two geoms moved by the
           chosen joints could touch (contype/conaffinity, explicit pairs); ``"disable"`` turns
           contacts off: bodies then pass through each other and the floor, so results hold only
@@ -370,6 +374,11 @@ class MjcfSystem(MechanicalSystem):
             self.body_mass, self.body_inertia, self.dof_damping, self.dof_armature, self.gravity)
         for name, value in values.items():
             kind, i = table[name]
+            if kind in PHYSICAL_LOWER:  # concrete values only (draws inside vmap are traced)
+                low, allowed = PHYSICAL_LOWER[kind]
+                strict = kind == "mass"
+                require(self.source, name, value, lambda v, low=low, strict=strict: v > low if strict else v >= low,
+                        allowed)
             v = jnp.asarray(value, dtype=mass.dtype)
             if kind == "mass":
                 mass = mass.at[i].set(v)
@@ -442,7 +451,7 @@ class MjcfSystem(MechanicalSystem):
                 actuators.append({"name": _mj_name(mj, "actuator", a), "gear": gear, "ctrlrange": ctrl,
                                   "forcerange": force})
             if not actuators:
-                total = None  # an ideal motor (actuation "all", or a model without actuators)
+                total = None  # an ideal motor (actuation "all")
             if total is not None and getattr(mj, "jnt_actfrclimited", None) is not None and mj.jnt_actfrclimited[j]:
                 total = min(total, float(np.max(np.abs(mj.jnt_actfrcrange[j]))))
             out.append({"name": name, "type": "hinge" if hinge else "slide", "unit": "rad" if hinge else "m",
@@ -693,9 +702,13 @@ class _ModelInfo:
     def choose_joints(self, joints, lock, actuation) -> list[int]:
         """The chosen joints (ids, in order), after the actuation and locking rules."""
         mj = self.mj
-        actuated = set(range(mj.njnt)) if actuation == "all" or mj.nu == 0 else self._actuated()
-        if mj.nu == 0 and actuation == "model":
-            self.notes.append("the model has no actuators: every chosen joint is taken as driven by an ideal motor")
+        if mj.nu == 0 and actuation == "model":  # as a model with some unactuated joints: refused, not assumed
+            raise ConfigError(
+                f"{self.label}: the model has no <actuator>, so no joint is driven, and smcjax's controller force "
+                f"M u (Eq. (15)) acts on every coordinate.  To give every joint an ideal motor, set "
+                f'actuation = "all" in the study file\'s [system] table (Python: actuation="all"), or add joint '
+                f"actuators (<motor joint=...>) to the model")
+        actuated = set(range(mj.njnt)) if actuation == "all" else self._actuated()
         locked = [self._joint_id(name) for name in lock]
         if joints is None:
             chosen = [j for j in range(mj.njnt) if j in actuated and j not in locked]

@@ -272,6 +272,7 @@ def compute_trajectories_dask(setup: SweepSetup, store: SweepStore, client, *,
     return data
 
 
-__all__ = ["DEFAULT_RETRIES", "EXTRA", "TASK_PREFIX", "WorkerSpec", "check_scheduler", "check_workers", "compute_trajectories_dask",
+__all__ = ["DEFAULT_RETRIES", "EXTRA", "TASK_PREFIX", "WorkerSpec", "check_scheduler", "check_workers",
+           "compute_trajectories_dask",
            "dask_client", "evaluate_chunks_dask", "import_distributed", "run_chunk_task", "run_trajectories_task",
            "worker_cpu_devices", "worker_setup"]
