@@ -40,6 +40,8 @@ import contextlib
 import dataclasses
 import io
 import os
+import re
+import sys
 from collections.abc import Mapping, Sequence
 from typing import Any
 
@@ -72,19 +74,28 @@ INSTALL_HINT = "MJCF systems need MuJoCo MJX: pip install 'smcjax[mjx]' (mujoco 
 
 
 _MUJOCO: list = []  # the imported (mujoco, mjx), once
+#: the lines MJX's optional-Warp probe prints at import (dropped by :func:`import_mujoco`)
+WARP_PROBE = re.compile(r"^Failed to import (warp|mujoco_warp)\b")
 
 
 def import_mujoco():
     """``(mujoco, mujoco.mjx)``, or a :class:`ConfigError` saying how to install them."""
     if _MUJOCO:
         return _MUJOCO[0]
+    printed = io.StringIO()
     try:
-        # reason: optional heavy dependency (the [mjx] extra); its Warp probe prints to stdout
-        with contextlib.redirect_stdout(io.StringIO()):
+        # reason: optional heavy dependency (the [mjx] extra); its Warp probe prints 'Failed to import warp: ...'
+        # and 'Failed to import mujoco_warp: ...' (mujoco/mjx/warp/__init__.py) when Warp is not installed,
+        # which smcjax never uses: those lines are dropped, anything else printed is passed on to stderr
+        with contextlib.redirect_stdout(printed), contextlib.redirect_stderr(printed):
             import mujoco  # reason: optional heavy dependency (the [mjx] extra)
             from mujoco import mjx  # reason: optional heavy dependency (the [mjx] extra)
     except ImportError as err:
         raise ConfigError(f"{INSTALL_HINT} ({err})") from None
+    finally:
+        rest = [line for line in printed.getvalue().splitlines() if line.strip() and not WARP_PROBE.match(line)]
+        if rest:
+            print(*rest, sep=chr(10), file=sys.stderr)
     _MUJOCO.append((mujoco, mjx))
     return mujoco, mjx
 
