@@ -1,7 +1,8 @@
 """`smcjax run`: the JSON contract, the printed summary and errors for unknown names."""
 
+import builtins
+import errno
 import json
-import os
 import subprocess
 import sys
 
@@ -146,9 +147,16 @@ def test_json_path_is_checked_before_the_run(tmp_path, capsys, monkeypatch):
     assert "is a file, not a folder" in _exit2([*run, str(afile / "sub" / "o.json")], capsys)
     locked = tmp_path / "locked"
     locked.mkdir()
-    real_access = os.access
-    monkeypatch.setattr(os, "access", lambda p, mode: False if str(p) == str(locked) else real_access(p, mode))
-    assert "is not writable" in _exit2([*run, str(locked / "o.json")], capsys)
+    real_open = builtins.open
+
+    def refusing_open(path, *args, **kwargs):  # a folder the process cannot write into (os.access is not asked:
+        if str(path).startswith(str(locked)):  # it says yes to root everywhere); the write probe finds out
+            raise PermissionError(errno.EACCES, "Permission denied", str(path))
+        return real_open(path, *args, **kwargs)
+
+    with monkeypatch.context() as m:
+        m.setattr(builtins, "open", refusing_open)
+        assert "cannot create the file (Permission denied)" in _exit2([*run, str(locked / "o.json")], capsys)
     assert sorted(p.name for p in tmp_path.iterdir()) == ["a.txt", "locked"]  # nothing left behind
     with pytest.raises(ConfigError, match="--out .*is an existing file"):
         check_output_dir(str(afile), "--out")

@@ -137,7 +137,7 @@ ARM_XML = 'mjcf = "smcjax:systems/models/two_link_arm.xml"\n'
 @pytest.mark.parametrize("body, match", [
     ('[system]\nmjcf = "arm.xml"\n[bogus]\n', "unknown key\\(s\\) bogus; allowed: name, description"),
     ('[system]\n', "\\[system\\] needs mjcf"),
-    ('[system]\n' + ARM_XML + 'colour = "red"\n', "unknown system option\\(s\\) colour"),
+    ('[system]\n' + ARM_XML + 'colour = "red"\n', "\\[system\\]: unknown key\\(s\\) colour"),
     ('[system]\n' + ARM_XML + '[task]\nradius = 0.1\nshape = "square"\n',
      "\\[task\\]: unknown key\\(s\\) shape"),
     ('[system]\n' + ARM_XML + '[simulation]\nrtol = 1e-6\n',
