@@ -300,9 +300,12 @@ def test_heldout_initial_row_is_the_training_start(monkeypatch, tmp_path):
 @pytest.mark.slow
 def test_tune_with_zero_steps_returns_the_initial_gains(tmp_path):
     from smcjax.studies.tune import tune
+    from smcjax.systems import get_example
 
+    paper = get_example("spherical-pendulum").gains["diag-smc"]
     res = tune("spherical-pendulum", "diag-smc", draws=1, steps=0, t1=0.01, dt=1e-4, log=None)
-    assert res.gains == res.initial_gains and res.settings["moved_initial_gains"] == {"eta": [0.0, 1e-3]}
+    assert res.gains == res.initial_gains == {**paper, "eta": res.initial_gains["eta"]}  # bitwise, but eta
+    assert res.settings["moved_initial_gains"] == {"eta": [0.0, pytest.approx(1e-3)]}
 
 
 # ---------------------------------------------------------------- item 5: merge of a corrupt shard record

@@ -708,6 +708,9 @@ def tune(
                                 inputs=sum(int(np.size(v)) for v in theta.values()), implementation=implementation)
     start_gains = {k: _to_py(v) for k, v in param.gains(theta).items()}
     moved = _moved_gains(init, start_gains, tuned)
+    # the start is the given gains exactly (log/exp round trips differ in the last bits), except where moved
+    start_gains = {k: (_to_py(init[k]) if k in init and k not in moved and np.shape(init[k]) == np.shape(v) else v)
+                   for k, v in start_gains.items()}
     if moved and log is not None:
         log("note: tune starts from " + ", ".join(f"{k} = {new:g} instead of the given {old:g}" for k, (old, new)
                                                  in moved.items())
@@ -728,7 +731,8 @@ def tune(
     history, best, step_times = _optimise(compiled, theta, draw_params, opt, steps, param, callback, adversary)
     return TuningResult(
         controller=name, tuned=tuned, initial_gains=start_gains,
-        gains={k: _to_py(v) for k, v in param.gains(best).items()}, history=history, scales=scales,
+        gains=dict(start_gains) if best is theta else {k: _to_py(v) for k, v in param.gains(best).items()},
+        history=history, scales=scales,
         seconds_per_step=float(np.median(step_times[1:] if len(step_times) > 1 else step_times)),
         compile_seconds=compile_s,
         peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
