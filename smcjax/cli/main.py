@@ -91,8 +91,10 @@ def what_was_kept(args, argv: Sequence[str]) -> str:
         again += ["--out", out]
     if getattr(args, "shard", None) is None and "--resume" not in again:
         again.append("--resume")  # a --shard process always continues the chunks of its shard
-    return (f"the chunks already written in {out} are kept (each one complete and checksummed); continue with: "
-            f"smcjax {shlex.join(again)}")
+    return (
+        f"the chunks already written in {out} are kept (each one complete and checksummed); continue with: "
+        f"smcjax {shlex.join(again)}"
+    )
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -119,8 +121,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         if full is None:
             raise
         where = f" writing {full.filename}" if full.filename else ""
-        print(f"smcjax {args.command}: error: no space left on the device{where} ({full.strerror}); "
-              f"{what_was_kept(args, argv)} once there is room", file=sys.stderr)
+        print(
+            f"smcjax {args.command}: error: no space left on the device{where} ({full.strerror}); "
+            f"{what_was_kept(args, argv)} once there is room",
+            file=sys.stderr,
+        )
         return EXIT_FAILED
 
 

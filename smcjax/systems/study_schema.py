@@ -31,17 +31,66 @@ from smcjax.systems.mjcf import (
 )
 
 #: the top-level keys and tables of a study file
-STUDY_KEYS = ("name", "description", "system", "initial", "task", "nominal", "actual", "actual_factor",
-              "spread", "controller", "simulation", "implementation")
+STUDY_KEYS = (
+    "name",
+    "description",
+    "system",
+    "initial",
+    "task",
+    "nominal",
+    "actual",
+    "actual_factor",
+    "spread",
+    "controller",
+    "simulation",
+    "implementation",
+)
 #: the tables among :data:`STUDY_KEYS`
-STUDY_TABLES = ("system", "initial", "task", "nominal", "actual", "actual_factor", "spread", "controller",
-                "simulation", "implementation")
+STUDY_TABLES = (
+    "system",
+    "initial",
+    "task",
+    "nominal",
+    "actual",
+    "actual_factor",
+    "spread",
+    "controller",
+    "simulation",
+    "implementation",
+)
 SYSTEM_KEYS = ("mjcf", "joints", "lock", "actuation", "contacts", "limits", "frictionloss", "keyframe", "dynamics")
 SIMULATION_KEYS = ("t1", "dt", "rtol", "atol")
-IMPLEMENTATION_KEYS = ("sample_period", "delay", "noise", "seed", "velocity", "quantization", "force_limit",
-                       "rate_limit", "anti_windup")
-TASK_KEYS = ("point", "kind", "radius", "period", "plane", "center", "axes", "orientation", "alpha",
-             "beta", "kinematics", "reference", "target", "joints", "amplitude", "phase", "times", "waypoints")
+IMPLEMENTATION_KEYS = (
+    "sample_period",
+    "delay",
+    "noise",
+    "seed",
+    "velocity",
+    "quantization",
+    "force_limit",
+    "rate_limit",
+    "anti_windup",
+)
+TASK_KEYS = (
+    "point",
+    "kind",
+    "radius",
+    "period",
+    "plane",
+    "center",
+    "axes",
+    "orientation",
+    "alpha",
+    "beta",
+    "kinematics",
+    "reference",
+    "target",
+    "joints",
+    "amplitude",
+    "phase",
+    "times",
+    "waypoints",
+)
 TASK_KINDS = ("circle", "hold", "function", "joints")
 #: the parameter kinds by name prefix (mass:BODY, damping:JOINT, armature:JOINT, gravity) and what is allowed
 PHYSICAL_RANGES: dict[str, tuple[Callable[[float], bool], str]] = {
@@ -84,12 +133,14 @@ def _key(key: str) -> str:
 
 
 def _got(value) -> str:
-    return f"got {value!r}" + ("" if is_number(value) or isinstance(value, (list, dict)) else
-                              f" ({type(value).__name__})")
+    return f"got {value!r}" + (
+        "" if is_number(value) or isinstance(value, (list, dict)) else f" ({type(value).__name__})"
+    )
 
 
-def number(where: _Where, key: str, value, *, low: float | None = None, strict: bool = True,
-           high: float | None = None) -> float:
+def number(
+    where: _Where, key: str, value, *, low: float | None = None, strict: bool = True, high: float | None = None
+) -> float:
     """A finite number in the range (``low <`` or ``low <=``, ``< high``), else a ConfigError naming the key."""
     bound = "" if low is None else (f" > {low:g}" if strict else f" >= {low:g}")
     bound += "" if high is None else f" and < {high:g}"
@@ -100,8 +151,16 @@ def number(where: _Where, key: str, value, *, low: float | None = None, strict: 
     return float(value)
 
 
-def numbers(where: _Where, key: str, value, *, low: float | None = None, strict: bool = True,
-            scalar: bool = True, length: int | None = None) -> None:
+def numbers(
+    where: _Where,
+    key: str,
+    value,
+    *,
+    low: float | None = None,
+    strict: bool = True,
+    scalar: bool = True,
+    length: int | None = None,
+) -> None:
     """A number (if ``scalar``) or a list of numbers, each as :func:`number`."""
     if scalar and is_number(value):
         number(where, key, value, low=low, strict=strict)
@@ -168,18 +227,26 @@ def check_study(path: str, data: Mapping[str, Any]) -> None:
 def _system(where: _Where, table: Mapping) -> None:
     known_keys(where, table, SYSTEM_KEYS)
     if not isinstance(table.get("mjcf"), str) or not table["mjcf"].strip():
-        raise ConfigError(f'{where} needs mjcf = "path/to/model.xml" (relative to the study file, or '
-                          f'"package:path/model.xml"); mjcf {_got(table.get("mjcf"))}')
-    for key, allowed in (("actuation", ACTUATION_OPTIONS), ("contacts", CONTACT_OPTIONS), ("limits", LIMIT_OPTIONS),
-                         ("frictionloss", FRICTIONLOSS_OPTIONS), ("dynamics", DYNAMICS_OPTIONS)):
+        raise ConfigError(
+            f'{where} needs mjcf = "path/to/model.xml" (relative to the study file, or '
+            f'"package:path/model.xml"); mjcf {_got(table.get("mjcf"))}'
+        )
+    for key, allowed in (
+        ("actuation", ACTUATION_OPTIONS),
+        ("contacts", CONTACT_OPTIONS),
+        ("limits", LIMIT_OPTIONS),
+        ("frictionloss", FRICTIONLOSS_OPTIONS),
+        ("dynamics", DYNAMICS_OPTIONS),
+    ):
         if key in table:
             choice(where, key, table[key], allowed)
     for key in ("joints", "lock"):
         if key in table:
             names(where, key, table[key])
     keyframe = table.get("keyframe")
-    if keyframe is not None and not (isinstance(keyframe, str) or (is_number(keyframe) and int(keyframe) == keyframe
-                                                                   and keyframe >= 0)):
+    if keyframe is not None and not (
+        isinstance(keyframe, str) or (is_number(keyframe) and int(keyframe) == keyframe and keyframe >= 0)
+    ):
         raise where.error("keyframe", f"must be a keyframe name or an index >= 0, {_got(keyframe)}")
 
 
@@ -315,10 +382,25 @@ def check_corners(label: str, nominal: Mapping[str, float], spread: Mapping[str,
         ok, allowed = PHYSICAL_RANGES.get(parameter_kind(key), (lambda v: True, "a finite number"))
         for end, value in (("lower", nominal[key] * (1 - f)), ("upper", nominal[key] * (1 + f))):
             if not ok(value):
-                raise ConfigError(f"{label} [spread] {_key(key)} = {f:g}: the box's {end} end {key} = {value:g} "
-                                  f"(nominal {nominal[key]:g}) is not {allowed}")
+                raise ConfigError(
+                    f"{label} [spread] {_key(key)} = {f:g}: the box's {end} end {key} = {value:g} "
+                    f"(nominal {nominal[key]:g}) is not {allowed}"
+                )
 
 
-__all__ = ["IMPLEMENTATION_KEYS", "PHYSICAL_RANGES", "SIMULATION_KEYS", "SPREAD_RANGE", "STUDY_KEYS", "STUDY_TABLES",
-           "SYSTEM_KEYS", "TASK_KEYS", "TASK_KINDS", "check_corners", "check_physical", "check_study", "is_number",
-           "parameter_kind"]
+__all__ = [
+    "IMPLEMENTATION_KEYS",
+    "PHYSICAL_RANGES",
+    "SIMULATION_KEYS",
+    "SPREAD_RANGE",
+    "STUDY_KEYS",
+    "STUDY_TABLES",
+    "SYSTEM_KEYS",
+    "TASK_KEYS",
+    "TASK_KINDS",
+    "check_corners",
+    "check_physical",
+    "check_study",
+    "is_number",
+    "parameter_kind",
+]
