@@ -111,3 +111,113 @@ def test_a_study_file_can_ask_for_a_digital_implementation(tmp_path):
         path.write_text(text + "\n[implementation]\n" + bad)
         with pytest.raises(ConfigError, match=match):
             resolve_system(str(path))
+
+
+# --- drawn implementation parameters (issue 21, build 2) -------------------------------------------
+
+TS = 5e-4
+DRAWN = dict(delay=(0.0, 2 * TS), force_limit=(3.0, 6.0))
+
+
+@pytest.fixture(scope="module")
+def drawn_sweep():
+    impl = Implementation(TS, noise={"q": 1e-6})
+    return impl, run_sweep("spherical-pendulum", draws=3, t1=0.01, chunk=2, progress=False, implementation=impl,
+                           spread={"m": 0.2, **DRAWN})
+
+
+def test_a_sweep_over_delay_and_force_limit_equals_single_sampled_runs(drawn_sweep):
+    """Each draw's delay and force limit are traced inputs of one program; draw i equals a single
+    sampled run built from scratch with that delay and limit (and noise stream i)."""
+    import smcjax as s
+    from smcjax.closedloop.sampled import simulate_sampled
+
+    impl, r = drawn_sweep
+    a = r.arrays
+    assert np.all((a["param_delay"] >= 0) & (a["param_delay"] <= 2 * TS))
+    assert np.all((a["param_force_limit"] >= 3) & (a["param_force_limit"] <= 6))
+    ex = s.get_example("spherical-pendulum")
+    ctrl = s.make_controller("diag-smc", ex.gains["diag-smc"])
+    for i in range(3):
+        actual = {k: float(a[f"param_{k}"][i]) for k in ex.actual_keys}
+        one = simulate_sampled(ex.problem(actual=actual), ctrl,
+                               Implementation(TS, noise={"q": 1e-6}, delay=float(a["param_delay"][i]),
+                                              force_limit=float(a["param_force_limit"][i])),
+                               t1=0.01, dt=1e-4, draw_index=i)
+        np.testing.assert_allclose(a["max_abs_error"][i], np.asarray(one.metrics.max_abs_error), rtol=1e-10)
+        np.testing.assert_allclose(a["control_cost"][i], np.asarray(one.metrics.control_cost), rtol=1e-10)
+        assert a["saturation_fraction_any"][i] == float(one.saturation_fraction_any)
+    # recorded in the hashed configuration, rebuilt by merges / Dask workers
+    config = r.metadata["config"]
+    assert config["uncertainty"]["names"][-2:] == ["delay", "force_limit"]
+    assert config["uncertainty"]["intervals"] == {"delay": [0.0, 2 * TS], "force_limit": [3.0, 6.0]}
+    assert config["engine"]["implementation"]["max_delay"] == 2 * TS
+    assert setup_from_config(config).config == config
+
+
+def test_drawn_implementation_parameters_keep_the_physical_draws_and_chunking(drawn_sweep):
+    impl, r = drawn_sweep
+    b = run_sweep("spherical-pendulum", draws=3, t1=0.01, chunk=3, progress=False, implementation=impl,
+                  spread={"m": 0.2, **DRAWN})
+    for k in ("max_abs_error", "control_cost", "param_delay", "param_force_limit"):
+        np.testing.assert_array_equal(r.arrays[k], b.arrays[k], err_msg=k)
+    from smcjax.studies.uncertainty import UncertaintySet
+
+    plain = UncertaintySet(("m", "g", "cd"), {"m": 5.0, "g": 9.0, "cd": 0.6}, {"m": 0.2}).sample(0, np.arange(3))
+    np.testing.assert_array_equal(r.arrays["param_m"], plain["m"])  # the m stream is unchanged
+
+
+def test_drawn_implementation_parameters_refuse_bad_input():
+    from smcjax.cli.options import parse_spread
+    from smcjax.studies.sweep.config import make_setup
+
+    with pytest.raises(ConfigError, match="need a digital implementation"):
+        make_setup("spherical-pendulum", draws=2, spread={"delay": (0.0, 1e-3)})
+    with pytest.raises(ConfigError, match="give an interval instead"):
+        make_setup("spherical-pendulum", draws=2, spread={"delay": 0.5}, implementation=Implementation(TS))
+    with pytest.raises(ConfigError, match="force_limit.*> 0"):
+        make_setup("spherical-pendulum", draws=2, spread={"force_limit": (0.0, 5.0)},
+                   implementation=Implementation(TS))
+    with pytest.raises(ConfigError, match="interval LO:HI is for the implementation parameters"):
+        make_setup("spherical-pendulum", draws=2, spread={"m": (4.0, 6.0)}, implementation=Implementation(TS))
+    with pytest.raises(ConfigError, match="noise:qd.*velocity='difference'"):
+        make_setup("spherical-pendulum", draws=2, spread={"noise:qd": (0.0, 1e-3)},
+                   implementation=Implementation(TS, velocity="difference"))
+    with pytest.raises(ConfigError, match="tuning draws the actual system's parameters only"):
+        tune("spherical-pendulum", draws=2, steps=1, t1=0.01, spread={"delay": 0.1}, implementation=Implementation(TS))
+    assert parse_spread(["m=0.2", "delay=0:1e-3", "noise:q=0:2e-5"]) == {"m": 0.2, "delay": (0.0, 1e-3),
+                                                                         "noise:q": (0.0, 2e-5)}
+    with pytest.raises(ConfigError, match="not an interval"):
+        parse_spread(["delay=0:x"])
+    # a fraction around the implementation's own value
+    setup = make_setup("spherical-pendulum", draws=2, spread={"force_limit": 0.25, "noise:q": 0.5},
+                       implementation=Implementation(TS, noise={"q": 1e-5}, force_limit=20.0))
+    assert setup.uncertainty.bounds()["force_limit"] == (15.0, 25.0)
+    assert setup.uncertainty.bounds()["noise:q"] == pytest.approx((5e-6, 1.5e-5))
+
+
+@pytest.mark.slow
+def test_worst_case_delay_is_at_least_as_bad_as_a_grid():
+    """The worst-case search over delay ∈ [0, 2 Ts] (projected ascent through the sampled loop, plus
+    the interval's ends) finds a delay at least as bad as a 9-point grid over the same interval."""
+    import jax.numpy as jnp
+
+    import smcjax as s
+    from smcjax.batch.sampled import simulate_sampled_batch_from_params
+    from smcjax.studies.worst_case_search import worst_case
+
+    impl = Implementation(TS)
+    r = worst_case("spherical-pendulum", metric="max_abs_error", implementation=impl,
+                   spread={"delay": (0.0, 2 * TS)}, fixed={"m": 6.0}, t1=0.02, starts=2, steps=3, sweep_draws=4)
+    worst = r.report["worst"]
+    assert r.report["box"]["searched"] == ["delay"] and 0 <= worst["params"]["delay"] <= 2 * TS
+    ex = s.get_example("spherical-pendulum")
+    grid = np.linspace(0.0, 2 * TS, 9)
+    fixed = r.report["box"]["fixed"]
+    params = {k: jnp.full(9, fixed[k]) for k in ex.actual_keys}
+    res = simulate_sampled_batch_from_params(s.example_builder(ex), {**params, "delay": jnp.asarray(grid)},
+                                             s.make_controller("diag-smc", ex.gains["diag-smc"]),
+                                             impl.for_bounds({"delay": (0.0, 2 * TS)}), t1=0.02, dt=1e-4)
+    on_grid = np.asarray(res.metrics.max_abs_error).max(axis=1)
+    assert worst["value"] >= on_grid.max() * (1 - 1e-9), (worst, on_grid)
+    assert r.report["reference"]["value"] == pytest.approx(worst["value"], rel=1e-2)

@@ -8,6 +8,12 @@ keys its measurement noise, so a draw's result does not depend on the batch it i
 chunking.  Returns a batched :class:`~smcjax.closedloop.sampled.SampledSimulationResult`: the
 same :class:`~smcjax.closedloop.metrics.Metrics` and verdict fields as the other batch kernels,
 plus the per-draw saturation fractions.
+
+Drawn implementation parameters (``delay``, ``force_limit``, ``noise:q``, ``noise:qd``;
+:data:`~smcjax.closedloop.implementation.DRAWN_PARAMETERS`) may sit in ``params`` next to the
+actual system's: they are taken out before the system is built and put into each draw's
+implementation (:meth:`~smcjax.closedloop.implementation.Implementation.with_values`), vmapped
+like the physical parameters (one program for every value).
 """
 
 from __future__ import annotations
@@ -17,7 +23,7 @@ import jax
 import jax.numpy as jnp
 
 from smcjax.batch.fixed_step import build_batch
-from smcjax.closedloop.implementation import Implementation
+from smcjax.closedloop.implementation import Implementation, split_drawn
 from smcjax.closedloop.sampled import SampledSimulationResult, check_sampled_inputs, sampled_core
 from smcjax.closedloop.tableau import Tableau
 from smcjax.control.controllers import Controller
@@ -25,13 +31,13 @@ from smcjax.errors import ConfigError
 
 
 @eqx.filter_jit
-def _kernel(problems, axes, controller, ctrl_axis, implementation, impl_axis, draws, *, t1, dt,
+def _kernel(problems, axes, controller, ctrl_axis, implementation, impl_axis, draws, values, *, t1, dt,
             tab: Tableau) -> SampledSimulationResult:
-    def one(problem, ctrl, impl, draw):
-        return sampled_core(problem, ctrl, impl, draw, t1=t1, dt=dt, tab=tab)
+    def one(problem, ctrl, impl, draw, vals):
+        return sampled_core(problem, ctrl, impl.with_values(vals) if vals else impl, draw, t1=t1, dt=dt, tab=tab)
 
-    return eqx.filter_vmap(one, in_axes=(axes, ctrl_axis, impl_axis, 0))(problems, controller, implementation,
-                                                                         draws)
+    return eqx.filter_vmap(one, in_axes=(axes, ctrl_axis, impl_axis, 0, 0))(problems, controller, implementation,
+                                                                            draws, values)
 
 
 def _leading_size(tree) -> int:
@@ -78,8 +84,17 @@ def simulate_sampled_batch_from_params(
     chunk is padded; the padding is dropped).  ``draw_index``: the draws' global indices as an
     (int) array of the draws' length, traced (a sweep's chunk program passes them, so one program
     serves every chunk); it replaces ``draw_offset`` and needs ``chunk_size=None``.
+    ``params`` may also hold drawn implementation parameters (module docstring), one value per draw.
     """
     size = _leading_size(params)
+    params, values = split_drawn(params)
+    if values:
+        if batch_implementation:
+            raise ConfigError("simulate_sampled_batch: give drawn implementation parameters in params or a "
+                              "batched implementation, not both")
+        for name in values:  # the checks of with_values, on the concrete implementation
+            implementation.with_values({name: 0.0})
+    values = {k: jnp.asarray(v) for k, v in values.items()}
     if draw_index is not None:
         if chunk_size is not None:
             raise ConfigError("simulate_sampled_batch: give draw_index or chunk_size, not both")
@@ -88,7 +103,7 @@ def simulate_sampled_batch_from_params(
                                    _first(implementation) if batch_implementation else implementation, solver)
         problems, axes = build_batch(build, params)
         return _kernel(problems, axes, controller, ctrl_axis, implementation, impl_axis,
-                       jnp.asarray(draw_index, jnp.int32), t1=float(t1), dt=None if dt is None else float(dt),
+                       jnp.asarray(draw_index, jnp.int32), values, t1=float(t1), dt=None if dt is None else float(dt),
                        tab=tab)
     if int(draw_offset) != draw_offset or draw_offset < 0:
         raise ConfigError(f"draw_offset must be an integer >= 0, got {draw_offset!r}")
@@ -112,7 +127,7 @@ def simulate_sampled_batch_from_params(
         im = _take(implementation, idx) if batch_implementation else implementation
         problems, axes = build_batch(build, p)
         draws = (int(draw_offset) + idx).astype(jnp.int32)
-        r = _kernel(problems, axes, c, ctrl_axis, im, impl_axis, draws, t1=float(t1),
+        r = _kernel(problems, axes, c, ctrl_axis, im, impl_axis, draws, _take(values, idx), t1=float(t1),
                     dt=None if dt is None else float(dt), tab=tab)
         parts.append(jax.tree_util.tree_map(lambda x, k=stop - start: x[:k], r))
     if len(parts) == 1:

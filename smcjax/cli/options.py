@@ -26,7 +26,7 @@ from smcjax.closedloop.simulate import ADAPTIVE_MAX_STEPS
 from smcjax.closedloop.stability import StabilityReport, check_step
 from smcjax.control.controllers import make_controller
 from smcjax.errors import ConfigError
-from smcjax.studies.uncertainty import UncertaintySet, default_spread
+from smcjax.studies.uncertainty import UncertaintySet, default_spread, split_spread
 from smcjax.systems import resolve_system
 
 
@@ -52,6 +52,31 @@ def parse_key_values(pairs: Sequence[str] | None, option: str) -> dict[str, floa
             raise ConfigError(f"{option} {key}: must be a finite number, got {value.strip()!r}")
         out[key] = number
     return out
+
+
+def parse_spread(pairs: Sequence[str] | None, option: str = "--spread") -> dict:
+    """``--spread`` values: ``NAME=FRACTION`` (a float), or ``NAME=LO:HI`` (an absolute interval, a
+    ``(lo, hi)`` pair) for the implementation parameters (``delay=0:2e-3``, ``force_limit=20:40``,
+    ``noise:q=0:1e-4``; :data:`~smcjax.closedloop.implementation.DRAWN_PARAMETERS`).  A name may
+    contain ``:`` (``mass:link1``, ``noise:q``): the value is what follows the ``=``."""
+    plain, out = [], {}
+    for item in pairs or []:
+        key, sep, value = item.partition("=")
+        if sep and ":" in value:
+            key = key.strip()
+            if key in out or any(p.partition("=")[0].strip() == key for p in plain):
+                raise ConfigError(f"{option} {key} is given twice; give it once")
+            lo, _, hi = value.partition(":")
+            try:
+                pair = (float(lo), float(hi))
+            except ValueError:
+                raise ConfigError(f"{option} {key}: {value!r} is not an interval LO:HI of two numbers") from None
+            if not all(math.isfinite(v) for v in pair):
+                raise ConfigError(f"{option} {key}: the interval must be finite, got {value.strip()!r}")
+            out[key] = pair
+        else:
+            plain.append(item)
+    return {**parse_key_values(plain, option), **out}
 
 
 def check_output_file(path: str | None, option: str) -> None:
@@ -258,7 +283,8 @@ def stability_guard(args, settings: dict) -> StabilityReport | None:
     # angle coordinates: M_a(q) changes along the motion, so take the worst case over the torus
     configurations = "angles" if getattr(ex, "unit", None) == "rad" else None
     if getattr(args, "draws", None) is not None:
-        spread = parse_key_values(getattr(args, "spread", []), "--spread") or default_spread(ex)
+        spread = parse_spread(getattr(args, "spread", [])) or default_spread(ex)
+        spread = split_spread(spread)[0]  # the actual system's part (implementation parameters: the sampled loop)
         center = {**ex.nominal_params, **parse_key_values(args.actual, "--actual")}
         uset = UncertaintySet(ex.actual_keys, center, spread, getattr(args, "dist", "uniform"))
         bounds = uset.bounds()
@@ -282,4 +308,4 @@ def stability_guard(args, settings: dict) -> StabilityReport | None:
 
 __all__ = ["SOLVERS", "add_problem_options", "as_option_names", "check_output_dir", "check_output_file",
            "check_run_length", "estimated_run_time", "make_solver",
-           "parse_key_values", "resolve_run_settings", "stability_guard"]
+           "parse_key_values", "parse_spread", "resolve_run_settings", "stability_guard"]

@@ -138,7 +138,9 @@ def add_sweep(subparsers) -> None:
                    help="relative spread of a parameter (uniform: half-width; normal: std, cut at "
                         "3 std); repeatable.  Default: spherical m=0.2 g=0.1 cd=0.25; triple "
                         "m1=m2=m3=0.1 g=0.05 (the paper's ±10 %% masses, ±5 %% g); an MJCF robot or study "
-                        "file: its [spread] (default mass:*=0.2 damping:*=0.2; see smcjax describe SYSTEM)")
+                        "file: its [spread] (default mass:*=0.2 damping:*=0.2; see smcjax describe SYSTEM).  "
+                        "With a digital implementation also delay, force_limit, noise:q, noise:qd: a fraction "
+                        "of the implementation's value or an interval LO:HI (e.g. delay=0:2e-3)")
     p.add_argument("--dist", choices=DISTRIBUTION_NAMES, default="uniform")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--chunk", type=int, default=1000, metavar="K",
@@ -272,7 +274,9 @@ def add_worst_case(subparsers) -> None:
     p.add_argument("--metric", required=True, metavar="NAME",
                    help=f"the metric to maximise: {', '.join(WORST_CASE_METRIC_NAMES)}")
     p.add_argument("--spread", action="append", metavar="NAME=FRACTION", default=[],
-                   help="relative spread of a parameter, as smcjax sweep (default: the sweep's per system)")
+                   help="relative spread of a parameter, as smcjax sweep (default: the sweep's per system); "
+                        "with a digital implementation also delay=LO:HI, force_limit=..., noise:q=... "
+                        "(searched like the actual parameters)")
     p.add_argument("--dist", choices=DISTRIBUTION_NAMES, default="uniform",
                    help="uniform: the box is ±spread; normal: the ±3 std support")
     p.add_argument("--seed", type=int, default=0, help="seed of the initial sweep and the random starts")

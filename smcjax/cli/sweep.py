@@ -7,7 +7,7 @@ import os
 import time
 
 from smcjax.cli.implementation_options import implementation_from_args
-from smcjax.cli.options import check_output_dir, parse_key_values, resolve_run_settings
+from smcjax.cli.options import check_output_dir, parse_key_values, parse_spread, resolve_run_settings
 from smcjax.errors import ConfigError
 from smcjax.plots.sweep import save_sweep_figures
 from smcjax.studies.sweep import print_summary, run_sweep, use_cpu_devices
@@ -51,7 +51,7 @@ def sweep_command(args) -> int:
     implementation = implementation_from_args(args)  # --sample-period ...: the sampled-data engine
     s = resolve_run_settings(args)  # the same controller / gains / step rules as smcjax run
     ex, name = s["example"], s["controller_name"]
-    spread = parse_key_values(args.spread, "--spread") or None
+    spread = parse_spread(args.spread) or None
     tol = parse_key_values(args.tol, "--tol")
     fixed = parse_key_values(args.actual, "--actual")
     out = args.out or f"sweep-{ex.name}-{name}"

@@ -7,7 +7,7 @@ import os
 import sys
 
 from smcjax.cli.implementation_options import implementation_from_args
-from smcjax.cli.options import check_output_dir, parse_key_values, resolve_run_settings
+from smcjax.cli.options import check_output_dir, parse_key_values, parse_spread, resolve_run_settings
 from smcjax.errors import ConfigError
 from smcjax.plots.worst_case import save_worst_case_figure
 from smcjax.studies.worst_case_search import check_metric, print_worst_case, worst_case
@@ -32,7 +32,7 @@ def worst_case_command(args) -> int:
     out = args.out or f"worst-case-{ex.name}-{name}-{metric}"
     check_output_dir(out, "--out")
     r = worst_case(
-        ex, name, s["gains"], metric=metric, spread=parse_key_values(args.spread, "--spread") or None,
+        ex, name, s["gains"], metric=metric, spread=parse_spread(args.spread) or None,
         dist=args.dist, fixed=parse_key_values(args.actual, "--actual"), seed=args.seed, starts=args.starts,
         sweep_starts=args.sweep_starts, steps=args.steps, budget=args.budget, sweep_draws=args.draws, lr=args.lr,
         corners={"auto": "auto", "yes": True, "no": False}[args.corners], verify=not args.no_verify,

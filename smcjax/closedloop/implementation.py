@@ -35,6 +35,15 @@ configuration.  ``delay_slots`` (static) is how many whole sample periods of del
 history holds; ``fractional_delay`` (static) says whether a period is split at t_k + τ mod Ts.
 Both are derived from a concrete ``delay``; pass ``max_delay`` to size them for a delay that will
 be traced (drawn or differentiated) later.
+
+**Uncertain implementation parameters.**  A study may draw (sweep) or search (worst case) some of
+the implementation's numbers per draw, next to the actual system's parameters: the names of
+:data:`DRAWN_PARAMETERS` — ``delay`` τ (s), ``force_limit`` (one F_max for every coordinate),
+``noise:q`` and ``noise:qd`` (one σ for every coordinate).  They travel in a draw's parameter
+mapping under these names; :func:`split_drawn` takes them out before the system is built and
+:meth:`Implementation.with_values` puts one draw's values into the implementation (traced: vmap
+over draws, no recompile per draw).  A drawn ``delay`` needs the force history sized for its
+largest value: :meth:`Implementation.for_bounds`.
 """
 
 from __future__ import annotations
@@ -56,6 +65,15 @@ VELOCITY_MODES = ("measured", "difference")
 #: ``anti_windup`` choices
 ANTI_WINDUP_MODES = ("none", "conditional")
 _NOISE_KEY = re.compile(r"^(q|qd)(?:\[(\d+)\])?$")
+#: implementation parameters a study may draw per draw (name -> unit and meaning); see the module docstring
+DRAWN_PARAMETERS: dict[str, str] = {
+    "delay": "s: the computation delay tau (F_k acts from t_k + tau)",
+    "force_limit": "force units (N or N m): one F_max for every coordinate",
+    "noise:q": "coordinate units: one sigma of the measured positions for every coordinate",
+    "noise:qd": "coordinate units per s: one sigma of the measured velocities for every coordinate",
+}
+#: the Implementation field each drawn parameter replaces
+_DRAWN_FIELD = {"delay": "delay", "force_limit": "force_limit", "noise:q": "noise_q", "noise:qd": "noise_qd"}
 
 
 def _fail(name: str, value, allowed: str):
@@ -136,6 +154,7 @@ class Implementation(eqx.Module):
     anti_windup: str = eqx.field(static=True)
     delay_slots: int = eqx.field(static=True)
     fractional_delay: bool = eqx.field(static=True)
+    max_delay: float | None = eqx.field(static=True)
 
     def __init__(self, sample_period: float, delay=0.0, noise: Mapping | None = None, seed: int = 0,
                  velocity: str = "measured", quantization=None, force_limit=None, rate_limit=None,
@@ -171,6 +190,7 @@ class Implementation(eqx.Module):
                 and np.any(np.asarray(self.noise_qd) > 0):
             raise ConfigError("Implementation: noise on 'qd' has no effect with velocity='difference' "
                               "(q̇_c is the difference of the measured positions); give noise on 'q'")
+        self.max_delay = None if max_delay is None else float(max_delay)
         if max_delay is not None:
             md = float(max_delay)
             if not (math.isfinite(md) and md >= 0):
@@ -222,7 +242,62 @@ class Implementation(eqx.Module):
         return Implementation(sample_period, delay=self.delay, noise=noise or None, seed=self.seed,
                               velocity=self.velocity, quantization=self.quantization,
                               force_limit=self.force_limit, rate_limit=self.rate_limit,
-                              anti_windup=self.anti_windup)
+                              anti_windup=self.anti_windup, max_delay=self.max_delay)
+
+    def nominal_value(self, name: str) -> float | None:
+        """The value of the drawn parameter ``name`` (:data:`DRAWN_PARAMETERS`) this implementation
+        has (``None``: off); a :class:`~smcjax.errors.ConfigError` when it is per coordinate (a drawn
+        value is one number for every coordinate)."""
+        field = _drawn_field(name)
+        v = getattr(self, field)
+        if v is None:
+            return None
+        a = np.asarray(v, dtype=float)
+        if a.ndim == 1 and not np.all(a == a[0]):
+            raise ConfigError(f"Implementation: '{name}' is drawn as one value for every coordinate, but the "
+                              f"implementation's {field} is per coordinate ({a.tolist()}); give a scalar")
+        return float(a.reshape(-1)[0])
+
+    def for_bounds(self, bounds: Mapping[str, tuple[float, float]]) -> Implementation:
+        """This implementation prepared for drawn parameters with these supports (name -> (lo, hi),
+        names of :data:`DRAWN_PARAMETERS`): the force history sized for the largest drawn delay
+        (``max_delay`` = its hi); bad supports raise a :class:`~smcjax.errors.ConfigError` naming the
+        parameter and its allowed range."""
+        for name, (lo, hi) in bounds.items():
+            _drawn_field(name)
+            if not (math.isfinite(lo) and math.isfinite(hi) and lo <= hi):
+                _fail(name, (lo, hi), "finite lo <= hi")
+            if name == "force_limit" and not lo > 0:
+                _fail(name, (lo, hi), "> 0 (force units) over the whole support")
+            if not lo >= 0:
+                _fail(name, (lo, hi), ">= 0 over the whole support")
+        if "noise:qd" in bounds and self.velocity == "difference":
+            raise ConfigError("Implementation: 'noise:qd' has no effect with velocity='difference' (q̇_c is the "
+                              "difference of the measured positions); draw 'noise:q' instead")
+        if "delay" not in bounds:
+            return self
+        noise = {k: v for k, v in (("q", self.noise_q), ("qd", self.noise_qd)) if v is not None}
+        hi = max(float(bounds["delay"][1]), float(self.max_delay or 0.0))
+        return Implementation(self.sample_period, delay=min(float(self.delay), hi), noise=noise or None,
+                              seed=self.seed, velocity=self.velocity, quantization=self.quantization,
+                              force_limit=self.force_limit, rate_limit=self.rate_limit,
+                              anti_windup=self.anti_windup, max_delay=hi)
+
+    def with_values(self, values: Mapping[str, Array]) -> Implementation:
+        """This implementation with one draw's values of drawn parameters (name -> scalar, traced or
+        not; names of :data:`DRAWN_PARAMETERS`).  Pure JAX (works under ``jax.vmap``/``jax.grad``);
+        a drawn ``delay`` needs :meth:`for_bounds` first (a sized force history)."""
+        out = self
+        for name, value in values.items():
+            field = _drawn_field(name)
+            if field == "delay" and self.max_delay is None:
+                raise ConfigError("Implementation: a drawn 'delay' needs the force history sized for its "
+                                  "largest value; prepare the implementation with for_bounds({'delay': (lo, hi)})")
+            value = jnp.asarray(value)
+            if value.ndim != 0:
+                raise ConfigError(f"Implementation: a drawn '{name}' is one scalar per draw, got shape {value.shape}")
+            out = eqx.tree_at(lambda im, f=field: getattr(im, f), out, value, is_leaf=lambda x: x is None)
+        return out
 
     @classmethod
     def from_dict(cls, record: Mapping) -> Implementation:
@@ -231,7 +306,8 @@ class Implementation(eqx.Module):
         return cls(record["sample_period"], delay=record.get("delay", 0.0), noise=noise or None,
                    seed=record.get("seed", 0), velocity=record.get("velocity", "measured"),
                    quantization=record.get("quantization"), force_limit=record.get("force_limit"),
-                   rate_limit=record.get("rate_limit"), anti_windup=record.get("anti_windup", "none"))
+                   rate_limit=record.get("rate_limit"), anti_windup=record.get("anti_windup", "none"),
+                   max_delay=record.get("max_delay"))
 
     def to_dict(self) -> dict:
         """Plain Python values for JSON outputs (concrete values only)."""
@@ -241,7 +317,7 @@ class Implementation(eqx.Module):
             a = np.asarray(v, dtype=float)
             return a.tolist()
 
-        return {
+        out = {
             "sample_period": self.sample_period,
             "delay": plain(self.delay),
             "noise": {"q": plain(self.noise_q), "qd": plain(self.noise_qd)},
@@ -253,6 +329,25 @@ class Implementation(eqx.Module):
             "anti_windup": self.anti_windup,
             "zero_order_hold": True,
         }
+        if self.max_delay is not None:  # a drawn delay: the force history's size (kept out otherwise)
+            out["max_delay"] = self.max_delay
+        return out
 
 
-__all__ = ["ANTI_WINDUP_MODES", "VELOCITY_MODES", "Implementation"]
+def _drawn_field(name: str) -> str:
+    if name not in _DRAWN_FIELD:
+        raise ConfigError(f"unknown implementation parameter {name!r}; allowed: {', '.join(DRAWN_PARAMETERS)}")
+    return _DRAWN_FIELD[name]
+
+
+def split_drawn(params):
+    """``(physical, drawn)``: a draw's parameter mapping without / with only the names of
+    :data:`DRAWN_PARAMETERS` (``params`` not a mapping: ``(params, {})``)."""
+    if not isinstance(params, Mapping):
+        return params, {}
+    physical = {k: v for k, v in params.items() if k not in _DRAWN_FIELD}
+    drawn = {k: v for k, v in params.items() if k in _DRAWN_FIELD}
+    return (params if not drawn else physical), drawn
+
+
+__all__ = ["ANTI_WINDUP_MODES", "DRAWN_PARAMETERS", "VELOCITY_MODES", "Implementation", "split_drawn"]

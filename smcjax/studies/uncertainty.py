@@ -11,6 +11,16 @@ and C_D and 9 % on g).  A draw of parameter j is
 with c_j the nominal value.  Draw i depends on (seed, i, j) only: its random bits come from
 ``fold_in(fold_in(key(seed), i), j)`` (threefry), so the chunk size, the number of devices and
 resuming can never change a draw.
+
+**Implementation parameters** (issue 21; :data:`~smcjax.closedloop.implementation.DRAWN_PARAMETERS`:
+``delay``, ``force_limit``, ``noise:q``, ``noise:qd``) of a digital implementation may be drawn
+too: a spread value for one of them is a fraction around the implementation's own value (as
+above), or an absolute interval ``(lo, hi)`` in its unit (``--spread delay=0:2e-3``):
+
+    p_j = (lo + hi)/2 + (hi − lo)/2 · ξ_j        (uniform: ξ_j ~ U(−1, 1); normal: ξ_j/3, cut at ±1)
+
+They come after the actual system's parameters in ``names`` (:func:`with_implementation`), so
+adding them never changes the physical draws of a seed.
 """
 
 from __future__ import annotations
@@ -24,6 +34,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from smcjax.closedloop.implementation import DRAWN_PARAMETERS
 from smcjax.errors import ConfigError
 
 DISTRIBUTIONS: tuple[str, ...] = ("uniform", "normal")
@@ -48,7 +59,13 @@ def default_spread(example) -> dict[str, float]:
 
 
 def check_spread(example, spread: Mapping[str, float], dist: str = "uniform") -> dict[str, float]:
-    """``spread`` checked against ``example``'s parameters (names, fractions in range), as a dict."""
+    """``spread`` checked against ``example``'s parameters (names, fractions in range), as a dict
+    (for tuning, which draws the actual system's parameters only)."""
+    drawn = sorted(set(spread) & set(DRAWN_PARAMETERS))
+    if drawn:
+        raise ConfigError(f"--spread {', '.join(drawn)}: drawn implementation parameters are for sweeps and the "
+                          "worst-case search; tuning draws the actual system's parameters only (give the "
+                          "implementation's value, e.g. --delay, --force-limit)")
     UncertaintySet(example.actual_keys, dict(example.nominal_params), dict(spread), dist)
     return {k: float(v) for k, v in spread.items()}
 
@@ -71,11 +88,21 @@ class UncertaintySet:
     center: Mapping[str, float]
     spread: Mapping[str, float]
     dist: str = "uniform"
+    #: absolute supports (lo, hi) of some names (implementation parameters; module docstring)
+    intervals: Mapping[str, tuple[float, float]] = dataclasses.field(default_factory=dict)
 
     def __post_init__(self):
         object.__setattr__(self, "names", tuple(self.names))
         object.__setattr__(self, "center", {k: float(self.center[k]) for k in self.names})
         object.__setattr__(self, "spread", {k: float(v) for k, v in self.spread.items()})
+        object.__setattr__(self, "intervals", {k: (float(v[0]), float(v[1])) for k, v in self.intervals.items()})
+        for k, (lo, hi) in self.intervals.items():
+            if k not in self.names:
+                raise ConfigError(f"--spread: unknown parameter {k}; allowed: {', '.join(self.names)}")
+            if k in self.spread:
+                raise ConfigError(f"--spread {k}: give a fraction or an interval, not both")
+            if not (np.isfinite(lo) and np.isfinite(hi) and lo <= hi):
+                raise ConfigError(f"--spread {k}={lo:g}:{hi:g}: the interval needs finite lo <= hi")
         if self.dist not in DISTRIBUTIONS:
             raise ConfigError(f"dist must be one of {', '.join(DISTRIBUTIONS)}, got {self.dist!r}")
         unknown = sorted(set(self.spread) - set(self.names))
@@ -98,13 +125,18 @@ class UncertaintySet:
     @property
     def drawn(self) -> tuple[str, ...]:
         """The parameters that actually vary (spread > 0), in ``names`` order."""
-        return tuple(k for k in self.names if self.spread.get(k, 0.0) > 0)
+        return tuple(k for k in self.names if self.spread.get(k, 0.0) > 0
+                     or (k in self.intervals and self.intervals[k][1] > self.intervals[k][0]))
 
     def bounds(self) -> dict[str, tuple[float, float]]:
-        """Support of each parameter (the box for uniform; ±3σ for the truncated normal)."""
+        """Support of each parameter (the box for uniform; ±3σ for the truncated normal; an
+        interval as given)."""
         reach = NORMAL_TRUNCATION if self.dist == "normal" else 1.0
         out = {}
         for k in self.names:
+            if k in self.intervals:
+                out[k] = self.intervals[k]
+                continue
             c, f = self.center[k], self.spread.get(k, 0.0)
             lo, hi = c * (1 - f * reach), c * (1 + f * reach)
             out[k] = (min(lo, hi), max(lo, hi))
@@ -113,12 +145,26 @@ class UncertaintySet:
     def sample(self, seed: int, indices: Sequence[int] | np.ndarray) -> dict[str, np.ndarray]:
         """Parameter values (float64 NumPy arrays) of the draws with these indices."""
         xi = standard_draws(seed, indices, len(self.names), self.dist)
-        return {k: self.center[k] * (1.0 + self.spread.get(k, 0.0) * xi[:, j])
-                for j, k in enumerate(self.names)}
+        reach = NORMAL_TRUNCATION if self.dist == "normal" else 1.0
+        out = {}
+        for j, k in enumerate(self.names):
+            if k in self.intervals:
+                lo, hi = self.intervals[k]
+                out[k] = 0.5 * (lo + hi) + 0.5 * (hi - lo) * xi[:, j] / reach
+            else:
+                out[k] = self.center[k] * (1.0 + self.spread.get(k, 0.0) * xi[:, j])
+        return out
 
     def to_dict(self) -> dict:
-        return {"names": list(self.names), "center": dict(self.center),
-                "spread": dict(self.spread), "dist": self.dist}
+        out = {"names": list(self.names), "center": dict(self.center),
+               "spread": dict(self.spread), "dist": self.dist}
+        if self.intervals:  # kept out otherwise (the configuration hashes of earlier sweeps stay)
+            out["intervals"] = {k: list(v) for k, v in self.intervals.items()}
+        return out
+
+    def spread_argument(self) -> dict:
+        """The ``spread`` mapping that rebuilds this set: fractions, and intervals as (lo, hi)."""
+        return {**self.spread, **{k: tuple(v) for k, v in self.intervals.items()}}
 
 
 @jax.jit
@@ -156,6 +202,54 @@ def standard_draws(seed: int, indices, n_params: int, dist: str) -> np.ndarray:
         inv = np.vectorize(nd.inv_cdf, otypes=[float])
         return inv(lo + u * (hi - lo)) if u.size else u
     raise ConfigError(f"dist must be one of {', '.join(DISTRIBUTIONS)}, got {dist!r}")
+
+
+def split_spread(spread: Mapping | None) -> tuple[dict, dict]:
+    """``(physical, implementation)`` parts of a spread mapping (implementation: the names of
+    :data:`~smcjax.closedloop.implementation.DRAWN_PARAMETERS`)."""
+    spread = dict(spread or {})
+    impl = {k: v for k, v in spread.items() if k in DRAWN_PARAMETERS}
+    phys = {k: v for k, v in spread.items() if k not in DRAWN_PARAMETERS}
+    for k, v in phys.items():
+        if isinstance(v, (tuple, list)):
+            raise ConfigError(f"--spread {k}: an interval LO:HI is for the implementation parameters "
+                              f"({', '.join(DRAWN_PARAMETERS)}); give {k} a fraction, e.g. {k}=0.1")
+    return phys, impl
+
+
+def with_implementation(names, center: Mapping[str, float], spread: Mapping | None, dist: str,
+                        implementation) -> tuple[UncertaintySet, object]:
+    """The uncertainty set of the actual parameters ``names`` and of the implementation parameters
+    in ``spread`` (module docstring), and ``implementation`` prepared for them
+    (:meth:`~smcjax.closedloop.implementation.Implementation.for_bounds`; unchanged without any).
+
+    An implementation parameter's spread is a fraction around the implementation's value or an
+    interval ``(lo, hi)``; without a digital implementation it is an error naming the option.
+    """
+    phys, impl = split_spread(spread)
+    if not impl:
+        return UncertaintySet(names, center, phys, dist), implementation
+    if implementation is None:
+        raise ConfigError(f"--spread {', '.join(impl)}: implementation parameters need a digital implementation "
+                          "(--sample-period, implementation=..., or a study file's [implementation])")
+    extra = [k for k in DRAWN_PARAMETERS if k in impl]
+    fractions, intervals, centers = {}, {}, {}
+    for k in extra:
+        v = impl[k]
+        nominal = implementation.nominal_value(k)
+        if isinstance(v, (tuple, list)):
+            if len(v) != 2:
+                raise ConfigError(f"--spread {k}: an interval is two numbers LO:HI, got {v!r}")
+            intervals[k] = (float(v[0]), float(v[1]))
+            centers[k] = nominal if nominal is not None else 0.5 * (intervals[k][0] + intervals[k][1])
+        else:
+            if not nominal:
+                raise ConfigError(f"--spread {k}={v}: a fraction needs a nonzero {k} in the implementation "
+                                  f"(it is {nominal}); give an interval instead, e.g. {k}=LO:HI")
+            fractions[k], centers[k] = float(v), nominal
+    uset = UncertaintySet((*names, *extra), {**center, **centers}, {**phys, **fractions}, dist, intervals)
+    bounds = uset.bounds()
+    return uset, implementation.for_bounds({k: bounds[k] for k in extra})
 
 
 def uses_corners(corners, d: int) -> bool:
@@ -240,4 +334,5 @@ class ParameterBox:
 
 
 __all__ = ["BOUND_TOL", "DEFAULT_SPREADS", "DISTRIBUTIONS", "MAX_CORNERS", "NORMAL_TRUNCATION", "ParameterBox",
-           "UncertaintySet", "check_spread", "default_spread", "standard_draws", "unit_uniforms", "uses_corners"]
+           "UncertaintySet", "check_spread", "default_spread", "split_spread", "standard_draws", "unit_uniforms",
+           "uses_corners", "with_implementation"]

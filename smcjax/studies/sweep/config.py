@@ -19,12 +19,12 @@ from collections.abc import Mapping
 import numpy as np
 
 from smcjax.batch.engine import Engine, select_engine
-from smcjax.closedloop.implementation import Implementation
+from smcjax.closedloop.implementation import DRAWN_PARAMETERS, Implementation
 from smcjax.closedloop.metrics import METRIC_INFO
 from smcjax.closedloop.settings import SolverSettings
 from smcjax.control.controllers import Controller, make_controller
 from smcjax.errors import ConfigError
-from smcjax.studies.uncertainty import UncertaintySet, check_seed, default_spread
+from smcjax.studies.uncertainty import UncertaintySet, check_seed, default_spread, with_implementation
 from smcjax.systems import PaperExample, default_implementation, resolve_system, system_from_record, system_record
 
 #: version of the sweep folder's layout; /2: chunks sized from the work (:class:`ChunkLayout`),
@@ -105,8 +105,9 @@ class SweepSetup:
 
     @property
     def names(self) -> tuple[str, ...]:
-        """The actual-system parameters, in the order that fixes their random streams."""
-        return tuple(self.example.actual_keys)
+        """The drawn parameters, in the order that fixes their random streams: the actual system's,
+        then any drawn implementation parameters (``delay``, ``force_limit``, ``noise:q``, ...)."""
+        return tuple(self.uncertainty.names)
 
     def chunk_params(self, idx: np.ndarray) -> dict[str, np.ndarray]:
         """Parameter values of the draws ``idx`` (independent of how the draws are chunked)."""
@@ -172,8 +173,12 @@ def _explicit_table(params, names, center, draws) -> dict[str, np.ndarray]:
     return {k: arrays[k] if k in arrays else np.full(n_draws, center[k]) for k in names}
 
 
-def resolve_draws(ex, *, draws, spread, dist, fixed, params):
-    """``(uncertainty set, explicit table or None, number of draws)`` from the draw options."""
+def resolve_draws(ex, *, draws, spread, dist, fixed, params, implementation=None):
+    """``(uncertainty set, explicit table or None, number of draws)`` from the draw options.
+
+    ``spread`` may also draw implementation parameters of ``implementation`` (``delay``,
+    ``force_limit``, ``noise:q``, ``noise:qd``; :func:`~smcjax.studies.uncertainty.with_implementation`);
+    the implementation they need is :func:`drawn_implementation`."""
     names = ex.actual_keys
     fixed = dict(fixed or {})
     unknown = sorted(set(fixed) - set(names))
@@ -188,7 +193,17 @@ def resolve_draws(ex, *, draws, spread, dist, fixed, params):
     if draws is None:
         raise ConfigError("give the number of draws (--draws N)")
     spread = default_spread(ex) if spread is None else spread
-    return UncertaintySet(names, center, spread, dist), None, draws
+    return with_implementation(names, center, spread, dist, implementation)[0], None, draws
+
+
+def drawn_implementation(uset: UncertaintySet, implementation):
+    """``implementation`` prepared for the implementation parameters ``uset`` draws (the force
+    history sized for the largest drawn delay); unchanged when it draws none."""
+    extra = [k for k in uset.names if k in DRAWN_PARAMETERS]
+    if not extra:
+        return implementation
+    bounds = uset.bounds()
+    return implementation.for_bounds({k: bounds[k] for k in extra})
 
 
 def sweep_config(ex, name, gains, settings, method, uset, table, seed, layout, trajectories,
@@ -235,12 +250,14 @@ def make_setup(example, controller=None, gains=None, *, draws=None, spread=None,
     ctrl.check_dimension(len(ex.coordinates))
     settings = resolve_settings(ex, settings, **solver_options)
     seed = check_seed(seed)
-    uset, table, n_draws = resolve_draws(ex, draws=draws, spread=spread, dist=dist, fixed=fixed, params=params)
+    implementation = default_implementation(ex) if implementation is None else implementation
+    uset, table, n_draws = resolve_draws(ex, draws=draws, spread=spread, dist=dist, fixed=fixed, params=params,
+                                         implementation=implementation)
+    implementation = drawn_implementation(uset, implementation)
     layout = ChunkLayout(n_draws, chunk)
     trajectories = int(min(max(int(trajectories), 0), layout.draws))
     if trajectories and int(traj_points) < 2:
         raise ConfigError(f"traj_points must be >= 2, got {traj_points}")
-    implementation = default_implementation(ex) if implementation is None else implementation
     engine, why = select_engine(settings, ex.problem(), ctrl, method="auto" if method is None else method,
                                 implementation=implementation)
     if implementation is not None and trajectories:
@@ -300,10 +317,12 @@ def setup_from_config(config: Mapping, params: Mapping[str, np.ndarray] | None =
     method = sim.pop("method", None)
     source = config.get("system_source")
     system = config["system"] if source is None else system_from_record(source)
+    uset = UncertaintySet(unc["names"], unc["center"], unc["spread"], unc["dist"], unc.get("intervals") or {})
+    physical = {k: v for k, v in unc["center"].items() if k not in DRAWN_PARAMETERS}
     setup = make_setup(
         system, config["controller"], config["gains"], draws=config["draws"],
-        spread=None if params is not None else unc["spread"], dist=unc["dist"], seed=config["seed"],
-        fixed=unc["center"], params=params, chunk=config["chunk"], settings=SolverSettings(**sim),
+        spread=None if params is not None else uset.spread_argument(), dist=unc["dist"], seed=config["seed"],
+        fixed=physical, params=params, chunk=config["chunk"], settings=SolverSettings(**sim),
         method=method, trajectories=config["trajectories"]["count"],
         traj_points=config["trajectories"]["points"],
         implementation=_implementation_of(config.get("engine")))
@@ -315,5 +334,5 @@ def setup_from_config(config: Mapping, params: Mapping[str, np.ndarray] | None =
 
 
 __all__ = ["FORMAT", "LANES", "ChunkLayout", "SweepSetup", "check_shard", "check_tolerances", "config_differences",
-           "config_digest", "make_setup", "params_digest", "resolve_draws", "resolve_settings",
+           "config_digest", "drawn_implementation", "make_setup", "params_digest", "resolve_draws", "resolve_settings",
            "setup_from_config", "sweep_config"]

@@ -46,6 +46,7 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from smcjax.batch import example_builder, simulate_batch
 from smcjax.batch.engine import Diffrax, Engine, Sampled, engine_key, select_engine
+from smcjax.closedloop.implementation import split_drawn
 from smcjax.closedloop.metrics import METRIC_INFO
 from smcjax.errors import ConfigError
 from smcjax.studies.cache import ProgramCache
@@ -208,8 +209,9 @@ class ChunkEvaluator:
             out["divergence_reason"] = (jnp.asarray(reason, jnp.int32) if reason is not None
                                         else jnp.zeros_like(out["status"]))
             out["num_steps"] = jnp.asarray(res.num_steps, jnp.int32)
+            physical, _ = split_drawn(p)  # drawn implementation parameters are not the system's
             out.update(jax.vmap(lambda pi, qc: _mass_bounds(example, pi, qc, t1))(
-                p, res.final_state.qc))
+                physical, res.final_state.qc))
             if self.indexed:
                 out["saturation_fraction_any"] = res.saturation_fraction_any
             if save_ts is not None:

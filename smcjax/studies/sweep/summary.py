@@ -66,7 +66,10 @@ CONFIDENCE_NOTE = {
                  f"{BOOTSTRAP_SEED} (deterministic), the 2.5 % and 97.5 % quantiles of the B values",
     "std": "std: population (ddof=0); std_ddof1: sample (ddof=1)",
 }
-PARAM_UNITS = {"m": "kg", "m1": "kg", "m2": "kg", "m3": "kg", "g": "m/s^2", "cd": "-"}
+PARAM_UNITS = {"m": "kg", "m1": "kg", "m2": "kg", "m3": "kg", "g": "m/s^2", "cd": "-",
+               # drawn implementation parameters (issue 21)
+               "delay": "s", "force_limit": "force units", "noise:q": "coordinate units",
+               "noise:qd": "coordinate units/s"}
 #: the unit of each metric of METRIC_INFO; "{u}" is the system's coordinate unit (``example.unit``:
 #: m for the spherical pendulum, rad for the triple); e and u are the tracking error of Eq. (17)
 #: and the control (a generalised acceleration), δq̈ of Eq. (20) an acceleration

@@ -71,11 +71,12 @@ import numpy as np
 from smcjax._io import write_json
 from smcjax.batch.dispatch import GRADIENT_ENGINES
 from smcjax.batch.engine import Engine, Sampled
+from smcjax.closedloop.implementation import split_drawn
 from smcjax.closedloop.settings import SolverSettings
 from smcjax.closedloop.simulate import STATUS_NAMES, simulate
 from smcjax.control.controllers import make_controller
 from smcjax.errors import ConfigError
-from smcjax.studies.sweep.config import resolve_draws, resolve_settings
+from smcjax.studies.sweep.config import drawn_implementation, resolve_draws, resolve_settings
 from smcjax.studies.sweep.summary import PARAM_UNITS, package_versions
 from smcjax.studies.uncertainty import (
     MAX_CORNERS,
@@ -212,7 +213,10 @@ def make_worst_case_setup(example, controller=None, gains=None, *, metric, sprea
     all_gains = {**ex.gains.get(name, {}), **dict(gains or {})}
     make_controller(name, all_gains).check_dimension(len(ex.coordinates))
     settings = resolve_settings(ex, settings, **solver_options)
-    uset, _, _ = resolve_draws(ex, draws=sweep_draws, spread=spread, dist=dist, fixed=fixed, params=None)
+    implementation = default_implementation(ex) if implementation is None else implementation
+    uset, _, _ = resolve_draws(ex, draws=sweep_draws, spread=spread, dist=dist, fixed=fixed, params=None,
+                               implementation=implementation)
+    implementation = drawn_implementation(uset, implementation)
     box = ParameterBox.from_uncertainty(uset)
     plan = plan_search(box.d, starts=starts, sweep_draws=sweep_draws, sweep_starts=sweep_starts, steps=steps,
                        corners=corners, budget=budget)
@@ -225,7 +229,6 @@ def make_worst_case_setup(example, controller=None, gains=None, *, metric, sprea
     if checkpoint_every is not None:
         checkpoint_every = _positive_int("--checkpoint-every", checkpoint_every)
     ref = (reference or reference_settings(settings)) if verify else None
-    implementation = default_implementation(ex) if implementation is None else implementation
     engine = search_engine(settings, method, checkpoint_every, ex.problem(), make_controller(name, all_gains),
                            implementation)
     return WorstCaseSetup(ex, name, all_gains, metric, uset, box, settings, ref, engine, plan, check_seed(seed),
@@ -243,19 +246,21 @@ def _point(setup: WorstCaseSetup, z, value, diverged, source, where) -> dict:
 def _reference_run(setup: WorstCaseSetup, params: Mapping[str, float], traj_points: int) -> dict:
     """Re-simulate one point with :func:`simulate` and the reference settings; the metric and e(t)."""
     ex = setup.example
-    problem = ex.problem(actual=dict(params))
+    params, drawn = split_drawn(dict(params))  # drawn implementation parameters (delay, force_limit, ...)
+    problem = ex.problem(actual=params)
     ts = np.linspace(problem.t0, setup.reference.t1, int(traj_points))
     t = time.perf_counter()
     controller = make_controller(setup.controller_name, setup.gains)
     if isinstance(setup.engine, Sampled):  # the same digital implementation, sub-steps REFERENCE_STEP_FACTOR finer
+        impl = setup.engine.implementation.with_values({k: float(v) for k, v in drawn.items()})
         res = simulate(problem, controller, t1=setup.engine.t1, dt=setup.engine.dt / REFERENCE_STEP_FACTOR,
-                       solver=setup.engine.solver, implementation=setup.engine.implementation)
+                       solver=setup.engine.solver, implementation=impl)
         value = float(metric_value(res.metrics, setup.metric))
         status = int(res.status)
         return {"value": value, "status": STATUS_NAMES[status] if 0 <= status < len(STATUS_NAMES) else str(status),
                 "diverged": bool(res.diverged), "num_steps": int(res.num_steps), "wall_s": time.perf_counter() - t,
                 "settings": {"sub_step": setup.engine.dt / REFERENCE_STEP_FACTOR,
-                             "implementation": setup.engine.implementation.to_dict()},
+                             "implementation": impl.to_dict()},
                 "describe": f"sampled loop, sub-steps <= {setup.engine.dt / REFERENCE_STEP_FACTOR:g} s",
                 "_trajectory": None}
     res = simulate(problem, controller, save_ts=jnp.asarray(ts), **setup.reference.simulate_kwargs())
