@@ -221,3 +221,61 @@ def test_worst_case_delay_is_at_least_as_bad_as_a_grid():
     on_grid = np.asarray(res.metrics.max_abs_error).max(axis=1)
     assert worst["value"] >= on_grid.max() * (1 - 1e-9), (worst, on_grid)
     assert r.report["reference"]["value"] == pytest.approx(worst["value"], rel=1e-2)
+
+
+# --- MJCF actuator limits as the default force limit (issue 21) -----------------------------------------
+
+
+def _limited_arm(tmp_path, elbow='forcelimited="true" forcerange="-3 3"'):
+    """The two-link arm study with actuator limits: shoulder ctrlrange ±2 × gear 5 = 10 N·m, elbow ``elbow``."""
+    from smcjax.systems.loader import package_file
+
+    xml = open(package_file("smcjax", "systems/models/two_link_arm.xml")).read()
+    xml = xml.replace('<motor joint="shoulder" gear="1"/>',
+                      '<motor joint="shoulder" gear="5" ctrllimited="true" ctrlrange="-2 2"/>')
+    xml = xml.replace('<motor joint="elbow" gear="1"/>', f'<motor joint="elbow" gear="1" {elbow}/>')
+    (tmp_path / "arm_limited.xml").write_text(xml)
+    toml = open(package_file("smcjax", "systems/models/two_link_arm.toml")).read()
+    toml = toml.replace('mjcf = "two_link_arm.xml"', 'mjcf = "arm_limited.xml"')
+    (tmp_path / "arm_limited.toml").write_text(toml.replace('name = "two-link-arm"', f'name = "arm-{tmp_path.name}"'))
+    return str(tmp_path / "arm_limited.toml")
+
+
+def test_model_actuator_limits_are_the_default_force_limit(tmp_path):
+    from smcjax.studies.sweep.config import make_setup
+    from smcjax.systems import resolve_system
+    from smcjax.systems.actuator_limits import describe_force_limit, force_limit_report, implementation_for
+
+    ex = resolve_system(_limited_arm(tmp_path))
+    impl = implementation_for(ex, Implementation(1e-3))
+    assert impl.force_limit_source == "model" and np.asarray(impl.force_limit).tolist() == [10.0, 3.0]
+    rep = force_limit_report(ex, impl)
+    assert rep == {"model": [10.0, 3.0], "used": [10.0, 3.0], "source": "model"}
+    assert "from the model's actuators" in describe_force_limit(rep)
+    # an explicit limit overrides; the continuous loop does not clip; both still report the model's
+    given = implementation_for(ex, Implementation(1e-3, force_limit=50.0))
+    assert given.force_limit_source == "given" and float(given.force_limit) == 50.0
+    assert "given; overrides" in describe_force_limit(force_limit_report(ex, given))
+    assert implementation_for(ex, None) is None
+    assert force_limit_report(ex, None) == {"model": [10.0, 3.0], "used": None, "source": "continuous"}
+    # paper systems have no model limits: nothing changes
+    from smcjax import get_example
+
+    assert implementation_for(get_example("spherical-pendulum"), IMPL) is IMPL
+    # recorded in a sweep's hashed configuration, rebuilt by merges
+    setup = make_setup(ex, draws=2, t1=0.01, implementation=Implementation(1e-3))
+    rec = setup.config["engine"]["implementation"]
+    assert rec["force_limit"] == [10.0, 3.0] and rec["force_limit_source"] == "model"
+    assert setup_from_config(setup.config).config == setup.config
+
+
+def test_an_unlimited_joint_keeps_no_limit(tmp_path):
+    from smcjax.systems import resolve_system
+    from smcjax.systems.actuator_limits import implementation_for
+
+    ex = resolve_system(_limited_arm(tmp_path, elbow=""))
+    impl = implementation_for(ex, Implementation(1e-3))
+    assert np.asarray(impl.force_limit).tolist() == [10.0, np.inf]
+    rec = impl.to_dict()
+    assert rec["force_limit"] == [10.0, None]  # plain JSON
+    assert Implementation.from_dict(rec).to_dict() == rec

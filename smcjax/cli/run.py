@@ -28,7 +28,7 @@ from smcjax.closedloop.settings import SolverSettings
 from smcjax.closedloop.simulate import simulate
 from smcjax.closedloop.stability import StepStabilityWarning
 from smcjax.errors import ConfigError
-from smcjax.systems import default_implementation
+from smcjax.systems.actuator_limits import describe_force_limit, force_limit_report, implementation_for
 
 #: saved points at which the control force is compared with the model's actuator limits
 FORCE_SAMPLES: int = 401
@@ -96,7 +96,7 @@ def run_command(args) -> int:
     settings: SolverSettings = s["settings"]
     ex = s["example"]
     limits = actuator_limits(ex)
-    implementation = default_implementation(ex) if implementation is None else implementation
+    implementation = implementation_for(ex, implementation)  # + the model's actuator limits
     if implementation is not None:
         implementation.check_dimension(s["problem"].n)
         if getattr(args, "max_steps", None) is not None:
@@ -144,6 +144,7 @@ def run_command(args) -> int:
         "assumptions": {a.name: {"equation": a.equation, "held": a.held, "detail": a.detail} for a in assumptions},
         "solver": solver,
         "implementation": None if implementation is None else implementation.to_dict(),
+        "force_limit": force_limit_report(ex, implementation),
     }
     if implementation is not None:
         out["saturation_fraction"] = [float(x) for x in result.saturation_fraction]
@@ -164,6 +165,8 @@ def run_command(args) -> int:
         print(f"  sampled: Ts={im['sample_period']:g} s  delay={im['delay']:g} s  samples={solver['samples']}  "
               f"saturated={out['saturation_fraction_any']:.3%} of the samples  (zero-order hold; each period "
               f"integrated with {settings.solver} sub-steps <= {kwargs['dt']:g} s, not the set-up above)")
+    if implementation is not None or out["force_limit"]["model"] is not None:
+        print(f"  {describe_force_limit(out['force_limit'])}")
     if diverged:
         why = describe_divergence(s["problem"], result.metrics, result.divergence_reason, solver["status"])
         print(f"  DIVERGED: {why}; the metrics above are not a result", file=sys.stderr)

@@ -14,7 +14,7 @@ from smcjax.studies.sweep import print_summary, run_sweep, use_cpu_devices
 from smcjax.studies.sweep.config import check_shard
 from smcjax.studies.sweep.distributed import check_workers, dask_client, import_distributed
 from smcjax.studies.sweep.store import chunk_ranges
-from smcjax.systems import default_implementation
+from smcjax.systems.actuator_limits import implementation_for
 
 
 def check_engine_options(args) -> None:
@@ -56,7 +56,7 @@ def sweep_command(args) -> int:
     fixed = parse_key_values(args.actual, "--actual")
     out = args.out or f"sweep-{ex.name}-{name}"
     check_output_dir(out, "--out")
-    implementation = default_implementation(ex) if implementation is None else implementation
+    implementation = implementation_for(ex, implementation)  # + the model's actuator limits
     n_traj = args.trajectories if args.trajectories is not None else (64 if args.plot and implementation is None
                                                                       else 0)
     check_engine_options(args)

@@ -64,6 +64,9 @@ from smcjax.errors import ConfigError
 VELOCITY_MODES = ("measured", "difference")
 #: ``anti_windup`` choices
 ANTI_WINDUP_MODES = ("none", "conditional")
+#: where ``force_limit`` came from: given (argument, --force-limit, study file), or the MJCF model's
+#: actuators (ctrlrange × gear, forcerange; :func:`smcjax.systems.actuator_limits.implementation_for`)
+FORCE_LIMIT_SOURCES = ("given", "model")
 _NOISE_KEY = re.compile(r"^(q|qd)(?:\[(\d+)\])?$")
 #: implementation parameters a study may draw per draw (name -> unit and meaning); see the module docstring
 DRAWN_PARAMETERS: dict[str, str] = {
@@ -80,8 +83,9 @@ def _fail(name: str, value, allowed: str):
     raise ConfigError(f"Implementation: '{name}' = {value!r} is out of range; allowed: {allowed}")
 
 
-def _check_array(name, value, predicate, allowed, *, optional=True):
-    """``value`` as a float array (scalar or vector), checked when concrete; ``None`` kept."""
+def _check_array(name, value, predicate, allowed, *, optional=True, allow_inf=False):
+    """``value`` as a float array (scalar or vector), checked when concrete; ``None`` kept
+    (``allow_inf``: +inf entries allowed, e.g. an unlimited coordinate of a force limit)."""
     if value is None:
         if optional:
             return None
@@ -94,7 +98,8 @@ def _check_array(name, value, predicate, allowed, *, optional=True):
                           f"got shape {jnp.shape(arr)}")
     if is_concrete(arr):
         a = np.asarray(arr, dtype=float)
-        if not np.all(np.isfinite(a)) or not np.all(predicate(a)):
+        finite = np.isfinite(a) | (allow_inf & (a == np.inf))
+        if not np.all(finite) or not np.all(predicate(a)):
             _fail(name, a.tolist(), allowed)
     return arr
 
@@ -155,10 +160,11 @@ class Implementation(eqx.Module):
     delay_slots: int = eqx.field(static=True)
     fractional_delay: bool = eqx.field(static=True)
     max_delay: float | None = eqx.field(static=True)
+    force_limit_source: str = eqx.field(static=True)
 
     def __init__(self, sample_period: float, delay=0.0, noise: Mapping | None = None, seed: int = 0,
                  velocity: str = "measured", quantization=None, force_limit=None, rate_limit=None,
-                 anti_windup: str = "none", max_delay: float | None = None):
+                 anti_windup: str = "none", max_delay: float | None = None, force_limit_source: str = "given"):
         try:
             ts = float(sample_period)
         except (TypeError, ValueError):
@@ -183,7 +189,11 @@ class Implementation(eqx.Module):
         self.quantization = _check_array("quantization", quantization, lambda a: a > 0,
                                          "> 0 (position resolution, coordinate units) or None")
         self.force_limit = _check_array("force_limit", force_limit, lambda a: a > 0,
-                                        "> 0 (N or N m, scalar or per coordinate) or None")
+                                        "> 0 (N or N m, scalar or per coordinate; inf: that coordinate "
+                                        "unlimited) or None", allow_inf=True)
+        if force_limit_source not in FORCE_LIMIT_SOURCES:
+            _fail("force_limit_source", force_limit_source, " | ".join(FORCE_LIMIT_SOURCES))
+        self.force_limit_source = force_limit_source
         self.rate_limit = _check_array("rate_limit", rate_limit, lambda a: a > 0,
                                        "> 0 (force units per s, scalar or per coordinate) or None")
         if velocity == "difference" and self.noise_qd is not None and is_concrete(self.noise_qd) \
@@ -238,11 +248,16 @@ class Implementation(eqx.Module):
     def with_sample_period(self, sample_period: float) -> Implementation:
         """The same implementation at another sample period (concrete fields only; the delay
         history is re-sized for the new period)."""
+        return self.replace(sample_period=sample_period)
+
+    def replace(self, **changes) -> Implementation:
+        """A new, validated implementation with some constructor arguments changed (concrete fields)."""
         noise = {k: v for k, v in (("q", self.noise_q), ("qd", self.noise_qd)) if v is not None}
-        return Implementation(sample_period, delay=self.delay, noise=noise or None, seed=self.seed,
-                              velocity=self.velocity, quantization=self.quantization,
-                              force_limit=self.force_limit, rate_limit=self.rate_limit,
-                              anti_windup=self.anti_windup, max_delay=self.max_delay)
+        kw = dict(sample_period=self.sample_period, delay=self.delay, noise=noise or None, seed=self.seed,
+                  velocity=self.velocity, quantization=self.quantization, force_limit=self.force_limit,
+                  rate_limit=self.rate_limit, anti_windup=self.anti_windup, max_delay=self.max_delay,
+                  force_limit_source=self.force_limit_source)
+        return Implementation(**{**kw, **changes})
 
     def nominal_value(self, name: str) -> float | None:
         """The value of the drawn parameter ``name`` (:data:`DRAWN_PARAMETERS`) this implementation
@@ -276,12 +291,8 @@ class Implementation(eqx.Module):
                               "difference of the measured positions); draw 'noise:q' instead")
         if "delay" not in bounds:
             return self
-        noise = {k: v for k, v in (("q", self.noise_q), ("qd", self.noise_qd)) if v is not None}
         hi = max(float(bounds["delay"][1]), float(self.max_delay or 0.0))
-        return Implementation(self.sample_period, delay=min(float(self.delay), hi), noise=noise or None,
-                              seed=self.seed, velocity=self.velocity, quantization=self.quantization,
-                              force_limit=self.force_limit, rate_limit=self.rate_limit,
-                              anti_windup=self.anti_windup, max_delay=hi)
+        return self.replace(delay=min(float(self.delay), hi), max_delay=hi)
 
     def with_values(self, values: Mapping[str, Array]) -> Implementation:
         """This implementation with one draw's values of drawn parameters (name -> scalar, traced or
@@ -303,11 +314,14 @@ class Implementation(eqx.Module):
     def from_dict(cls, record: Mapping) -> Implementation:
         """The implementation a :meth:`to_dict` record describes (``smcjax merge``, Dask workers)."""
         noise = {k: v for k, v in (record.get("noise") or {}).items() if v is not None}
+        limit = record.get("force_limit")
+        if isinstance(limit, list):  # null: an unlimited coordinate (to_dict writes inf as null)
+            limit = [np.inf if v is None else v for v in limit]
         return cls(record["sample_period"], delay=record.get("delay", 0.0), noise=noise or None,
                    seed=record.get("seed", 0), velocity=record.get("velocity", "measured"),
-                   quantization=record.get("quantization"), force_limit=record.get("force_limit"),
+                   quantization=record.get("quantization"), force_limit=limit,
                    rate_limit=record.get("rate_limit"), anti_windup=record.get("anti_windup", "none"),
-                   max_delay=record.get("max_delay"))
+                   max_delay=record.get("max_delay"), force_limit_source=record.get("force_limit_source", "given"))
 
     def to_dict(self) -> dict:
         """Plain Python values for JSON outputs (concrete values only)."""
@@ -324,14 +338,23 @@ class Implementation(eqx.Module):
             "seed": self.seed,
             "velocity": self.velocity,
             "quantization": plain(self.quantization),
-            "force_limit": plain(self.force_limit),
+            "force_limit": _unlimited_as_none(plain(self.force_limit)),
             "rate_limit": plain(self.rate_limit),
             "anti_windup": self.anti_windup,
             "zero_order_hold": True,
         }
         if self.max_delay is not None:  # a drawn delay: the force history's size (kept out otherwise)
             out["max_delay"] = self.max_delay
+        if self.force_limit_source != "given":  # the model's actuator limits (kept out otherwise)
+            out["force_limit_source"] = self.force_limit_source
         return out
+
+
+def _unlimited_as_none(v):
+    """inf (an unlimited coordinate) as None, so that the record is plain JSON."""
+    if isinstance(v, list):
+        return [None if x == math.inf else x for x in v]
+    return v
 
 
 def _drawn_field(name: str) -> str:
@@ -350,4 +373,5 @@ def split_drawn(params):
     return (params if not drawn else physical), drawn
 
 
-__all__ = ["ANTI_WINDUP_MODES", "DRAWN_PARAMETERS", "VELOCITY_MODES", "Implementation", "split_drawn"]
+__all__ = ["ANTI_WINDUP_MODES", "DRAWN_PARAMETERS", "FORCE_LIMIT_SOURCES", "VELOCITY_MODES", "Implementation",
+           "split_drawn"]

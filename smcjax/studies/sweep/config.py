@@ -25,7 +25,8 @@ from smcjax.closedloop.settings import SolverSettings
 from smcjax.control.controllers import Controller, make_controller
 from smcjax.errors import ConfigError
 from smcjax.studies.uncertainty import UncertaintySet, check_seed, default_spread, with_implementation
-from smcjax.systems import PaperExample, default_implementation, resolve_system, system_from_record, system_record
+from smcjax.systems import PaperExample, resolve_system, system_from_record, system_record
+from smcjax.systems.actuator_limits import implementation_for
 
 #: version of the sweep folder's layout; /2: chunks sized from the work (:class:`ChunkLayout`),
 #: chunk files carrying the configuration hash, their index and a checksum of their arrays
@@ -250,7 +251,7 @@ def make_setup(example, controller=None, gains=None, *, draws=None, spread=None,
     ctrl.check_dimension(len(ex.coordinates))
     settings = resolve_settings(ex, settings, **solver_options)
     seed = check_seed(seed)
-    implementation = default_implementation(ex) if implementation is None else implementation
+    implementation = implementation_for(ex, implementation)  # + the model's actuator limits
     uset, table, n_draws = resolve_draws(ex, draws=draws, spread=spread, dist=dist, fixed=fixed, params=params,
                                          implementation=implementation)
     implementation = drawn_implementation(uset, implementation)

@@ -106,7 +106,8 @@ from smcjax.studies.uncertainty import (
 )
 from smcjax.studies.worst_case_search.ascent import ascend
 from smcjax.studies.worst_case_search.objective import objective_for
-from smcjax.systems import PAPER_EXAMPLES, PaperExample, default_implementation, resolve_system, system_record
+from smcjax.systems import PAPER_EXAMPLES, PaperExample, resolve_system, system_record
+from smcjax.systems.actuator_limits import implementation_for
 
 #: Gains tuned by default for each controller (the issue's B, K, η, ε).
 DEFAULT_TUNED: dict[str, tuple[str, ...]] = {
@@ -675,7 +676,7 @@ def tune(
     name = controller_name or ex.default_controller
     spec = LossSpec() if loss is None else loss
     setup = training_settings(ex, t1=t1, dt=dt, rtol=rtol, atol=atol, solver=solver)
-    implementation = default_implementation(ex) if implementation is None else implementation
+    implementation = implementation_for(ex, implementation)  # + the model's actuator limits
     if isinstance(max_s_gain, str):
         if max_s_gain != "auto":
             raise ConfigError(f"tune: max_s_gain must be a number, None (no cap) or 'auto', got {max_s_gain!r}")

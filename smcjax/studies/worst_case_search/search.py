@@ -95,7 +95,8 @@ from smcjax.studies.worst_case_search.objective import (
     objective_for,
     search_engine,
 )
-from smcjax.systems import PaperExample, default_implementation, resolve_system
+from smcjax.systems import PaperExample, resolve_system
+from smcjax.systems.actuator_limits import implementation_for
 
 FORMAT = "smcjax-worst-case/1"
 #: simulations counted for one value_and_grad of one draw (forward + reverse sweep): the wall time
@@ -213,7 +214,7 @@ def make_worst_case_setup(example, controller=None, gains=None, *, metric, sprea
     all_gains = {**ex.gains.get(name, {}), **dict(gains or {})}
     make_controller(name, all_gains).check_dimension(len(ex.coordinates))
     settings = resolve_settings(ex, settings, **solver_options)
-    implementation = default_implementation(ex) if implementation is None else implementation
+    implementation = implementation_for(ex, implementation)  # + the model's actuator limits
     uset, _, _ = resolve_draws(ex, draws=sweep_draws, spread=spread, dist=dist, fixed=fixed, params=None,
                                implementation=implementation)
     implementation = drawn_implementation(uset, implementation)
