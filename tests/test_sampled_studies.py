@@ -5,6 +5,8 @@ Small set-ups (spherical pendulum, 20 ms, Ts = 0.5 ms): the numbers of the sampl
 checked against the NumPy reference in tests/test_sampled.py.
 """
 
+import re
+
 import numpy as np
 import pytest
 
@@ -279,3 +281,95 @@ def test_an_unlimited_joint_keeps_no_limit(tmp_path):
     rec = impl.to_dict()
     assert rec["force_limit"] == [10.0, None]  # plain JSON
     assert Implementation.from_dict(rec).to_dict() == rec
+
+
+# --- --continuous: turning a study file's [implementation] off (issue 21) --------------------------------
+
+
+def _digital_study(tmp_path):
+    import shutil
+
+    from smcjax.systems.loader import package_file
+
+    shutil.copy(package_file("smcjax", "systems/models/two_link_arm.xml"), tmp_path)
+    text = open(package_file("smcjax", "systems/models/two_link_arm.toml")).read()
+    path = tmp_path / "digital.toml"
+    path.write_text(text.replace('name = "two-link-arm"', f'name = "digital-{tmp_path.name}"')
+                    + '\n[implementation]\nsample_period = 1e-3\n')
+    return str(path)
+
+
+def test_continuous_turns_a_study_files_implementation_off(tmp_path):
+    from smcjax.batch import FixedStep
+    from smcjax.cli.implementation_options import implementation_from_args
+    from smcjax.cli.parsers import build_parser
+    from smcjax.studies.sweep.config import make_setup
+    from smcjax.systems import resolve_system
+    from smcjax.systems.actuator_limits import CONTINUOUS, implementation_for
+
+    study = _digital_study(tmp_path)
+    ex = resolve_system(study)
+    assert implementation_for(ex, None).sample_period == 1e-3  # the file's own
+    args = build_parser().parse_args(["run", study, "--continuous"])
+    assert implementation_from_args(args) == CONTINUOUS and implementation_for(ex, CONTINUOUS) is None
+    setup = make_setup(ex, draws=2, t1=0.01, dt=1e-4, implementation=CONTINUOUS)
+    assert not isinstance(setup.engine, Sampled) and isinstance(setup.engine, FixedStep)
+    assert setup_from_config(setup.config).config == setup.config  # a merge keeps it continuous
+    assert isinstance(make_setup(ex, draws=2, t1=0.01, dt=1e-4).engine, Sampled)
+    with pytest.raises(ConfigError, match="implementation must be an Implementation, None"):
+        implementation_for(ex, "digital")
+
+
+@pytest.mark.parametrize("flags, match", [
+    (["--continuous", "--sample-period", "1e-3"], "--continuous .* contradicts --sample-period"),
+    (["--continuous", "--delay", "1e-3", "--force-limit", "5"], "contradicts --delay, --force-limit"),
+])
+def test_continuous_with_implementation_options_is_refused(flags, match, capsys):
+    from smcjax.cli.main import main as cli_main
+
+    with pytest.raises(SystemExit) as exc:
+        cli_main(["run", "spherical-pendulum", *flags])
+    assert exc.value.code == 2 and re.search(match, capsys.readouterr().err)
+
+
+def test_sample_rate_refuses_continuous(capsys):
+    from smcjax.cli.main import main as cli_main
+
+    with pytest.raises(SystemExit) as exc:
+        cli_main(["sample-rate", "spherical-pendulum", "--continuous"])
+    assert exc.value.code == 2 and "no continuous mode" in capsys.readouterr().err
+
+
+# --- build 5: tuning for a rate (issue 21) -----------------------------------------------------------------
+
+
+@pytest.mark.slow
+def test_tuning_for_1khz_against_the_papers_gains(tmp_path):
+    """At 1 kHz with 1e-5 m position noise the paper's spherical gains diverge; tuning from a wider
+    boundary layer (eps = 1e-2) gives gains that do not, and the held-out comparison shows both
+    (normalised by the tuned gains, since the paper's are not finite)."""
+    from smcjax.studies.tune.evaluation import tune_and_evaluate
+
+    impl = Implementation(1e-3, noise={"q": 1e-5})
+    rep = tune_and_evaluate("spherical-pendulum", out=str(tmp_path), draws=2, heldout_draws=2, steps=1, lr=0.3,
+                            t1=0.5, heldout_sim={"t1": 0.5}, initial_gains={"eps": 1e-2}, implementation=impl,
+                            log=lambda *_: None)
+    held = rep["heldout"]
+    assert held["initial"]["diverged_draws"] == 2 and held["tuned"]["diverged_draws"] == 0
+    assert held["tuned"]["scales_from"] == "tuned" and np.isfinite(held["tuned"]["metrics"]["loss"])
+    assert "--sample-period 0.001 --noise q=1e-05" in rep["run_command"]
+
+
+@pytest.mark.slow
+def test_robust_tuning_through_the_sampled_loop(tmp_path):
+    """``robust='worst-case'`` with a digital implementation: the inner search, the outer loss and the
+    fresh held-out worst case all run the sampled loop."""
+    from smcjax.studies.tune.evaluation import tune_and_evaluate
+
+    rep = tune_and_evaluate("spherical-pendulum", out=str(tmp_path), draws=2, heldout_draws=2, steps=1, t1=0.02,
+                            heldout_sim={"t1": 0.02}, implementation=Implementation(5e-4), robust="worst-case",
+                            inner_steps=1, inner_starts=2, log=lambda *_: None)
+    assert rep["training"]["engine"]["engine"] == "sampled"
+    wc = rep["heldout"]["worst_case"]
+    assert wc["settings"]["implementation"]["sample_period"] == 5e-4
+    assert np.isfinite(wc["tuned"]["value"]) and np.isfinite(wc["initial"]["value"])

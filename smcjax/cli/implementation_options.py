@@ -16,6 +16,7 @@ from smcjax.cli.options import parse_key_values
 from smcjax.cli.parsers import add_implementation_options as add_implementation_options
 from smcjax.closedloop.implementation import Implementation
 from smcjax.errors import ConfigError
+from smcjax.systems.actuator_limits import CONTINUOUS
 
 #: the ``args`` attributes of the options, with their defaults (None = not given)
 _OPTIONS = {"sample_period": None, "delay": None, "noise": [], "velocity": None, "quantization": None,
@@ -41,11 +42,20 @@ def _noise(items) -> dict | None:
     return parse_key_values(items, "--noise") or None
 
 
-def implementation_from_args(args) -> Implementation | None:
+def implementation_from_args(args) -> Implementation | str | None:
     """The :class:`Implementation` the options describe, or ``None`` (continuous loop).
 
+    ``--continuous``: :data:`~smcjax.systems.actuator_limits.CONTINUOUS` (the continuous loop even
+    for a study file with an ``[implementation]`` table), refused with any implementation option.
     Errors name the option (``--delay: ...``)."""
     vals = {k: getattr(args, k, d) for k, d in _OPTIONS.items()}
+    if getattr(args, "continuous", False):
+        given = [k for k, d in _OPTIONS.items() if vals[k] not in (None, [], d)]
+        if given:
+            names = ", ".join("--" + k.replace("_", "-") for k in given)
+            raise ConfigError(f"--continuous (the continuous loop) contradicts {names} (a digital implementation); "
+                              "give one or the other")
+        return CONTINUOUS
     if vals["sample_period"] is None:
         given = [k for k, d in _OPTIONS.items() if vals[k] not in (None, [], d)]
         if given:

@@ -104,6 +104,9 @@ def add_implementation_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--anti-windup", choices=ANTI_WINDUP_NAMES, default=None,
                    help="conditional: freeze the integral of a saturated coordinate while the error pushes "
                         "further into saturation (default none)")
+    g.add_argument("--continuous", action="store_true",
+                   help="the paper's continuous loop even when the study file has an [implementation] table "
+                        "(refused together with --sample-period or another implementation option)")
 
 
 def add_run(subparsers) -> None:

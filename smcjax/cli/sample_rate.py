@@ -37,6 +37,9 @@ def sample_rate_command(args) -> int:
     """``smcjax sample-rate``: exit status 0 (1 when no tried period passes for every draw)."""
     if args.out is not None and os.path.exists(args.out) and not os.path.isdir(args.out):
         raise ConfigError(f"--out {args.out!r} is a file, not a folder")
+    if getattr(args, "continuous", False):
+        raise ConfigError("--continuous: smcjax sample-rate searches the sampled loop's period; it has no "
+                          "continuous mode (its continuous reference is computed anyway)")
     start = args.sample_period if args.sample_period is not None else DEFAULT_START
     args.sample_period = start
     implementation = implementation_from_args(args)

@@ -14,7 +14,7 @@ from smcjax.studies.sweep import print_summary, run_sweep, use_cpu_devices
 from smcjax.studies.sweep.config import check_shard
 from smcjax.studies.sweep.distributed import check_workers, dask_client, import_distributed
 from smcjax.studies.sweep.store import chunk_ranges
-from smcjax.systems.actuator_limits import implementation_for
+from smcjax.systems.actuator_limits import CONTINUOUS, implementation_for
 
 
 def check_engine_options(args) -> None:
@@ -57,6 +57,7 @@ def sweep_command(args) -> int:
     out = args.out or f"sweep-{ex.name}-{name}"
     check_output_dir(out, "--out")
     implementation = implementation_for(ex, implementation)  # + the model's actuator limits
+    requested = CONTINUOUS if implementation is None else implementation  # --continuous stays off downstream
     n_traj = args.trajectories if args.trajectories is not None else (64 if args.plot and implementation is None
                                                                       else 0)
     check_engine_options(args)
@@ -68,7 +69,7 @@ def sweep_command(args) -> int:
             fixed=fixed, chunk=args.chunk, settings=s["settings"], method=args.method,
             trajectories=n_traj, traj_points=args.traj_points, tolerances=tol, out=out,
             resume=args.resume, progress=not args.no_progress, shard=args.shard, client=client,
-            implementation=implementation,
+            implementation=requested,
         )
     wall = time.perf_counter() - t0
     if args.shard is not None:

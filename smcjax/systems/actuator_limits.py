@@ -15,8 +15,12 @@ from __future__ import annotations
 import numpy as np
 
 from smcjax.closedloop.implementation import Implementation
+from smcjax.errors import ConfigError
 from smcjax.systems.loader import default_implementation
 
+#: ``implementation=CONTINUOUS``: the continuous loop even when the system's description asks for a
+#: digital implementation (``--continuous``; ``None`` means "the system's own")
+CONTINUOUS = "continuous"
 #: how :func:`force_limit_report` names the model's limits
 MODEL_LIMITS = "the model's actuators (ctrlrange x gear, forcerange)"
 
@@ -36,7 +40,13 @@ def implementation_for(example, implementation: Implementation | None = None) ->
     (:func:`~smcjax.systems.default_implementation`: a study file's ``[implementation]``); when
     that is a digital implementation without a ``force_limit``, with the model's actuator limits
     (:func:`model_force_limits`) as its force limit (``force_limit_source="model"``, recorded).
-    ``None`` stays ``None`` (the continuous loop)."""
+    ``None`` with no implementation of the system's own, and :data:`CONTINUOUS`, give ``None`` (the
+    continuous loop)."""
+    if isinstance(implementation, str):
+        if implementation != CONTINUOUS:
+            raise ConfigError(f"implementation must be an Implementation, None (the system's own) or "
+                              f"{CONTINUOUS!r}, got {implementation!r}")
+        return None
     implementation = default_implementation(example) if implementation is None else implementation
     if implementation is None or implementation.force_limit is not None:
         return implementation
@@ -79,4 +89,5 @@ def describe_force_limit(report: dict) -> str:
     return f"force limit: none; {model}"
 
 
-__all__ = ["MODEL_LIMITS", "describe_force_limit", "force_limit_report", "implementation_for", "model_force_limits"]
+__all__ = ["CONTINUOUS", "MODEL_LIMITS", "describe_force_limit", "force_limit_report", "implementation_for",
+           "model_force_limits"]

@@ -26,7 +26,7 @@ from smcjax.control.controllers import Controller, make_controller
 from smcjax.errors import ConfigError
 from smcjax.studies.uncertainty import UncertaintySet, check_seed, default_spread, with_implementation
 from smcjax.systems import PaperExample, resolve_system, system_from_record, system_record
-from smcjax.systems.actuator_limits import implementation_for
+from smcjax.systems.actuator_limits import CONTINUOUS, implementation_for
 
 #: version of the sweep folder's layout; /2: chunks sized from the work (:class:`ChunkLayout`),
 #: chunk files carrying the configuration hash, their index and a checksum of their arrays
@@ -294,10 +294,11 @@ def config_differences(old: Mapping, new: Mapping) -> list[str]:
     return sorted(k for k in set(old) | set(new) if old.get(k) != new.get(k))
 
 
-def _implementation_of(engine: Mapping | None) -> Implementation | None:
-    """The digital implementation a recorded engine ran (``None``: a continuous-loop engine)."""
+def _implementation_of(engine: Mapping | None) -> Implementation | str:
+    """The digital implementation a recorded engine ran (:data:`CONTINUOUS`: a continuous-loop
+    engine, even for a system whose description asks for a digital one: ``--continuous``)."""
     record = None if engine is None else engine.get("implementation")
-    return None if record is None else Implementation.from_dict(record)
+    return CONTINUOUS if record is None else Implementation.from_dict(record)
 
 
 def setup_from_config(config: Mapping, params: Mapping[str, np.ndarray] | None = None) -> SweepSetup:

@@ -43,7 +43,8 @@ from smcjax.studies.tune.training import (
     tune,
 )
 from smcjax.studies.worst_case_search.search import worst_case
-from smcjax.systems import default_implementation, resolve_system
+from smcjax.systems import resolve_system
+from smcjax.systems.actuator_limits import CONTINUOUS, implementation_for
 
 
 def heldout_settings(example, t1=None, dt=None, rtol=None, atol=None, solver=None,
@@ -85,20 +86,25 @@ def _evaluate_heldout(ex, name: str, candidates: Mapping[str, Mapping], draws, s
                       ts: np.ndarray, spec: LossSpec, log, implementation=None) -> tuple[dict, dict]:
     """Simulate each gain set of ``candidates`` on the held-out ``draws``: (evaluations, scales).
 
-    The loss is normalised by the *first* candidate's held-out means (the initial gains score 1).
+    The loss is normalised by the *first* candidate's held-out means (the initial gains score 1);
+    when some of its draws diverged (e.g. the paper's gains at a sample rate they cannot take), by
+    the first candidate without a diverged draw (``scales_from`` says which).
     """
-    evals, scales = {}, None
+    evals, runs = {}, {}
     for label, gains in candidates.items():
         t0 = time.perf_counter()
         terms, r = evaluate(ex, name, gains, draws, save_ts=ts, implementation=implementation,
                             **sim.simulate_kwargs())
-        wall = time.perf_counter() - t0
+        runs[label] = (terms, r, time.perf_counter() - t0)
+    ok = [label for label, (terms, r, _) in runs.items() if not np.any(np.asarray(r.diverged))
+          and all(np.all(np.isfinite(np.asarray(v))) for v in terms.values())]
+    scales_from = ok[0] if ok else next(iter(runs))
+    scales = {k: float(np.mean(v)) for k, v in runs[scales_from][0].items()}
+    for label, (terms, r, wall) in runs.items():
         diverged = np.asarray(r.diverged)
-        if scales is None:
-            scales = {k: float(np.mean(v)) for k, v in terms.items()}
         evals[label] = {
-            "gains": gains, "wall_s": wall, "diverged_draws": int(diverged.sum()),
-            "metrics": _summary(terms, spec, scales),
+            "gains": candidates[label], "wall_s": wall, "diverged_draws": int(diverged.sum()),
+            "metrics": _summary(terms, spec, scales), "scales_from": scales_from,
             "per_coordinate_mean": {
                 f: np.mean(np.asarray(getattr(r.metrics, f)), axis=0).tolist()
                 for f in LOSS_TERMS.values()},
@@ -112,12 +118,14 @@ def _evaluate_heldout(ex, name: str, candidates: Mapping[str, Mapping], draws, s
 
 
 def _fresh_worst_case(ex, name: str, candidates: Mapping[str, Mapping], sim: SolverSettings, *, seed: int,
-                      sweep_draws: int, starts: int, steps: int, log) -> dict:
-    """A fresh worst-case search of max_t ‖e‖∞ (seed ``seed``, set-up ``sim``) for each gain set."""
+                      sweep_draws: int, starts: int, steps: int, log, implementation=None) -> dict:
+    """A fresh worst-case search of max_t ‖e‖∞ (seed ``seed``, set-up ``sim``) for each gain set;
+    ``implementation``: the digital implementation the gains were tuned for (the sampled loop)."""
     out = {}
     for label, gains in candidates.items():
         r = worst_case(ex, name, gains, metric=ROBUST_METRIC, seed=seed, starts=starts, steps=steps,
-                       sweep_draws=sweep_draws, settings=sim)
+                       sweep_draws=sweep_draws, settings=sim,
+                       implementation=CONTINUOUS if implementation is None else implementation)
         w, ref = r.report["worst"], r.report.get("reference")
         out[label] = {"value": w["value"], "params": w["params"], "location": w["location"],
                       "source": w["source"], "diverged": w["diverged"],
@@ -125,7 +133,8 @@ def _fresh_worst_case(ex, name: str, candidates: Mapping[str, Mapping], sim: Sol
                       "simulations": r.report["simulations"]["total"]}
         log(f"fresh worst case {label:8s}: max_t ||e||_inf {w['value']:.6g} at {w['params']} ({w['location']})")
     out["settings"] = {"metric": ROBUST_METRIC, "seed": seed, "sweep_draws": sweep_draws, "starts": starts,
-                       "steps": steps, "sim": sim.to_dict()}
+                       "steps": steps, "sim": sim.to_dict(),
+                       "implementation": None if implementation is None else implementation.to_dict()}
     return out
 
 
@@ -133,6 +142,9 @@ def implementation_flags(record: Mapping) -> str:
     """The ``smcjax run`` options of an :meth:`Implementation.to_dict` record (`` --sample-period ...``)."""
     def text(v):
         return ",".join(f"{x:g}" for x in v) if isinstance(v, list) else f"{v:g}"
+
+    if record.get("force_limit_source") == "model":  # smcjax run applies the model's actuator limits itself
+        record = {**record, "force_limit": None}
 
     out = f" --sample-period {record['sample_period']:g}"
     if record.get("delay"):
@@ -160,6 +172,8 @@ def _tuning_report(ex, name: str, res: TuningResult, tune_wall: float, paper: di
     impl = res.settings["engine"]["options"].get("implementation")
     if run_cmd is not None and impl is not None:  # the gains were tuned for this digital implementation
         run_cmd += implementation_flags(impl)
+    elif run_cmd is not None and implementation_for(ex, None) is not None:  # tuned with --continuous
+        run_cmd += " --continuous"
     sweep_cmd = None if run_cmd is None else (
         run_cmd.replace("smcjax run", "smcjax sweep", 1) + f" --draws 1000 --seed {heldout['seed']}")
     return {
@@ -196,12 +210,9 @@ def tune_and_evaluate(system, controller_name: str | None = None, *, out: str,
     """
     ex = resolve_system(system) if isinstance(system, str) else system
     name = controller_name or ex.default_controller
-    if tune_kwargs.get("implementation") is None and default_implementation(ex) is not None:
-        tune_kwargs["implementation"] = default_implementation(ex)
+    implementation = implementation_for(ex, tune_kwargs.get("implementation"))  # + the model's actuator limits
+    tune_kwargs["implementation"] = CONTINUOUS if implementation is None else implementation
     heldout_seed = seed + 1000 if heldout_seed is None else heldout_seed
-    if tune_kwargs.get("implementation") is not None and tune_kwargs.get("robust") is not None:
-        raise ConfigError("tune: robust='worst-case' with a digital implementation is not supported yet (the "
-                          "fresh held-out worst-case search runs the continuous loop); tune without --robust")
     if heldout_seed == seed:
         raise ConfigError("tune: the held-out seed must differ from the training seed")
     sim = heldout_settings(ex, **(heldout_sim or {}))
@@ -216,14 +227,15 @@ def tune_and_evaluate(system, controller_name: str | None = None, *, out: str,
     ts = np.linspace(ex.problem().t0, sim.t1, band_points)
     paper = {k: float(v) for k, v in ex.gains.get(name, {}).items()}
     evals, scales = _evaluate_heldout(ex, name, {"initial": paper, "tuned": res.gains}, hd, sim, ts, spec, log,
-                                      tune_kwargs.get("implementation"))
+                                      implementation)
     heldout = {"draws": heldout_draws, "seed": heldout_seed, "sim": sim.to_dict(), "scales": scales,
                "params": {k: np.asarray(v).tolist() for k, v in hd.items()},
                **{k: {kk: vv for kk, vv in v.items() if kk != "e"} for k, v in evals.items()}}
     if res.robust is not None:
         heldout["worst_case"] = _fresh_worst_case(
             ex, name, {"initial": paper, "tuned": res.gains}, sim, seed=heldout_seed, sweep_draws=heldout_draws,
-            starts=res.robust["inner_starts"], steps=res.robust["inner_steps"], log=log)
+            starts=res.robust["inner_starts"], steps=res.robust["inner_steps"], log=log,
+            implementation=implementation)
     report = _tuning_report(ex, name, res, tune_wall, paper, heldout)
     write_json(os.path.join(out, "tuning.json"), report)
     files = [os.path.join(out, "tuning.json")]
