@@ -33,12 +33,13 @@ NOTEBOOKS = (
     "03_monte_carlo.ipynb",
     "04_gain_tuning.ipynb",
     "05_robot_arm.ipynb",
+    "06_digital_implementation.ipynb",
 )
 #: notebooks that need optional packages: name -> (modules, reason shown when one is missing)
 NEEDS = {"05_robot_arm.ipynb": (("mujoco", "mujoco.mjx", "dm_control"),
                                 "the [mjx] extra (mujoco, mujoco-mjx) and dm-control (the Jaco model)")}
 #: notebooks that take more than a minute at small size (CI's quick tier deselects them)
-SLOW = {"05_robot_arm.ipynb"}
+SLOW = {"05_robot_arm.ipynb", "06_digital_implementation.ipynb"}  # 06: 468 s at small size (load ~12, 2 cores)
 CELL_TIMEOUT_S = 600
 _ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
 

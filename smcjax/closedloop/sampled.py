@@ -69,6 +69,8 @@ class SampledSimulationResult(SimulationResult):
     saturation_fraction: Array | None = None
     saturation_fraction_any: Array | None = None
     num_samples: Array | None = None
+    #: u_k at every sample, shape (K, n) (``save_control=True``; None otherwise): its spectrum shows chattering
+    control_samples: Array | None = None
 
 
 def sample_counts(t0: float, t1: float, sample_period: float, dt: float | None) -> tuple[int, int]:
@@ -222,11 +224,12 @@ def _command(controller, anti_windup, spec: _Spec, e, e_dot, I, z, M, M_inv, Qc,
 
 
 def sampled_core(problem: TrackingProblem, controller: Controller, impl: Implementation, draw_index,
-                 *, t1: float, dt: float | None, tab: Tableau) -> SampledSimulationResult:
+                 *, t1: float, dt: float | None, tab: Tableau, save_control: bool = False) -> SampledSimulationResult:
     """One sampled-data closed loop from ``problem.t0`` to ``t1`` (pure JAX; see the module docstring).
 
     ``draw_index``: the draw's index in its study (an integer, traced or not): with ``impl.seed``
-    and the sample index it keys the measurement noise.
+    and the sample index it keys the measurement noise.  ``save_control``: also return the
+    commanded u_k of every sample (``control_samples``, (K, n); a frozen diverged run repeats its last).
     """
     n = problem.n
     dtype = jnp.result_type(problem.q0.dtype, float)
@@ -290,11 +293,12 @@ def sampled_core(problem: TrackingProblem, controller: Controller, impl: Impleme
         # a run whose error has left the divergence bound stays where it was (finite, flagged with the
         # reason error_bound) instead of overflowing to NaN
         alive = jnp.all(carry[6].max_abs_error <= bound)
-        return jax.tree_util.tree_map(lambda a, b: jnp.where(alive, a, b), new, carry), None
+        out = jax.tree_util.tree_map(lambda a, b: jnp.where(alive, a, b), new, carry)
+        return out, (out[6].u_prev if save_control else None)
 
     bound = error_bound(problem)
     carry0 = ((q0, qd0, qc0, qcd0, zeros), zeros, z0, zeros, hist0, qc0, mon0, zeros, jnp.zeros((), dtype))
-    carry, _ = jax.lax.scan(period, carry0, jnp.arange(K))
+    carry, u_samples = jax.lax.scan(period, carry0, jnp.arange(K))
     (q, qd, qc, qcd, ise), I, z, cost, _, _, mon, sat_n, sat_any = carry
     final = ClosedLoopState(q, qd, qc, qcd, I, z, cost, ise, mon)
     metrics = Metrics.from_state(problem, final, t1)
@@ -305,7 +309,7 @@ def sampled_core(problem: TrackingProblem, controller: Controller, impl: Impleme
         metrics=metrics, final_state=final, trajectory=None, num_steps=steps, num_accepted_steps=steps,
         num_rejected_steps=jnp.zeros((), jnp.int32), status=verdict.status, diverged=verdict.diverged,
         divergence_reason=verdict.reason, saturation_fraction=sat_n / K, saturation_fraction_any=sat_any / K,
-        num_samples=jnp.asarray(K))
+        num_samples=jnp.asarray(K), control_samples=u_samples)
 
 
 def check_sampled_inputs(problem, controller, implementation, solver) -> Tableau:
@@ -322,23 +326,25 @@ def check_sampled_inputs(problem, controller, implementation, solver) -> Tableau
 
 
 @eqx.filter_jit
-def _simulate_sampled(problem, controller, implementation, draw_index, *, t1, dt, tab):
-    return sampled_core(problem, controller, implementation, draw_index, t1=t1, dt=dt, tab=tab)
+def _simulate_sampled(problem, controller, implementation, draw_index, *, t1, dt, tab, save_control=False):
+    return sampled_core(problem, controller, implementation, draw_index, t1=t1, dt=dt, tab=tab,
+                        save_control=save_control)
 
 
 def simulate_sampled(problem: TrackingProblem, controller: Controller, implementation: Implementation, *,
                      t1: float = 10.0, dt: float | None = 1e-4, solver=None,
-                     draw_index: int = 0) -> SampledSimulationResult:
+                     draw_index: int = 0, save_control: bool = False) -> SampledSimulationResult:
     """One sampled-data closed loop (``simulate(..., implementation=...)`` calls this).
 
     ``dt``: the largest integration sub-step (``n_sub = ⌈Ts/dt⌉`` per period); ``solver``: an
     explicit diffrax solver whose tableau integrates each period (default Dormand–Prince 5);
-    ``draw_index``: selects the noise stream (the draw's index in a batch).  Gains, parameters and
-    the traced fields of ``implementation`` never recompile; ``t1``, ``dt``, Ts and the solver do.
+    ``draw_index``: selects the noise stream (the draw's index in a batch); ``save_control``: keep
+    u_k of every sample (``control_samples``).  Gains, parameters and the traced fields of
+    ``implementation`` never recompile; ``t1``, ``dt``, Ts and the solver do.
     """
     tab = check_sampled_inputs(problem, controller, implementation, solver)
     return _simulate_sampled(problem, controller, implementation, jnp.asarray(draw_index, jnp.int32), t1=float(t1),
-                             dt=None if dt is None else float(dt), tab=tab)
+                             dt=None if dt is None else float(dt), tab=tab, save_control=bool(save_control))
 
 
 __all__ = ["SampledSimulationResult", "check_sampled_inputs", "held_rhs", "sample_counts", "sampled_core",

@@ -15,7 +15,7 @@ import numpy as np
 
 from smcjax.batch import example_builder, simulate_batch
 from smcjax.batch.dispatch import GradientPlan
-from smcjax.batch.engine import Engine, FixedStep, as_engine, differentiated, engine_key, select_engine
+from smcjax.batch.engine import Engine, FixedStep, Sampled, as_engine, differentiated, engine_key, select_engine
 from smcjax.closedloop.settings import SolverSettings
 from smcjax.errors import ConfigError
 from smcjax.studies.cache import ProgramCache
@@ -113,7 +113,10 @@ class WorstCaseObjective:
         self.gradient_s: list[float] = []
 
     def _values(self, z, controller, engine):
-        res = simulate_batch(self.build, self.box.params(z), controller, engine)
+        # a digital implementation's measurement noise: every point sees the noise stream of draw 0
+        # (the reference re-simulation's), so J is a function of the point, not of its lane
+        draws = jnp.zeros(z.shape[:1], jnp.int32) if isinstance(engine, Sampled) else None
+        res = simulate_batch(self.build, self.box.params(z), controller, engine, draw_index=draws)
         return metric_value(res.metrics, self.metric), res.diverged
 
     def values(self, z, controller):

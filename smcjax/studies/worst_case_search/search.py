@@ -479,7 +479,11 @@ def worst_case(example, controller: str | None = None, gains: Mapping | None = N
       (``"auto"``: the fixed-step kernel for a fixed explicit step) and gradient checkpointing.
     * ``out``: write ``out/worst_case.json``; ``callback(step, values)`` after each ascent step.
     * ``implementation``: a digital implementation — every run is the sampled-data loop (the
-      reference re-simulation too, with sub-steps ``REFERENCE_STEP_FACTOR`` finer; no e(t) saved).
+      reference re-simulation too, with sub-steps ``REFERENCE_STEP_FACTOR`` finer; no e(t) saved);
+      its measurement noise is the stream of draw 0 at every point.  ``spread`` may then also
+      search implementation parameters (``delay``, ``force_limit``, ``noise:q``, ``noise:qd``:
+      a fraction of the implementation's value or an interval ``(lo, hi)``, e.g. the worst delay
+      in [0, 2 Ts] with ``spread={"delay": (0.0, 2 * Ts)}``).
     """
     setup = make_worst_case_setup(
         example, controller, gains, metric=metric, spread=spread, dist=dist, fixed=fixed, seed=seed,
