@@ -230,6 +230,8 @@ def sampled_core(problem: TrackingProblem, controller: Controller, impl: Impleme
     ``draw_index``: the draw's index in its study (an integer, traced or not): with ``impl.seed``
     and the sample index it keys the measurement noise.  ``save_control``: also return the
     commanded u_k of every sample (``control_samples``, (K, n); a frozen diverged run repeats its last).
+
+    Long: the five steps of one period share its local state (error, force history, monitors) in one scan body.
     """
     n = problem.n
     dtype = jnp.result_type(problem.q0.dtype, float)
