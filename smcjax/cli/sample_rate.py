@@ -38,6 +38,9 @@ def sample_rate_command(args) -> int:
     check_output_dir(args.out, "--out")  # a write probe, before any compute
     if args.draws is not None and args.draws < 1:
         raise ConfigError(f"--draws must be >= 1, got {args.draws}")
+    if getattr(args, "continuous", False):
+        raise ConfigError("--continuous: smcjax sample-rate searches the sampled loop's period; it has no "
+                          "continuous mode (its continuous reference is computed anyway)")
     start = args.sample_period if args.sample_period is not None else DEFAULT_START
     args.sample_period = start
     implementation = implementation_from_args(args)

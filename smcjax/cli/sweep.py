@@ -8,14 +8,14 @@ import sys
 import time
 
 from smcjax.cli.implementation_options import implementation_from_args
-from smcjax.cli.options import check_output_dir, parse_key_values, resolve_run_settings
+from smcjax.cli.options import check_output_dir, parse_key_values, parse_spread, resolve_run_settings
 from smcjax.errors import ConfigError
 from smcjax.plots.sweep import save_sweep_figures
 from smcjax.studies.sweep import print_summary, run_sweep, use_cpu_devices
 from smcjax.studies.sweep.config import check_shard
 from smcjax.studies.sweep.distributed import check_scheduler, check_workers, dask_client, import_distributed
 from smcjax.studies.sweep.store import chunk_ranges
-from smcjax.systems import default_implementation
+from smcjax.systems.actuator_limits import CONTINUOUS, implementation_for
 
 
 def check_engine_options(args) -> None:
@@ -65,12 +65,13 @@ def sweep_command(args) -> int:
     implementation = implementation_from_args(args)  # --sample-period ...: the sampled-data engine
     s = resolve_run_settings(args)  # the same controller / gains / step rules as smcjax run
     ex, name = s["example"], s["controller_name"]
-    spread = parse_key_values(args.spread, "--spread") or None
+    spread = parse_spread(args.spread) or None
     tol = parse_key_values(args.tol, "--tol")
     fixed = parse_key_values(args.actual, "--actual")
     out = args.out or f"sweep-{ex.name}-{name}"
     check_output_dir(out, "--out")
-    implementation = default_implementation(ex) if implementation is None else implementation
+    implementation = implementation_for(ex, implementation)  # + the model's actuator limits
+    requested = CONTINUOUS if implementation is None else implementation  # --continuous stays off downstream
     n_traj = check_trajectories(args, implementation)
     check_engine_options(args)
     args.resolved_out = out  # for the one-line message after Ctrl-C or a full disk (smcjax.cli.main)
@@ -82,7 +83,7 @@ def sweep_command(args) -> int:
             fixed=fixed, chunk=args.chunk, settings=s["settings"], method=args.method,
             trajectories=n_traj, traj_points=args.traj_points, tolerances=tol, out=out,
             resume=args.resume, progress=not args.no_progress, shard=args.shard, client=client,
-            implementation=implementation,
+            implementation=requested,
         )
     wall = time.perf_counter() - t0
     if args.shard is not None:

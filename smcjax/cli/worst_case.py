@@ -8,7 +8,7 @@ import os
 import sys
 
 from smcjax.cli.implementation_options import implementation_from_args
-from smcjax.cli.options import check_output_dir, parse_key_values, resolve_run_settings
+from smcjax.cli.options import check_output_dir, parse_key_values, parse_spread, resolve_run_settings
 from smcjax.errors import ConfigError
 from smcjax.plots.worst_case import save_worst_case_figure
 from smcjax.studies.worst_case_search import check_metric, print_worst_case, worst_case
@@ -55,7 +55,7 @@ def worst_case_command(args) -> int:
     """
     metric = check_metric(args.metric)
     check_search_options(args)
-    spread = parse_key_values(args.spread, "--spread") or None
+    spread = parse_spread(args.spread) or None
     parse_key_values(args.actual, "--actual")
     s = resolve_run_settings(args)  # controller, gains, solver settings; step guard over the box (--draws)
     ex, name = s["example"], s["controller_name"]
