@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import re
 
 #: the paper's systems (smcjax.systems.PAPER_EXAMPLES)
 PAPER_SYSTEMS = ("spherical-pendulum", "triple-pendulum")
@@ -39,6 +40,21 @@ SYSTEM_HELP = (f"a paper system ({', '.join(PAPER_SYSTEMS)}), an MJCF file (.xml
                "'smcjax describe SYSTEM' lists its joints, parameters, task and default gains")
 ACTUAL_HELP = ("actual-system parameter, repeatable: spherical m, g, cd; triple m1, m2, m3, g; an MJCF robot or "
                "study file mass:BODY, damping:JOINT, armature:JOINT, ... ('smcjax describe SYSTEM' lists them)")
+
+
+#: what a negative *value* looks like (``-1e-4``, ``-.5``, ``-inf``, ``-1/2``), so that ``--dt -1e-4`` and
+#: ``--shard -1/2`` reach the range checks (which name the option and the allowed range) instead of
+#: argparse's "expected one argument"; argparse's own pattern misses exponents and fractions
+NEGATIVE_VALUE = re.compile(r"^-(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?(/\d+)?$|^-(inf|infinity|nan)$", re.IGNORECASE)
+
+
+class Parser(argparse.ArgumentParser):
+    """An :class:`argparse.ArgumentParser` that takes ``-1e-4`` or ``-1/2`` after an option as its value
+    (no smcjax option looks like a negative number, so nothing is ambiguous)."""
+
+    def __init__(self, *args, **kwargs):
+        super().__init__(*args, **kwargs)
+        self._negative_number_matcher = NEGATIVE_VALUE
 
 
 class Lazy:
@@ -105,6 +121,9 @@ def add_implementation_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--anti-windup", choices=ANTI_WINDUP_NAMES, default=None,
                    help="conditional: freeze the integral of a saturated coordinate while the error pushes "
                         "further into saturation (default none)")
+    g.add_argument("--continuous", action="store_true",
+                   help="the paper's continuous loop even when the study file has an [implementation] table "
+                        "(refused together with --sample-period or another implementation option)")
 
 
 def add_run(subparsers) -> None:
@@ -139,7 +158,9 @@ def add_sweep(subparsers) -> None:
                    help="relative spread of a parameter (uniform: half-width; normal: std, cut at "
                         "3 std); repeatable.  Default: spherical m=0.2 g=0.1 cd=0.25; triple "
                         "m1=m2=m3=0.1 g=0.05 (the paper's ±10 %% masses, ±5 %% g); an MJCF robot or study "
-                        "file: its [spread] (default mass:*=0.2 damping:*=0.2; see smcjax describe SYSTEM)")
+                        "file: its [spread] (default mass:*=0.2 damping:*=0.2; see smcjax describe SYSTEM).  "
+                        "With a digital implementation also delay, force_limit, noise:q, noise:qd: a fraction "
+                        "of the implementation's value or an interval LO:HI (e.g. delay=0:2e-3)")
     p.add_argument("--dist", choices=DISTRIBUTION_NAMES, default="uniform")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--chunk", type=int, default=1000, metavar="K",
@@ -273,7 +294,9 @@ def add_worst_case(subparsers) -> None:
     p.add_argument("--metric", required=True, metavar="NAME",
                    help=f"the metric to maximise: {', '.join(WORST_CASE_METRIC_NAMES)}")
     p.add_argument("--spread", action="append", metavar="NAME=FRACTION", default=[],
-                   help="relative spread of a parameter, as smcjax sweep (default: the sweep's per system)")
+                   help="relative spread of a parameter, as smcjax sweep (default: the sweep's per system); "
+                        "with a digital implementation also delay=LO:HI, force_limit=..., noise:q=... "
+                        "(searched like the actual parameters)")
     p.add_argument("--dist", choices=DISTRIBUTION_NAMES, default="uniform",
                    help="uniform: the box is ±spread; normal: the ±3 std support")
     p.add_argument("--seed", type=int, default=0, help="seed of the initial sweep and the random starts")
@@ -352,7 +375,7 @@ SUBCOMMANDS = (add_run, add_sweep, add_merge, add_reproduce, add_tune, add_worst
 
 def build_parser() -> argparse.ArgumentParser:
     """The ``smcjax`` parser with one subparser per entry of :data:`SUBCOMMANDS` (imports no JAX)."""
-    parser = argparse.ArgumentParser(
+    parser = Parser(
         prog="smcjax",
         description="FECM reference control + continuous sliding-mode compensators (Cho et al. 2018)",
     )
@@ -364,6 +387,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 __all__ = ["ACTUAL_HELP", "ANTI_WINDUP_NAMES", "CONTROLLER_NAMES", "DISTRIBUTION_NAMES", "LOSS_TERM_NAMES",
-           "Lazy", "PAPER_SYSTEMS", "SAMPLE_RATE_DRAWS", "SAMPLE_RATE_FACTOR", "SAMPLE_RATE_RTOL", "SOLVER_NAMES",
+           "NEGATIVE_VALUE", "Lazy", "PAPER_SYSTEMS", "Parser",
+           "SAMPLE_RATE_DRAWS", "SAMPLE_RATE_FACTOR", "SAMPLE_RATE_RTOL", "SOLVER_NAMES",
            "SUBCOMMANDS", "SYSTEM_HELP", "VELOCITY_NAMES", "WORST_CASE_METRIC_NAMES",
            "add_implementation_options", "add_problem_options", "add_sample_rate", "build_parser"]

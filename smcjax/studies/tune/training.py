@@ -106,7 +106,8 @@ from smcjax.studies.uncertainty import (
 )
 from smcjax.studies.worst_case_search.ascent import ascend
 from smcjax.studies.worst_case_search.objective import objective_for
-from smcjax.systems import PAPER_EXAMPLES, PaperExample, default_implementation, resolve_system, system_record
+from smcjax.systems import PAPER_EXAMPLES, PaperExample, resolve_system, system_record
+from smcjax.systems.actuator_limits import implementation_for
 
 #: Gains tuned by default for each controller (the issue's B, K, η, ε).
 DEFAULT_TUNED: dict[str, tuple[str, ...]] = {
@@ -450,6 +451,16 @@ def training_plan(example, controller, *, t1: float, dt: float | None = None, rt
     return setup, plan
 
 
+def _moved_gains(given: Mapping, start: Mapping, tuned: Sequence[str]) -> dict[str, tuple[float, float]]:
+    """The tuned scalar gains whose start differs from the given value beyond rounding: name -> (given, start)."""
+    out = {}
+    for k in tuned:
+        a, b = np.asarray(given[k], dtype=float), np.asarray(start[k], dtype=float)
+        if a.shape == () and b.shape == () and not np.isclose(a, b, rtol=1e-9, atol=0.0):
+            out[k] = (float(a), float(b))
+    return out
+
+
 def _initial_theta(param: GainParametrisation, init: Mapping, per_coordinate: Sequence[str],
                    n: int) -> dict[str, jax.Array]:
     """θ of the initial gains; the ``per_coordinate`` gains (b, k) broadcast to n entries (Eq. (23))."""
@@ -677,7 +688,7 @@ def tune(
     name = controller_name or ex.default_controller
     spec = LossSpec() if loss is None else loss
     setup = training_settings(ex, t1=t1, dt=dt, rtol=rtol, atol=atol, solver=solver)
-    implementation = default_implementation(ex) if implementation is None else implementation
+    implementation = implementation_for(ex, implementation)  # + the model's actuator limits
     if isinstance(max_s_gain, str):
         if max_s_gain != "auto":
             raise ConfigError(f"tune: max_s_gain must be a number, None (no cap) or 'auto', got {max_s_gain!r}")
@@ -699,6 +710,15 @@ def tune(
                                 method=method, gradients=gradients, checkpoints=checkpoints,
                                 inputs=sum(int(np.size(v)) for v in theta.values()), implementation=implementation)
     start_gains = {k: _to_py(v) for k, v in param.gains(theta).items()}
+    moved = _moved_gains(init, start_gains, tuned)
+    # the start is the given gains exactly (log/exp round trips differ in the last bits), except where moved
+    start_gains = {k: (_to_py(init[k]) if k in init and k not in moved and np.shape(init[k]) == np.shape(v) else v)
+                   for k, v in start_gains.items()}
+    if moved and log is not None:
+        log("note: tune starts from " + ", ".join(f"{k} = {new:g} instead of the given {old:g}" for k, (old, new)
+                                                 in moved.items())
+            + " (eta = softplus(theta) > 0 cannot start at 0); the held-out 'initial' row and steps=0 use "
+              "these start gains; give --gain eta=VALUE (> 0) to choose the start, or leave eta out of --tune")
     draw_params = sample_draws(ex, draws, seed, spread)
     scales = reference_scales(ex, name, start_gains, draw_params, plan.forward)
     loss_fn = make_batch_loss(ex, param, spec, scales, sim_kwargs=plan.gradient)
@@ -714,7 +734,8 @@ def tune(
     history, best, step_times = _optimise(compiled, theta, draw_params, opt, steps, param, callback, adversary)
     return TuningResult(
         controller=name, tuned=tuned, initial_gains=start_gains,
-        gains={k: _to_py(v) for k, v in param.gains(best).items()}, history=history, scales=scales,
+        gains=dict(start_gains) if best is theta else {k: _to_py(v) for k, v in param.gains(best).items()},
+        history=history, scales=scales,
         seconds_per_step=float(np.median(step_times[1:] if len(step_times) > 1 else step_times)),
         compile_seconds=compile_s,
         peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
@@ -724,6 +745,8 @@ def tune(
                       optimizer=optimizer, lr=lr, seed=seed,
                       **_setup_record(setup, plan, method, gradients, checkpoints), max_s_gain=max_s_gain,
                       per_coordinate=list(per_coordinate),
+                      given_gains={k: _to_py(v) for k, v in init.items()},
+                      moved_initial_gains={k: list(v) for k, v in moved.items()},
                       loss=dataclasses.asdict(spec) | {"weights": dict(spec.weights)},
                       robust=robust, inner_steps=inner_steps, inner_starts=inner_starts,
                       inner_corners=inner_corners),
