@@ -7,9 +7,10 @@ StableHLO operations of ``jax.jit(f).lower(...)``) is the load-independent measu
 cost: before issue 20 the small linear algebra was unrolled scalar by scalar at every size, and
 the program grew faster than the number of joints (benchmarks/compile_scaling.py, 8 draws:
 100,524 / 259,903 operations for a 2- / 4-link chain; this arm's program, 2 draws: 259,903, XLA
-compile 473 s at load 7; after: 54,630 operations, 129 s at load 6 — measured on commit bd097f2
-and on this change).  The bound leaves room for small changes of the closed loop and fails on the
-old program by a factor > 2.
+compile 473 s at load 7).  The whole-vector lowering brought it to 54,630 operations (commit
+55b4f81: compile 112.8 CPU s for 8 draws), and tracing the Jacobian once (a draw's first loop
+iteration linearises at t0 instead of a second copy before the loop) to 28,802.  The bound fails
+on both earlier programs.
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ from smcjax.systems.loader import resolve_system  # noqa: E402
 
 ARM4 = os.path.join(os.path.dirname(__file__), "models", "arm4.toml")
 #: StableHLO operations of the arm's default sweep program (2 draws) may not exceed this
-MAX_OPS = 120_000
+MAX_OPS = 40_000
 
 
 def _ops(text: str) -> int:
@@ -93,24 +94,14 @@ def test_vector_lowering_gives_the_plain_right_hand_side_and_jacobian(arm4):
         np.testing.assert_allclose(b, a, rtol=1e-10, atol=1e-12 * float(jnp.max(jnp.abs(a))))
 
 
-#: the arm's metrics on the code before issue 20's change (commit bd097f2, benchmarks/compile_scaling.py
-#: --systems arm4 --engines rodas5p --draws 2 --t1 0.05 --run): max|e_i|, ΔE_i, max|u_i|, the steps
-BEFORE = {
-    "max_abs_error": [0.0002206074974524519, 0.00041971481129027266, 0.0001238901838855888, 1.147167642767677e-06,
-                      0.00025538088160467765, 0.0004823165343747493, 0.00014380245080314324, 3.3477080426669303e-06],
-    "control_cost": [0.10445937359672325, 0.16914854449746036, 0.06442842395502044, 0.039360964106920894,
-                     0.12098733300328497, 0.19347939291827376, 0.07773908928360766, 0.030072778663551333],
-    "max_abs_control": [2.713864612942209, 3.669681365275034, 1.3945930638086095, 0.8900821019302104,
-                        3.116609137474178, 4.210343430079911, 1.7038213494801135, 0.7798433856551409],
-    "num_steps": [16, 17],
-}
-
-
 @pytest.mark.slow
-def test_the_arms_sweep_numbers_are_those_before_the_change(arm4):
+def test_the_lowered_sweep_program_gives_the_plain_programs_numbers(arm4):
+    """The arm's default sweep program (whole-vector lowering of the small linear algebra) against the
+    same kernel on the unrewritten closed loop (``lower_linalg=False``: batched LAPACK): same steps,
+    metrics to round-off."""
     ex, ctrl = arm4
-    r = simulate_batch(example_builder(ex), _draws(ex, 2), ctrl, method="adaptive", adaptive_method="rodas5p",
-                       t1=0.05, rtol=ex.rtol, atol=ex.atol, dt=None)
+    outs = [simulate_batch(example_builder(ex), _draws(ex, 2), ctrl, method="adaptive", adaptive_method="rodas5p",
+                           t1=0.05, rtol=ex.rtol, atol=ex.atol, dt=None, lower_linalg=low) for low in (True, False)]
     for k in ("max_abs_error", "control_cost", "max_abs_control"):
-        np.testing.assert_allclose(np.asarray(getattr(r.metrics, k)).reshape(-1), BEFORE[k], rtol=1e-7)
-    assert np.asarray(r.num_steps).tolist() == BEFORE["num_steps"]
+        np.testing.assert_allclose(getattr(outs[0].metrics, k), getattr(outs[1].metrics, k), rtol=1e-8)
+    assert np.asarray(outs[0].num_steps).tolist() == np.asarray(outs[1].num_steps).tolist()
