@@ -49,7 +49,7 @@ from smcjax.batch.engine import Diffrax, Engine, Sampled, engine_key, select_eng
 from smcjax.closedloop.implementation import split_drawn
 from smcjax.closedloop.metrics import METRIC_INFO
 from smcjax.errors import ConfigError
-from smcjax.studies.cache import ProgramCache
+from smcjax.studies.cache import ProgramCache, announced_compile
 from smcjax.studies.sweep.config import LANES, SweepSetup
 from smcjax.studies.sweep.store import SweepStore, tmp_name
 from smcjax.systems import system_key, system_record
@@ -285,13 +285,11 @@ class ChunkEvaluator:
         if self._compiled is None:
             what = (f"the sweep program ({self.engine.kind} {self.integration['method']}, {self.size} draws "
                     f"per chunk, {self.n_devices} device(s))")
+            with announced_compile(self.log, what) as timing:
+                self._compiled = self._compile(arrays)
+            self.compile_s = timing["seconds"]
             if self.log is not None:
-                self.log(f"compiling {what} ...")
-            t = time.perf_counter()
-            self._compiled = self._compile(arrays)
-            self.compile_s = time.perf_counter() - t
-            if self.log is not None:
-                self.log(f"compiled in {self.compile_s:.1f} s (program cache: {self.program_cache})")
+                self.log(f"  (program cache: {self.program_cache})")
         t = time.perf_counter()
         out = self._compiled(arrays)
         out = {name: np.asarray(v)[:k] for name, v in out.items()}
