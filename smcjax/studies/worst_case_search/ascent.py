@@ -34,7 +34,7 @@ def _adam(lr: float, steps: int):
 
 def ascend(objective: WorstCaseObjective, controller, z0, *, steps: int, lr: float, scale: float,
            callback: Callable[[int, np.ndarray], None] | None = None) -> AscentPath:
-    """Projected Adam ascent of all K starts at once: z ← Π_[−1,1](z + Adam(∂J/∂z / J_ref)).
+    """Projected Adam ascent of all K starts at once: ``z ← Π_[−1,1](z + Adam(∂J/∂z / J_ref))``.
 
     A start whose value or gradient is not finite (or whose run diverged) stays where it is from
     then on.  Stops early when no start moves any more (all held at the box's bounds by the
