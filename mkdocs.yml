@@ -3,6 +3,9 @@ site_description: Differentiable simulation and batch studies of continuous slid
 docs_dir: docs
 site_dir: site
 strict: true
+# the build's own scripts (gen-files scripts, hooks, the griffe extension) are not pages
+exclude_docs: |
+  *.py
 
 theme:
   name: material

@@ -341,15 +341,16 @@ def test_gradient_of_a_metric_with_respect_to_a_mass():
 
 
 @pytest.mark.slow
-def test_readme_mjcf_example_runs(monkeypatch):
-    """The README's "Your own robot (MJCF)" Python block runs as written and tracks the circle."""
+def test_own_robot_page_mjcf_example_runs(monkeypatch):
+    """The "Your own robot (MJCF)" Python block (docs/how-to/own-robot.md) runs as written and tracks the circle."""
     root = pathlib.Path(__file__).resolve().parents[1]
-    blocks = [b for b in re.findall(r"```python\n(.*?)```", (root / "README.md").read_text(), flags=re.S)
+    page = root / "docs" / "how-to" / "own-robot.md"
+    blocks = [b for b in re.findall(r"```python\n(.*?)```", page.read_text(), flags=re.S)
               if "MjcfSystem.from_xml" in b]
     assert len(blocks) == 1
     monkeypatch.chdir(root)
     namespace: dict = {}
-    exec(compile(blocks[0], "README.md", "exec"), namespace)
+    exec(compile(blocks[0], str(page.relative_to(root)), "exec"), namespace)
     result = namespace["result"]
     assert result.status_name() == "successful"
     assert float(result.metrics.max_abs_error.max()) < 5e-3

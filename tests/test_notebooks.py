@@ -70,7 +70,7 @@ def _kernel_env(monkeypatch) -> None:
 
 def test_the_notebooks_are_the_listed_ones():
     on_disk = tuple(sorted(p.name for p in NB_DIR.glob("*.ipynb")))
-    assert on_disk == NOTEBOOKS, "add a new notebook to NOTEBOOKS (and to the README's list)"
+    assert on_disk == NOTEBOOKS, "add a new notebook to NOTEBOOKS (and to docs/notebooks/index.md and mkdocs.yml's nav)"
 
 
 @pytest.mark.parametrize("name", NOTEBOOKS)

@@ -35,7 +35,7 @@ SAMPLE_RATE_RTOL = 0.02
 SAMPLE_RATE_DRAWS = 16
 
 SYSTEM_HELP = (f"a paper system ({', '.join(PAPER_SYSTEMS)}), an MJCF file (.xml), package:path/model.xml, "
-               "a study file (.toml) or package.module:attribute (README: Your own robot); "
+               "a study file (.toml) or package.module:attribute (docs: how-to/own-robot.md); "
                "'smcjax describe SYSTEM' lists its joints, parameters, task and default gains")
 ACTUAL_HELP = ("actual-system parameter, repeatable: spherical m, g, cd; triple m1, m2, m3, g; an MJCF robot or "
                "study file mass:BODY, damping:JOINT, armature:JOINT, ... ('smcjax describe SYSTEM' lists them)")
@@ -160,7 +160,7 @@ def add_sweep(subparsers) -> None:
                    help="on a CPU-only machine, split the host into N JAX devices so the draws are "
                         "sharded over N cores ('auto' = all cores, the default; 1 = one device). "
                         "Results do not depend on N.  GPUs/TPUs are always all used.")
-    c = p.add_argument_group("beyond one machine (README: Sweeps on a cluster)")
+    c = p.add_argument_group("beyond one machine (docs: how-to/cluster.md)")
     c.add_argument("--shard", default=None, metavar="K/N",
                    help="compute only the chunks c = K (mod N) into the shared --out, on this process's "
                         "devices (one SLURM array task each); writes chunk files only: run "
