@@ -7,8 +7,11 @@
   no outputs; what ``tests/test_docs.py`` does).  Executed, a failing cell fails the build
   (``allow_errors: false`` in ``mkdocs.yml``).
 * The kernel inherits this process's environment, set here as ``tests/test_notebooks.py`` sets it:
-  ``SMCJAX_NB_SCALE=small`` unless already set (``full`` runs the paper's horizons), ``MPLBACKEND=Agg``,
-  the repository on ``PYTHONPATH``, the shared JAX compilation cache, ``EQX_ON_ERROR=nan``.
+  ``SMCJAX_NB_SCALE=small`` unless already set (``full`` runs the paper's horizons), the repository on
+  ``PYTHONPATH``, the shared JAX compilation cache, ``EQX_ON_ERROR=nan`` — but matplotlib's inline backend
+  (the test's ``MPLBACKEND=Agg`` would draw no figure into the page).
+* Executed, every notebook page must show at least one figure, or the build fails: a figure that silently
+  went missing (a backend, a ``plt.show`` dropped) is a failing page.
 * A notebook whose optional packages are missing (05 needs MuJoCo, MJX and dm_control) is shown
   without executing it, with a note in the build log.
 * The API reference's navigation comes from ``docs/gen_api.py`` (the same list of pages it writes).
@@ -21,6 +24,7 @@ import logging
 import os
 from pathlib import Path
 
+from mkdocs.exceptions import PluginError
 from mkdocs.plugins import event_priority
 from mkdocs.structure.files import File
 
@@ -28,6 +32,9 @@ ROOT = Path(__file__).resolve().parents[1]
 NB_DIR = ROOT / "notebooks"
 #: notebooks that need optional packages: name -> modules (as in tests/test_notebooks.py)
 NEEDS = {"05_robot_arm.ipynb": ("mujoco", "mujoco.mjx", "dm_control")}
+#: how an executed figure appears in the page mkdocs-jupyter writes (nbconvert's lab template)
+FIGURE = 'src="data:image/png;base64,'
+INLINE_BACKEND = "module://matplotlib_inline.backend_inline"
 log = logging.getLogger("mkdocs.hooks.smcjax")
 
 
@@ -58,19 +65,25 @@ def _api_nav() -> list:
     return module.nav()
 
 
+_EXECUTED: set[str] = set()  # the notebooks this build executes
+
+
 def on_config(config):
     jupyter = config.plugins["mkdocs-jupyter"]
     jupyter.config["execute"] = execute_notebooks()
+    _EXECUTED.clear()
     if jupyter.config["execute"]:
         ignore = list(jupyter.config["execute_ignore"])
-        for name in sorted(NEEDS):
-            missing = _missing(name)
+        for path in sorted(NB_DIR.glob("*.ipynb")):
+            missing = _missing(path.name)
             if missing:
-                log.info("notebooks/%s is shown without outputs: %s not installed", name, ", ".join(missing))
-                ignore.append(f"*/{name}")
+                log.info("notebooks/%s is shown without outputs: %s not installed", path.name, ", ".join(missing))
+                ignore.append(f"*/{path.name}")
+            else:
+                _EXECUTED.add(f"notebooks/{path.name}")
         jupyter.config["execute_ignore"] = ignore
     os.environ.setdefault("SMCJAX_NB_SCALE", "small")
-    os.environ.setdefault("MPLBACKEND", "Agg")
+    os.environ["MPLBACKEND"] = INLINE_BACKEND  # the kernel's figures go into the page
     os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (str(ROOT), os.environ.get("PYTHONPATH")) if p)
     cache = os.environ.get("SMCJAX_JAX_CACHE", str(ROOT / ".jax_cache"))
     os.environ.setdefault("JAX_COMPILATION_CACHE_DIR", os.path.abspath(cache))
@@ -88,3 +101,10 @@ def on_files(files, config):
         files.append(File(f"notebooks/{path.name}", src_dir=str(ROOT), dest_dir=config.site_dir,
                           use_directory_urls=config.use_directory_urls))
     return files
+
+
+def on_post_page(output, page, config):
+    """An executed notebook's page without a figure fails the build."""
+    if page.file.src_uri in _EXECUTED and FIGURE not in output:
+        raise PluginError(f"{page.file.src_uri}: executed, but its page shows no figure")
+    return output
