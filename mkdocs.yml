@@ -102,6 +102,7 @@ nav:
       - Monte-Carlo robustness: notebooks/03_monte_carlo.ipynb
       - Gain tuning: notebooks/04_gain_tuning.ipynb
       - A robot arm from MJCF: notebooks/05_robot_arm.ipynb
+      - Digital implementation: notebooks/06_digital_implementation.ipynb
   - How-to guides:
       - Run one simulation: how-to/run.md
       - Your own system in Python: how-to/own-system.md
