@@ -39,7 +39,8 @@ NOTEBOOKS = (
 NEEDS = {"05_robot_arm.ipynb": (("mujoco", "mujoco.mjx", "dm_control"),
                                 "the [mjx] extra (mujoco, mujoco-mjx) and dm-control (the Jaco model)")}
 #: notebooks that take more than a minute at small size (CI's quick tier deselects them)
-SLOW = {"05_robot_arm.ipynb", "06_digital_implementation.ipynb"}  # 06: 4-8 min at small size (2 shared cores, load 10-12)
+#: (06: 4-8 min at small size on 2 shared cores, load 10-12)
+SLOW = {"05_robot_arm.ipynb", "06_digital_implementation.ipynb"}
 CELL_TIMEOUT_S = 600
 _ANSI = re.compile(r"\x1b\[[0-9;]*[A-Za-z]")
 
