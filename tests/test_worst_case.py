@@ -103,9 +103,12 @@ def test_report_is_complete_and_consistent(result):
 
 
 def test_metric_definitions():
-    m = Metrics(*(jnp.asarray(x) for x in (
-        [[1.0, -3.0, 2.0]], [[0.0] * 3], [[1.0, 2.0, 4.0]], [[5.0, 1.0, 2.0]], [[0.0] * 3], [[0.0] * 3],
-        [[0.0] * 3], [7.0], [[0.0]])))
+    z = [[0.0] * 3]
+    m = Metrics(**{k: jnp.asarray(v) for k, v in dict(
+        max_abs_error=[[1.0, -3.0, 2.0]], max_abs_error_rate=z, control_cost=[[1.0, 2.0, 4.0]],
+        max_abs_control=[[5.0, 1.0, 2.0]], total_variation=z, integral_squared_error=z, final_abs_error=z,
+        max_uncertainty_inf_norm=[7.0], final_constraint_residual=[[0.0]], adapted_gain_max=[0.0],
+        adapted_gain_final=[0.0]).items()})
     got = {k: float(metric_value(m, k)[0]) for k in WORST_CASE_METRICS}
     assert got == {"max_abs_error": 2.0, "control_cost": 7.0, "max_abs_control": 5.0, "max_uncertainty_inf_norm": 7.0}
 
