@@ -180,3 +180,18 @@ def test_run_reports_units_and_warns_when_the_force_exceeds_the_model(tmp_path, 
     assert data["units"]["max_abs_control"] == ["rad/s²"] and data["force_units"] == ["N·m"]
     assert data["force_limits"] == [pytest.approx(0.1)] and data["exceeded"] == ["hinge"]
     assert data["max_abs_control_force"][0] > 0.1
+
+
+# ---------------------------------------------------------------------------------------------- shipped files
+
+SHIPPED_STUDIES = sorted((ROOT / "smcjax" / "systems" / "models").glob("*.toml"))
+
+
+@pytest.mark.parametrize("path", SHIPPED_STUDIES, ids=lambda p: p.stem)
+def test_every_shipped_study_file_loads(path):
+    """The study files shipped in the package load as they are (the Jaco's lacked ``actuation`` once the
+    refusal of actuator-less models came in, and only the slow-tier notebook found it)."""
+    if "dm_control:" in path.read_text():
+        pytest.importorskip("dm_control", reason="dm-control (the Jaco's model) is not installed")
+    ex = load_study(str(path))
+    assert ex.name and ex.source == str(path)
