@@ -10,7 +10,8 @@ and why ΔE of Table 1 barely moves with Γ.
     times (spherical: diag-smc Eq. (38), Γ = 0.2 / 2 / 20; triple: matrix-smc Eq. (47),
     Γ = 4 / 40 / 400 with λ_M = 30), and
   * the adaptive law started from the under-estimate (adaptive-diag-smc, Γ̂(0) = 0.2; triple:
-    adaptive-matrix-smc, Γ̂(0) = λ_M Γ/10 = 120), registry gains otherwise.
+    adaptive-matrix-smc, Γ̂(0) = λ_M Γ/10 = 120, its registry band 0.005 and κ = 1e7, and once more
+    with the class defaults band 0.5, κ = 1e5), registry gains otherwise.
 Reports q99 and max of max_t‖e‖∞ with the sweep summary's bootstrap CIs, ΔE = Σ_i ∫|u_i| dt
 (Eq. (58)), the total variation of u (chattering), and for the adaptive law Γ̂_max, Γ̂(t1) against
 each draw's true max_t‖δq̈‖∞ (Eq. (20)).  Writes DIR/sweeps_SYSTEM.md / .json and one sweep folder per row.
@@ -54,6 +55,9 @@ def configurations(system: str) -> list[dict]:
                      "dt": None})
     rows.append({"label": "adaptive-matrix-smc Γ̂(0)=120", "controller": "adaptive-matrix-smc",
                  "gains": dict(ex.gains["adaptive-matrix-smc"]), "dt": None})
+    # the class defaults (band 0.5 ε, κ = 1e5): ‖s‖∞ stays inside that band, so Γ̂ never grows
+    rows.append({"label": "adaptive-matrix-smc Γ̂(0)=120 band=0.5", "controller": "adaptive-matrix-smc",
+                 "gains": {**ex.gains["adaptive-matrix-smc"], "band": 0.5, "adapt_rate": 1e5}, "dt": None})
     return rows
 
 

@@ -342,13 +342,19 @@ def test_heldout_settings_are_the_paper_setup_unless_overridden():
                                             (dict(rtol=1e-6), "atol"), (dict(solver="rk4"), "solver"),
                                             (dict(lr=0.0), "lr")])
 def test_tune_refuses_a_bad_training_setup_before_compiling(monkeypatch, kwargs, option):
-    monkeypatch.setattr("smcjax.studies.tune.training.reference_scales", _must_not_run)
+    _no_simulation(monkeypatch)
     with pytest.raises(ConfigError, match=option):
         tune(SYSTEM, "diag-smc", draws=1, steps=1, **kwargs)
 
 
 def _must_not_run(*args, **kwargs):
     raise AssertionError("the bad option must be refused before any simulation")
+
+
+def _no_simulation(monkeypatch):
+    """tune's first simulations: the reference run (robust tuning) and the compiled training step."""
+    monkeypatch.setattr("smcjax.studies.tune.training.reference_scales", _must_not_run)
+    monkeypatch.setattr("smcjax.studies.tune.training._compile", _must_not_run)
 
 
 @pytest.mark.parametrize("heldout_sim, option", [(dict(t1=0.0), "t1"), (dict(rtol=1e-6), "atol")])
@@ -387,7 +393,7 @@ def test_cli_tune_refuses_bad_options_up_front(tmp_path, monkeypatch, capsys, ex
                                             (dict(robust="worst-case", inner_steps=0), "inner_steps"),
                                             (dict(robust="worst-case", inner_starts=1.5), "inner_starts")])
 def test_tune_refuses_bad_robust_options_before_simulating(monkeypatch, kwargs, option):
-    monkeypatch.setattr("smcjax.studies.tune.training.reference_scales", _must_not_run)
+    _no_simulation(monkeypatch)
     with pytest.raises(ConfigError, match=option):
         tune(SYSTEM, "diag-smc", draws=1, steps=1, t1=0.05, **kwargs)
 

@@ -7,6 +7,7 @@ diagonal SMC over 0.05 s (500 steps of h = 1e-4), the default box (m Â±20 %, g Â
 
 import json
 import os
+from contextlib import nullcontext
 
 import jax.numpy as jnp
 import numpy as np
@@ -135,6 +136,27 @@ def test_budget_cuts_the_steps_and_refuses_too_small_budgets():
         plan_search(3, starts=8, sweep_draws=64, sweep_starts=None, steps=5, corners="auto", budget=100)
     wide = plan_search(7, starts=8, sweep_draws=8, sweep_starts=0, steps=1, corners="auto", budget=None)
     assert wide.corners is False and wide.n_corners == 128
+
+
+@pytest.mark.parametrize("d, budget", [(8, 40), (3, 40), (8, 100), (2, 31), (8, 151), (8, 152), (8, 10_000)])
+def test_a_budget_shrinks_the_default_sizes_until_one_step_fits(d, budget):
+    """Sizes left at their defaults (None) shrink to a budget that cannot hold them (fewer starts first, then a
+    smaller sweep); the plan then fits and takes at least one step; given sizes never change (refused instead)."""
+    plan = plan_search(d, starts=None, sweep_draws=None, sweep_starts=None, steps=10, corners="auto", budget=budget)
+    assert plan.planned() <= budget and plan.steps >= 1
+    assert 1 <= plan.starts <= 8 and plan.starts <= plan.sweep_draws <= 64
+    assert plan.sweep_draws % plan.starts == 0 or plan.sweep_draws == 64
+    corner_lanes = 0 if 2 ** d > 64 else -(-2 ** d // 8) * 8  # "auto" corners, in lanes of 8 starts
+    if 64 + corner_lanes + 8 + GRADIENT_COST * 8 <= budget:  # the defaults fit: unchanged
+        assert (plan.starts, plan.sweep_draws) == (8, 64)
+    default = plan_search(d, starts=None, sweep_draws=None, sweep_starts=None, steps=10, corners="auto", budget=None)
+    assert (default.starts, default.sweep_draws) == (8, 64)
+    with pytest.raises(ValueError, match=f"--budget {budget}: too small") if budget < 152 else nullcontext():
+        plan_search(d, starts=8, sweep_draws=64, sweep_starts=None, steps=10, corners=False, budget=budget)
+    kept = plan_search(d, starts=None, sweep_draws=2, sweep_starts=None, steps=10, corners=False, budget=budget)
+    assert kept.sweep_draws == 2  # a given sweep size stays; only the starts shrink
+    with pytest.raises(ValueError, match="--budget 5: too small"):  # not even one start and one step
+        plan_search(d, starts=None, sweep_draws=None, sweep_starts=None, steps=10, corners="auto", budget=5)
 
 
 def test_cli_bad_metric_exits_2_naming_the_metrics(capsys):

@@ -300,15 +300,18 @@ def add_worst_case(subparsers) -> None:
     p.add_argument("--dist", choices=DISTRIBUTION_NAMES, default="uniform",
                    help="uniform: the box is ±spread; normal: the ±3 std support")
     p.add_argument("--seed", type=int, default=0, help="seed of the initial sweep and the random starts")
-    p.add_argument("--draws", type=int, default=64, metavar="N",
-                   help="draws of the initial sweep that seeds the starts (default 64)")
-    p.add_argument("--starts", type=int, default=8, metavar="K", help="ascent starts, one batch (default 8)")
+    p.add_argument("--draws", type=int, default=None, metavar="N",
+                   help="draws of the initial sweep that seeds the starts (default 64; fewer when --budget "
+                        "cannot hold them)")
+    p.add_argument("--starts", type=int, default=None, metavar="K",
+                   help="ascent starts, one batch (default 8; fewer when --budget cannot hold them)")
     p.add_argument("--sweep-starts", type=int, default=None, metavar="KS",
                    help="how many starts are the worst sweep draws (default K/2; the rest are random)")
     p.add_argument("--steps", type=int, default=10, metavar="S", help="ascent steps (default 10)")
     p.add_argument("--budget", type=int, default=None, metavar="SIMULATIONS",
                    help="at most this many simulations (one forward run of one draw = 1, one gradient = "
-                        "smcjax.studies.worst_case_search.GRADIENT_COST); cuts --steps")
+                        "smcjax.studies.worst_case_search.GRADIENT_COST); cuts --steps, and shrinks --starts and "
+                        "--draws when they are not given and one ascent step would not fit")
     p.add_argument("--lr", type=float, default=0.3, help="Adam learning rate in box units z in [-1, 1]")
     p.add_argument("--corners", choices=["auto", "yes", "no"], default="auto",
                    help="simulate the 2^d corners too (auto: when 2^d <= 64)")

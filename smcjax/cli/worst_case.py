@@ -6,12 +6,14 @@ from __future__ import annotations
 import math
 import os
 import sys
+import types
 
 from smcjax.cli.implementation_options import implementation_from_args
 from smcjax.cli.options import check_output_dir, parse_key_values, parse_spread, resolve_run_settings
 from smcjax.errors import ConfigError
 from smcjax.plots.worst_case import save_worst_case_figure
 from smcjax.studies.worst_case_search import check_metric, print_worst_case, worst_case
+from smcjax.studies.worst_case_search.search import DEFAULT_STARTS, DEFAULT_SWEEP_DRAWS
 
 
 def _progress(step: int, values) -> None:
@@ -26,16 +28,18 @@ RESULT_FILES = ("worst_case.json", "worst_case.png")
 
 def check_search_options(args) -> None:
     """The search's counts and sizes, checked (and named) before the system is loaded; never clipped."""
-    checks = [("--starts", args.starts, 1), ("--draws", args.draws, 1), ("--steps", args.steps, 0),
-              ("--traj-points", args.traj_points, 2)]
-    checks += [(o, v, 1) for o, v in (("--budget", args.budget), ("--checkpoint-every", args.checkpoint_every),
+    checks = [("--steps", args.steps, 0), ("--traj-points", args.traj_points, 2)]
+    checks += [(o, v, 1) for o, v in (("--starts", args.starts), ("--draws", args.draws), ("--budget", args.budget),
+                                      ("--checkpoint-every", args.checkpoint_every),
                                       ("--max-steps", args.max_steps)) if v is not None]
     for option, value, low in checks:
         if value < low:
             raise ConfigError(f"{option} must be an integer >= {low}, got {value}")
-    if args.sweep_starts is not None and not 0 <= args.sweep_starts <= min(args.starts, args.draws):
+    starts = DEFAULT_STARTS if args.starts is None else args.starts
+    draws = DEFAULT_SWEEP_DRAWS if args.draws is None else args.draws
+    if args.sweep_starts is not None and not 0 <= args.sweep_starts <= min(starts, draws):
         raise ConfigError(f"--sweep-starts must be an integer in [0, min(--starts, --draws)] = "
-                          f"[0, {min(args.starts, args.draws)}], got {args.sweep_starts}")
+                          f"[0, {min(starts, draws)}], got {args.sweep_starts}")
     if not (math.isfinite(args.lr) and args.lr > 0):
         raise ConfigError(f"--lr must be a finite number > 0, got {args.lr}")
 
@@ -57,7 +61,8 @@ def worst_case_command(args) -> int:
     check_search_options(args)
     spread = parse_spread(args.spread) or None
     parse_key_values(args.actual, "--actual")
-    s = resolve_run_settings(args)  # controller, gains, solver settings; step guard over the box (--draws)
+    # controller, gains, solver settings; the step guard over the box of the sweep's draws
+    s = resolve_run_settings(types.SimpleNamespace(**{**vars(args), "draws": args.draws or DEFAULT_SWEEP_DRAWS}))
     ex, name = s["example"], s["controller_name"]
     out = args.out or f"worst-case-{ex.name}-{name}-{metric}"
     check_result_folder(out)

@@ -132,12 +132,15 @@ TRIPLE = PaperExample(
         "super-twisting": dict(_TRI_SMC),
         "adaptive-diag-smc": {"b": 10.0, "k": 10.0, "eps": 1e-2, "mu_min": 0.05, "mu_max": 0.3, "eta": 50.0,
                               "gamma0": 4.0, "adapt_rate": 1e4, "gamma_max": 400.0},
+        # band 0.005: the paper's ε = 1e-2 is wide for this loop (‖s‖∞ ≤ 5e-4 = 0.05 ε at λ_M Γ = 120), so the
+        # class default band 0.5 never lets Γ̂ grow; 64 draws × 1 s: q99 max|e| 1.18e-5 against 5.26e-5 of
+        # matrix-smc at Γ = 4 (band 0.5: 6.34e-5, Γ̂ only decays), the same ΔE and total variation
         "adaptive-matrix-smc": {"b": 10.0, "k": 10.0, "eps": 1e-2, "eta": 50.0,
-                                "gamma0": 120.0, "adapt_rate": 1e5, "gamma_max": 12000.0},
+                                "gamma0": 120.0, "adapt_rate": 1e7, "gamma_max": 12000.0, "band": 0.005},
     },
     gains_source={
         "adaptive-diag-smc": "smcjax choice (diag-smc's B, K, ε, μ, η; Γ̂(0) = Γ/10)",
-        "adaptive-matrix-smc": "smcjax choice (paper's B, K, ε, η; Γ̂(0) = λ_M Γ/10)",
+        "adaptive-matrix-smc": "smcjax choice (paper's B, K, ε, η; Γ̂(0) = λ_M Γ/10; band 0.005 ε, κ = 1e7)",
         "matrix-smc": "paper (Sect. 4.2)",
         "pid": "smcjax choice (spherical-pendulum PID gains)",
         "sign-smc": "smcjax choice (paper's Γ, B, K; μ bounds bracket 1/diag(M_a))",

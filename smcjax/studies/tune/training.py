@@ -391,7 +391,7 @@ def _optimizer(name: str, lr: float):
 
 
 def make_batch_loss(system: str | PaperExample, param: GainParametrisation, spec: LossSpec, scales, *,
-                    sim_kwargs: Mapping):
+                    sim_kwargs: Mapping | None = None):
     """``loss(θ, draws) -> (scalar, aux)``: simulate the batch (Eqs. (13), (16)) and combine terms.
 
     ``sim_kwargs``: ``simulate_batch`` keywords; without a ``method`` those of
@@ -399,10 +399,17 @@ def make_batch_loss(system: str | PaperExample, param: GainParametrisation, spec
     fixed step).  Not jitted; wrap with ``jax.jit(jax.value_and_grad(loss, has_aux=True))`` (or
     the plan's :meth:`~smcjax.batch.dispatch.GradientPlan.value_and_grad` for forward mode).
     """
-    build = example_builder(_example(system))
-    engine = _engine(sim_kwargs, "gradient")
+    scaled = _scaled_batch_loss(system, param, spec, sim_kwargs=sim_kwargs)
+    return lambda theta, draws: scaled(theta, draws, scales)
 
-    def loss(theta, draws):
+
+def _scaled_batch_loss(system, param: GainParametrisation, spec: LossSpec, *, sim_kwargs: Mapping | None = None):
+    """``loss(θ, draws, scales)``: :func:`make_batch_loss` with the reference scales an argument, so one
+    compiled step serves the first evaluation (unit scales: the raw terms that become the scales) and training."""
+    build = example_builder(_example(system))
+    engine = _engine(sim_kwargs or {}, "gradient")
+
+    def loss(theta, draws, scales):
         res = simulate_batch(build, draws, param.controller(theta), engine)
         terms = per_draw_terms(res.metrics)
         value, aux = combine_loss(terms, scales, spec)
@@ -417,7 +424,13 @@ def reference_scales(system: str | PaperExample, controller_name: str, gains, dr
     ``sim_kwargs`` as :func:`make_batch_loss` (forward keywords)."""
     engine = _engine(sim_kwargs, "forward")
     res = simulate_batch(example_builder(_example(system)), draws, make_controller(controller_name, gains), engine)
-    if bool(jnp.any(res.diverged)):
+    return _scales_of(per_draw_terms(res.metrics), res.diverged, engine)
+
+
+def _scales_of(terms: Mapping, diverged, engine: Engine) -> dict:
+    """The reference scales (batch means of the terms) of a run at the initial gains; a
+    :class:`ConfigError` when some draw of it diverged."""
+    if bool(jnp.any(diverged)):
         if isinstance(engine, Sampled):
             ts = engine.implementation.sample_period
             raise ConfigError(f"tune: the initial gains diverge on some training draws at the sample period "
@@ -425,7 +438,6 @@ def reference_scales(system: str | PaperExample, controller_name: str, gains, dr
                               "--gain eps=...) or check the rate limit with 'smcjax sample-rate'")
         raise ConfigError("tune: the initial gains diverge on some training draws; "
                          "choose a smaller dt or other initial gains")
-    terms = per_draw_terms(res.metrics)
     return {k: float(jnp.mean(v)) for k, v in terms.items()}
 
 
@@ -472,11 +484,11 @@ def _initial_theta(param: GainParametrisation, init: Mapping, per_coordinate: Se
     return theta
 
 
-def _compile(loss_fn, theta, draws, plan: GradientPlan, log=None):
-    """``jax.jit`` of the plan's ``value_and_grad(loss)`` (reverse or forward mode) compiled ahead
-    of time: (compiled, seconds, XLA temp MB)."""
+def _compile(loss_fn, theta, draws, plan: GradientPlan, log=None, *, scales):
+    """``jax.jit`` of the plan's ``value_and_grad(loss)`` w.r.t. θ (reverse or forward mode) compiled ahead
+    of time, ``loss_fn(θ, draws, scales)``: (compiled, seconds, XLA temp MB)."""
     vg = jax.jit(plan.value_and_grad(loss_fn, has_aux=True))
-    compiled, compile_s = timed_compile(vg, theta, draws, log=log,
+    compiled, compile_s = timed_compile(vg, theta, draws, scales, log=log,
                                         what=f"the training step ({plan.engine} {plan.method}, {plan.gradients} mode)")
     try:
         xla_temp_mb = compiled.memory_analysis().temp_size_in_bytes / 2**20
@@ -720,18 +732,28 @@ def tune(
             + " (eta = softplus(theta) > 0 cannot start at 0); the held-out 'initial' row and steps=0 use "
               "these start gains; give --gain eta=VALUE (> 0) to choose the start, or leave eta out of --tune")
     draw_params = sample_draws(ex, draws, seed, spread)
-    scales = reference_scales(ex, name, start_gains, draw_params, plan.forward)
-    loss_fn = make_batch_loss(ex, param, spec, scales, sim_kwargs=plan.gradient)
-    adversary, batch = None, draw_params
-    if robust == "worst-case":
+    adversary = None
+    if robust == "worst-case":  # the adversary's scale is needed before the step (with its draws) is compiled
+        scales = reference_scales(ex, name, start_gains, draw_params, plan.forward)
         adversary = WorstCaseAdversary.warm_started(ex, param, plan.forward, seed, inner_starts, spread=spread,
                                                     steps=inner_steps, corners=inner_corners,
                                                     scale=scales["max_error"] / ex.problem().n or 1.0)
         batch = {k: jnp.concatenate([draw_params[k], v]) for k, v in adversary.params().items()}
+    else:
+        scales, batch = None, draw_params
     if log is not None:
         log(f"engine: {plan.reason}")
-    compiled, compile_s, xla_temp_mb = _compile(loss_fn, theta, batch, plan, log)
-    history, best, step_times = _optimise(compiled, theta, draw_params, opt, steps, param, callback, adversary)
+    # one compiled step, the scales an argument: its first run at unit scales gives the raw terms at the start
+    # gains (the scales), so no separate forward program is compiled for them (issue 20: a third of the arm's tune)
+    loss_fn = _scaled_batch_loss(ex, param, spec, sim_kwargs=plan.gradient)
+    unit = {k: jnp.ones(()) for k in LOSS_TERMS}
+    step_fn, compile_s, xla_temp_mb = _compile(loss_fn, theta, batch, plan, log, scales=unit)
+    if scales is None:
+        (_, aux0), _ = step_fn(theta, draw_params, unit)
+        scales = _scales_of(aux0["terms"], aux0["diverged"], plan.forward)
+    fixed = {k: jnp.asarray(v) for k, v in scales.items()}
+    history, best, step_times = _optimise(lambda th, d: step_fn(th, d, fixed), theta, draw_params, opt, steps,
+                                          param, callback, adversary)
     return TuningResult(
         controller=name, tuned=tuned, initial_gains=start_gains,
         gains=dict(start_gains) if best is theta else {k: _to_py(v) for k, v in param.gains(best).items()},

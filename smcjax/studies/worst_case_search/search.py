@@ -155,11 +155,47 @@ def _positive_int(option: str, v, minimum: int = 1) -> int:
     return int(v)
 
 
-def plan_search(d: int, *, starts: int, sweep_draws: int, sweep_starts: int | None, steps: int,
+#: the initial sweep's draws and the starts when neither is given (shrunk to fit a budget, :func:`plan_search`)
+DEFAULT_SWEEP_DRAWS, DEFAULT_STARTS = 64, 8
+
+
+def _fitted_sizes(budget: int, corner_cost, starts: int, sweep_draws: int, *, shrink_starts: bool,
+                  shrink_sweep: bool) -> tuple[int, int] | None:
+    """(starts, sweep draws) for which the sweep, the corners, the final evaluation and one ascent step fit
+    ``budget``: the most starts (down from ``starts`` when ``shrink_starts``), then the largest sweep (a
+    multiple of the starts, at most ``sweep_draws``; only ``sweep_draws`` itself unless ``shrink_sweep``);
+    ``None`` when nothing fits.  ``corner_cost(k)``: the corners' lanes at k starts."""
+    for k in range(starts, 0 if shrink_starts else starts - 1, -1):
+        room = budget - corner_cost(k) - k - GRADIENT_COST * k
+        m = min(sweep_draws, room) // k * k if shrink_sweep else sweep_draws
+        if m >= (k if shrink_sweep else 1) and math.ceil(m / k) * k <= room:
+            return k, m
+    return None
+
+
+def plan_search(d: int, *, starts: int | None, sweep_draws: int | None, sweep_starts: int | None, steps: int,
                 corners, budget: int | None) -> SearchPlan:
-    """Validate the sizes and cut ``steps`` to the ``budget`` (a :class:`ConfigError` if even one step does not fit)."""
-    starts = _positive_int("--starts", starts)
-    sweep_draws = _positive_int("--draws (the initial sweep)", sweep_draws)
+    """Validate the sizes and cut ``steps`` to the ``budget`` (a :class:`ConfigError` if even one step does not fit).
+
+    ``starts``/``sweep_draws`` ``None``: :data:`DEFAULT_STARTS` / :data:`DEFAULT_SWEEP_DRAWS`, shrunk (fewer
+    starts first, then a smaller sweep) when a ``budget`` cannot hold them and one ascent step; given sizes
+    are never changed (a budget too small for them is refused).
+    """
+    if budget is not None and (starts is None or sweep_draws is None):
+        b = _positive_int("--budget", budget)
+        k0 = DEFAULT_STARTS if starts is None else _positive_int("--starts", starts)
+        m0 = DEFAULT_SWEEP_DRAWS if sweep_draws is None else _positive_int("--draws (the initial sweep)",
+                                                                         sweep_draws)
+        n_c = 2 ** d if uses_corners(corners, d) else 0
+        fitted = _fitted_sizes(b, lambda k: math.ceil(n_c / k) * k if n_c else 0, k0, m0,
+                               shrink_starts=starts is None, shrink_sweep=sweep_draws is None)
+        if fitted is not None:
+            k, m = fitted
+            starts = k if starts is None else starts
+            sweep_draws = m if sweep_draws is None else sweep_draws
+    starts = DEFAULT_STARTS if starts is None else _positive_int("--starts", starts)
+    sweep_draws = DEFAULT_SWEEP_DRAWS if sweep_draws is None else _positive_int("--draws (the initial sweep)",
+                                                                                sweep_draws)
     steps = _positive_int("--steps", steps, 0)
     if sweep_starts is None:
         ks = min(starts // 2, sweep_draws)
@@ -208,8 +244,8 @@ class WorstCaseSetup:
 
 
 def make_worst_case_setup(example, controller=None, gains=None, *, metric, spread=None, dist="uniform",
-                          fixed=None, seed=0, starts=8, sweep_starts=None, steps=10, budget=None,
-                          sweep_draws=64, lr=0.3, corners="auto", verify=True, reference=None,
+                          fixed=None, seed=0, starts=None, sweep_starts=None, steps=10, budget=None,
+                          sweep_draws=None, lr=0.3, corners="auto", verify=True, reference=None,
                           settings=None, method="auto", checkpoint_every=None, implementation=None,
                           **solver_options) -> WorstCaseSetup:
     """Validate :func:`worst_case`'s arguments (everything is checked before any simulation)."""
@@ -464,9 +500,9 @@ def _setup_report(setup: WorstCaseSetup, scale: float) -> dict:
 
 def worst_case(example, controller: str | None = None, gains: Mapping | None = None, *,
                metric: str = "max_abs_error", spread: Mapping[str, float] | None = None, dist: str = "uniform",
-               fixed: Mapping[str, float] | None = None, seed: int = 0, starts: int = 8,
+               fixed: Mapping[str, float] | None = None, seed: int = 0, starts: int | None = None,
                sweep_starts: int | None = None, steps: int = 10, budget: int | None = None,
-               sweep_draws: int = 64, lr: float = 0.3, corners="auto", verify: bool = True,
+               sweep_draws: int | None = None, lr: float = 0.3, corners="auto", verify: bool = True,
                reference: SolverSettings | None = None, t1=None, dt=None, rtol=None, atol=None, solver=None,
                max_steps=None, settings: SolverSettings | None = None, method: str = "auto",
                checkpoint_every: int | None = None, traj_points: int = 401, out: str | None = None,
@@ -475,9 +511,10 @@ def worst_case(example, controller: str | None = None, gains: Mapping | None = N
 
     * ``controller``/``gains``/``spread``/``dist``/``fixed``/``seed`` and the solver options (or one
       ``settings``): as :func:`~smcjax.studies.sweep.run_sweep`; the default spread is the sweep's.
-    * ``starts`` K (one batch), ``sweep_starts`` K_s of them from the worst of a ``sweep_draws``
-      N₀-draw sweep (default K // 2), ``steps`` S ascent steps of Adam (``lr`` in z units),
-      ``budget``: at most that many simulations (cuts S); ``corners``: simulate the 2^d corners
+    * ``starts`` K (one batch, default 8), ``sweep_starts`` K_s of them from the worst of a ``sweep_draws``
+      N₀-draw sweep (default 64; K_s default K // 2), ``steps`` S ascent steps of Adam (``lr`` in z units),
+      ``budget``: at most that many simulations (cuts S; K and N₀ left at their defaults shrink to fit
+      one step, :func:`plan_search`); ``corners``: simulate the 2^d corners
       (``"auto"``: when 2^d ≤ :data:`MAX_CORNERS`).
     * ``verify``: re-simulate the worst point with ``reference`` (default :func:`reference_settings`).
     * ``method``/``checkpoint_every``: :func:`~smcjax.batch.simulate_batch`'s integration path
