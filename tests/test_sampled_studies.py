@@ -107,7 +107,8 @@ def test_a_study_file_can_ask_for_a_digital_implementation(tmp_path):
     impl = default_implementation(resolve_system(str(good)))
     assert impl.to_dict() == Implementation(1e-3, delay=1e-3, noise={"q": 1e-5}, force_limit=20.0,
                                             anti_windup="conditional").to_dict()
-    for bad, match in (("delay = 1e-3\n", r"\[implementation\] sample_period: is needed"), ("sample_period = 1e-3\nlag = 1\n", "unknown key"),
+    for bad, match in (("delay = 1e-3\n", r"\[implementation\] sample_period: is needed"),
+                       ("sample_period = 1e-3\nlag = 1\n", "unknown key"),
                        ("sample_period = -1.0\n", r"\[implementation\].*sample_period")):
         path = tmp_path / "bad.toml"
         path.write_text(text + "\n[implementation]\n" + bad)
