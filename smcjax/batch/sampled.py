@@ -22,6 +22,7 @@ import equinox as eqx
 import jax
 import jax.numpy as jnp
 
+from smcjax.batch._lowering import lower_small_linalg
 from smcjax.batch.fixed_step import build_batch
 from smcjax.closedloop.implementation import Implementation, split_drawn
 from smcjax.closedloop.sampled import SampledSimulationResult, check_sampled_inputs, sampled_core
@@ -30,11 +31,19 @@ from smcjax.control.controllers import Controller
 from smcjax.errors import ConfigError
 
 
+#: the small-linear-algebra lowering of the per-step right-hand side, by ``lower_linalg`` value
+_LOWERINGS = {"none": None, "scalar": lower_small_linalg,
+              "vector": lambda f: lower_small_linalg(f, vector=True)}
+
+
 @eqx.filter_jit
 def _kernel(problems, axes, controller, ctrl_axis, implementation, impl_axis, draws, values, *, t1, dt,
-            tab: Tableau) -> SampledSimulationResult:
+            tab: Tableau, lower_linalg: str = "scalar") -> SampledSimulationResult:
+    lower = _LOWERINGS[lower_linalg]
+
     def one(problem, ctrl, impl, draw, vals):
-        return sampled_core(problem, ctrl, impl.with_values(vals) if vals else impl, draw, t1=t1, dt=dt, tab=tab)
+        return sampled_core(problem, ctrl, impl.with_values(vals) if vals else impl, draw, t1=t1, dt=dt, tab=tab,
+                            lower=lower)
 
     return eqx.filter_vmap(one, in_axes=(axes, ctrl_axis, impl_axis, 0, 0))(problems, controller, implementation,
                                                                             draws, values)
@@ -70,6 +79,7 @@ def simulate_sampled_batch_from_params(
     chunk_size: int | None = None,
     draw_offset: int = 0,
     draw_index=None,
+    lower_linalg: str = "scalar",
 ) -> SampledSimulationResult:
     """Simulate ``build(params[i])`` for every draw i with the digital ``implementation``.
 
@@ -85,7 +95,13 @@ def simulate_sampled_batch_from_params(
     (int) array of the draws' length, traced (a sweep's chunk program passes them, so one program
     serves every chunk); it replaces ``draw_offset`` and needs ``chunk_size=None``.
     ``params`` may also hold drawn implementation parameters (module docstring), one value per draw.
+    ``lower_linalg``: ``"scalar"`` (default) unrolls each draw's small matrix algebra (M⁻¹, the FECM's
+    solves, Eqs. (7)-(8)) into elementwise arithmetic across the draws
+    (:func:`~smcjax.batch._lowering.lower_small_linalg`), ``"vector"`` its whole-vector form, ``"none"``
+    the plain vmapped body (batched LAPACK calls); the results agree to rounding.
     """
+    if lower_linalg not in _LOWERINGS:
+        raise ConfigError(f"lower_linalg must be one of {', '.join(_LOWERINGS)}, got {lower_linalg!r}")
     size = _leading_size(params)
     params, values = split_drawn(params)
     if values:
@@ -104,7 +120,7 @@ def simulate_sampled_batch_from_params(
         problems, axes = build_batch(build, params)
         return _kernel(problems, axes, controller, ctrl_axis, implementation, impl_axis,
                        jnp.asarray(draw_index, jnp.int32), values, t1=float(t1), dt=None if dt is None else float(dt),
-                       tab=tab)
+                       tab=tab, lower_linalg=lower_linalg)
     if int(draw_offset) != draw_offset or draw_offset < 0:
         raise ConfigError(f"draw_offset must be an integer >= 0, got {draw_offset!r}")
     if chunk_size is None or chunk_size >= size:
@@ -128,7 +144,7 @@ def simulate_sampled_batch_from_params(
         problems, axes = build_batch(build, p)
         draws = (int(draw_offset) + idx).astype(jnp.int32)
         r = _kernel(problems, axes, c, ctrl_axis, im, impl_axis, draws, _take(values, idx), t1=float(t1),
-                    dt=None if dt is None else float(dt), tab=tab)
+                    dt=None if dt is None else float(dt), tab=tab, lower_linalg=lower_linalg)
         parts.append(jax.tree_util.tree_map(lambda x, k=stop - start: x[:k], r))
     if len(parts) == 1:
         return parts[0]

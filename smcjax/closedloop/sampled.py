@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import math
 import sys
+from collections.abc import Callable
 from typing import NamedTuple
 
 import equinox as eqx
@@ -144,11 +145,11 @@ def _sample_monitor(mon: Monitors, k, u, gain) -> Monitors:
          jnp.maximum(mon.adapted_gain_max, gain), gain))
 
 
-def _integrate(problem, tab: Tableau, n_sub: int, ta, length, dyn, mon, F):
+def _integrate(problem, tab: Tableau, n_sub: int, ta, length, dyn, mon, F, rhs=held_rhs):
     """``n_sub`` explicit RK steps of length/n_sub from ``ta`` with the force F held; the
     monitors after every step (an FSAL tableau's last stage is the next step's first)."""
     h = length / n_sub
-    k1, _ = held_rhs(problem, ta, dyn, F)
+    k1, _ = rhs(problem, ta, dyn, F)
 
     def step(j, carry):
         y, m, k = carry
@@ -158,20 +159,20 @@ def _integrate(problem, tab: Tableau, n_sub: int, ta, length, dyn, mon, F):
         yi = y
         for i in range(1, tab.stages):
             yi = _axpy(y, h, tab.a[i - 1], ks)
-            ki, obs = held_rhs(problem, t + tab.c[i - 1] * h, yi, F)
+            ki, obs = rhs(problem, t + tab.c[i - 1] * h, yi, F)
             ks.append(ki)
         if tab.fsal:
             y1, k_next = yi, ks[-1]
         else:
             y1 = _axpy(y, h, tab.b, ks)
-            k_next, obs = held_rhs(problem, t + h, y1, F)
+            k_next, obs = rhs(problem, t + h, y1, F)
         return y1, _monitor(m, obs), k_next
 
     if tab.stages == 1:  # Euler: no stage evaluation to reuse
         def step(j, carry):  # noqa: F811 - the one-stage variant
             y, m, k = carry
             y1 = _axpy(y, h, (1.0,), [k])
-            k_next, obs = held_rhs(problem, ta + (j + 1) * h, y1, F)
+            k_next, obs = rhs(problem, ta + (j + 1) * h, y1, F)
             return y1, _monitor(m, obs), k_next
 
     dyn, mon, _ = jax.lax.fori_loop(0, n_sub, step, (dyn, mon, k1))
@@ -234,12 +235,15 @@ def _command(controller, anti_windup, spec: _Spec, e, e_dot, I, z, M, M_inv, Qc,
 
 
 def sampled_core(problem: TrackingProblem, controller: Controller, impl: Implementation, draw_index,
-                 *, t1: float, dt: float | None, tab: Tableau, save_control: bool = False) -> SampledSimulationResult:
+                 *, t1: float, dt: float | None, tab: Tableau, save_control: bool = False,
+                 lower: Callable[[Callable], Callable] | None = None) -> SampledSimulationResult:
     """One sampled-data closed loop from ``problem.t0`` to ``t1`` (pure JAX; see the module docstring).
 
     ``draw_index``: the draw's index in its study (an integer, traced or not): with ``impl.seed``
     and the sample index it keys the measurement noise.  ``save_control``: also return the
     commanded u_k of every sample (``control_samples``, (K, n); a frozen diverged run repeats its last).
+    ``lower``: a function transform applied to the per-step right-hand side and the per-sample reference and
+    command (the batch kernel passes its small-linear-algebra lowering; default: none, the plain functions).
 
     Long: the five steps of one period share its local state (error, force history, monitors) in one scan body.
     """
@@ -247,6 +251,8 @@ def sampled_core(problem: TrackingProblem, controller: Controller, impl: Impleme
     dtype = jnp.result_type(problem.q0.dtype, float)
     t0 = float(problem.t0)
     Ts = impl.sample_period
+    rhs, reference, command = (held_rhs, _nominal_reference, _command) if lower is None else (
+        lower(held_rhs), lower(_nominal_reference), lower(_command))
     K, n_sub = sample_counts(t0, float(t1), Ts, dt)
     q0, qd0 = problem.q0.astype(dtype), problem.qd0.astype(dtype)
     qc0, qcd0 = (v.astype(dtype) for v in problem.actual_initial_state())
@@ -282,9 +288,9 @@ def sampled_core(problem: TrackingProblem, controller: Controller, impl: Impleme
         length = tend - tk
         qm, qdm = _measure(spec, base_key, k, qc, qcd, qm_prev, Ts_a)
         # 2.-4. error, law, force (Eqs. (17), (16), (8))
-        M, M_inv, _, Qc = _nominal_reference(problem, q, qd, tk)
+        M, M_inv, _, Qc = reference(problem, q, qd, tk)
         e, e_dot = qm - q, qdm - qd
-        u, F, sat, dI, dz = _command(controller, impl.anti_windup, spec, e, e_dot, I, z, M, M_inv, Qc, hist[0],
+        u, F, sat, dI, dz = command(controller, impl.anti_windup, spec, e, e_dot, I, z, M, M_inv, Qc, hist[0],
                                      Ts_a)
         I1, z1 = I + dI, z + dz
         cost1 = cost + length * jnp.abs(u)
@@ -293,10 +299,10 @@ def sampled_core(problem: TrackingProblem, controller: Controller, impl: Impleme
         # 5. zero-order hold with the delay
         if impl.fractional_delay:
             first = jnp.minimum(frac * Ts_a, length)
-            dyn, mon = _integrate(problem, tab, n_sub, tk, first, dyn, mon, hist[m_int + 1])
-            dyn, mon = _integrate(problem, tab, n_sub, tk + first, length - first, dyn, mon, hist[m_int])
+            dyn, mon = _integrate(problem, tab, n_sub, tk, first, dyn, mon, hist[m_int + 1], rhs)
+            dyn, mon = _integrate(problem, tab, n_sub, tk + first, length - first, dyn, mon, hist[m_int], rhs)
         else:
-            dyn, mon = _integrate(problem, tab, n_sub, tk, length, dyn, mon, hist[m_int])
+            dyn, mon = _integrate(problem, tab, n_sub, tk, length, dyn, mon, hist[m_int], rhs)
         sat_n = sat_n + sat.astype(dtype)
         sat_any = sat_any + jnp.any(sat).astype(dtype)
         new = (dyn, I1, z1, cost1, hist, qm, mon, sat_n, sat_any)
