@@ -42,10 +42,10 @@ def main(argv=None) -> None:
     import numpy as np
 
     import smcjax as s
+    from smcjax.batch.dispatch import example_builder
     from smcjax.batch.sampled import simulate_sampled_batch_from_params
     from smcjax.studies.tune import sample_draws
     from smcjax.systems import get_example
-    from smcjax.batch.dispatch import example_builder
 
     ex = get_example(a.system)
     name = ex.default_controller if a.system != "spherical-pendulum" else "diag-smc"

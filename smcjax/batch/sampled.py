@@ -30,7 +30,6 @@ from smcjax.closedloop.tableau import Tableau
 from smcjax.control.controllers import Controller
 from smcjax.errors import ConfigError
 
-
 #: the small-linear-algebra lowering of the per-step right-hand side, by ``lower_linalg`` value
 _LOWERINGS = {"none": None, "scalar": lower_small_linalg,
               "vector": lambda f: lower_small_linalg(f, vector=True)}
