@@ -2,6 +2,7 @@
 and why ΔE of Table 1 barely moves with Γ.
 
     python studies/adaptive_bounds.py sweeps [--systems NAME ...] [--draws N] [--t1 T] [--seed S] [--out DIR]
+                                             [--sample-period TS --noise-q SIGMA --sub-step DT]
     python studies/adaptive_bounds.py table1 [--t1 T] [--dt H] [--out DIR]
 
 ``sweeps``: on each system, the same uncertain draws (the project's uncertainty set,
@@ -67,6 +68,12 @@ def row_of(label: str, result, wall: float) -> dict:
     from smcjax.studies.stats import describe
 
     a, ok = result.arrays, ~result.arrays["diverged"]
+    if not ok.any():  # e.g. the paper's Γ at 1 kHz: every draw diverged, nothing to describe
+        return {"label": label, "draws": int(ok.size), "diverged": int(ok.size), "wall_s": wall,
+                **{k: float("nan") for k in ("max_e_q50", "max_e_q99", "max_e_max", "dE_q50", "dE_q99", "tv_q50",
+                                             "tv_q99", "true_bound_q50", "true_bound_max", "gain_max_q50",
+                                             "gain_final_q50", "fraction_gain_final_above_bound")},
+                "max_e_q99_ci95": [float("nan")] * 2, "gain_max_over_bound_q01_q50_q99": [float("nan")] * 3}
     e = describe(np.max(a["max_abs_error"], axis=1)[ok])
     de = describe(np.sum(a["control_cost"], axis=1)[ok], bootstrap=False)
     tv = describe(np.sum(a["total_variation"], axis=1)[ok], bootstrap=False)
@@ -97,6 +104,13 @@ def sweeps(args) -> None:
     from smcjax.studies.sweep import run_sweep
 
     os.makedirs(args.out, exist_ok=True)
+    implementation = None
+    if args.sample_period is not None:  # the digital controller (issue 21): held u, measured q with noise
+        from smcjax.closedloop.implementation import Implementation
+
+        implementation = Implementation(args.sample_period, noise={"q": args.noise_q} if args.noise_q else None)
+    digital = "" if implementation is None else (f", sampled at Ts = {args.sample_period:g} s, position noise "
+                                                 f"σ = {args.noise_q:g}, sub-steps <= {args.sub_step:g} s")
     for system in args.systems:
         rows, first = [], None
         for cfg in configurations(system):
@@ -104,7 +118,8 @@ def sweeps(args) -> None:
             print(f"== {system} / {cfg['label']} -> {folder}", flush=True)
             t0 = time.perf_counter()
             r = run_sweep(system, cfg["controller"], cfg["gains"], draws=args.draws, seed=args.seed, t1=args.t1,
-                          dt=cfg["dt"], chunk=args.chunk, out=folder, progress=False)
+                          dt=cfg["dt"] if implementation is None else args.sub_step, chunk=args.chunk, out=folder,
+                          progress=False, implementation=implementation)
             if first is None:
                 first = r
             else:  # the same draws for every row
@@ -116,7 +131,8 @@ def sweeps(args) -> None:
         cols = ("label", "draws", "diverged", "max_e_q50", "max_e_q99", "max_e_q99_ci95", "max_e_max", "dE_q50",
                 "dE_q99", "tv_q50", "true_bound_q50", "gain_max_q50", "gain_final_q50",
                 "gain_max_over_bound_q01_q50_q99", "fraction_gain_final_above_bound", "wall_s")
-        lines = [f"# {system}: fixed bound vs adaptive bound, {args.draws} draws, t1 = {args.t1} s, seed {args.seed}",
+        lines = [f"# {system}: fixed bound vs adaptive bound, {args.draws} draws, t1 = {args.t1} s, seed {args.seed}"
+                 + digital,
                  "", "| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
         lines += ["| " + " | ".join(_g(r[c]) for c in cols) + " |" for r in rows]
         with open(os.path.join(args.out, f"sweeps_{system}.md"), "w") as f:
@@ -214,6 +230,12 @@ def main(argv=None) -> int:
     sw.add_argument("--seed", type=int, default=0)
     sw.add_argument("--chunk", type=int, default=1000)
     sw.add_argument("--out", default="adaptive-bounds-study", metavar="DIR")
+    sw.add_argument("--sample-period", type=float, default=None, metavar="TS",
+                    help="run every row as a digital controller sampled at TS s (default: continuous)")
+    sw.add_argument("--noise-q", type=float, default=0.0, metavar="SIGMA",
+                    help="with --sample-period: position measurement noise σ (rad or m)")
+    sw.add_argument("--sub-step", type=float, default=1e-4, metavar="DT",
+                    help="with --sample-period: the largest integration sub-step (s)")
     t1p = sub.add_parser("table1")
     t1p.add_argument("--t1", type=float, default=10.0, help="horizon in s (the paper's t_f = 10)")
     t1p.add_argument("--dt", type=float, default=5e-5, help="DP5 step (Γ = 20 needs ≤ ~7e-5)")

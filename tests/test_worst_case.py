@@ -138,6 +138,14 @@ def test_budget_cuts_the_steps_and_refuses_too_small_budgets():
     assert wide.corners is False and wide.n_corners == 128
 
 
+def test_the_default_sizes_reach_the_setup_and_fit_its_budget():
+    """worst_case()'s sizes left out (None): the defaults, or fitted to --budget (no simulation runs here)."""
+    plain = make_worst_case_setup(SYSTEM, metric="max_abs_error", t1=0.05, dt=1e-4)
+    assert (plain.plan.starts, plain.plan.sweep_draws) == (8, 64)
+    tight = make_worst_case_setup(SYSTEM, metric="max_abs_error", t1=0.05, dt=1e-4, budget=40)
+    assert tight.plan.planned() <= 40 and tight.plan.steps >= 1 and tight.plan.starts < 8
+
+
 @pytest.mark.parametrize("d, budget", [(8, 40), (3, 40), (8, 100), (2, 31), (8, 151), (8, 152), (8, 10_000)])
 def test_a_budget_shrinks_the_default_sizes_until_one_step_fits(d, budget):
     """Sizes left at their defaults (None) shrink to a budget that cannot hold them (fewer starts first, then a

@@ -256,8 +256,8 @@ def make_worst_case_setup(example, controller=None, gains=None, *, metric, sprea
     make_controller(name, all_gains).check_dimension(len(ex.coordinates))
     settings = resolve_settings(ex, settings, **solver_options)
     implementation = implementation_for(ex, implementation)  # + the model's actuator limits
-    uset, _, _ = resolve_draws(ex, draws=sweep_draws, spread=spread, dist=dist, fixed=fixed, params=None,
-                               implementation=implementation)
+    uset, _, _ = resolve_draws(ex, draws=DEFAULT_SWEEP_DRAWS if sweep_draws is None else sweep_draws, spread=spread,
+                               dist=dist, fixed=fixed, params=None, implementation=implementation)
     implementation = drawn_implementation(uset, implementation)
     box = ParameterBox.from_uncertainty(uset)
     plan = plan_search(box.d, starts=starts, sweep_draws=sweep_draws, sweep_starts=sweep_starts, steps=steps,
