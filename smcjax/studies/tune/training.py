@@ -744,7 +744,7 @@ def tune(
     if log is not None:
         log(f"engine: {plan.reason}")
     # one compiled step, the scales an argument: its first run at unit scales gives the raw terms at the start
-    # gains (the scales), so no separate forward program is compiled for them (issue 20: a third of the arm's tune)
+    # gains (the scales), so no separate forward program is compiled for them (issue 20: ~17 % of the arm's tune)
     loss_fn = _scaled_batch_loss(ex, param, spec, sim_kwargs=plan.gradient)
     unit = {k: jnp.ones(()) for k in LOSS_TERMS}
     step_fn, compile_s, xla_temp_mb = _compile(loss_fn, theta, batch, plan, log, scales=unit)
