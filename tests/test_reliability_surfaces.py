@@ -613,7 +613,10 @@ def test_property_tune_and_worst_case_options(tmp_path, capsys, monkeypatch):
                 if "--tune" in given_:
                     assert kw["tuned"] == tuple(given_["--tune"].split(","))
             else:
-                assert kw["starts"] == int(given_.get("--starts", 8)) and kw["steps"] == int(given_.get("--steps", 10))
+                # left out: None, the default (8, or fewer when a --budget cannot hold them: plan_search)
+                assert kw["starts"] == (int(given_["--starts"]) if "--starts" in given_ else None)
+                assert kw["sweep_draws"] == (int(given_["--draws"]) if "--draws" in given_ else None)
+                assert kw["steps"] == int(given_.get("--steps", 10))
                 if "--sweep-starts" in given_:
                     assert kw["sweep_starts"] == int(given_["--sweep-starts"])
             tally["started"] += 1
