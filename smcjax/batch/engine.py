@@ -286,11 +286,14 @@ class Sampled(Engine):
     dt: float = eqx.field(static=True)
     implementation: Any = None
     solver: Any = eqx.field(static=True, default=None)
+    #: the kernel's small-linear-algebra lowering (``"scalar"``: 3.5x faster forward runs,
+    #: benchmarks/sampled.py; :func:`differentiated` takes ``"none"``, quicker to compile)
+    lower_linalg: str = eqx.field(static=True, default="scalar")
 
     def run(self, build, params, controller, *, batch_controller=False, draw_index=None) -> SimulationResult:
         return simulate_sampled_batch_from_params(build, params, controller, self.implementation, t1=self.t1,
                                                   dt=self.dt, solver=self.solver, batch_controller=batch_controller,
-                                                  draw_index=draw_index)
+                                                  draw_index=draw_index, lower_linalg=self.lower_linalg)
 
     def to_dict(self) -> dict:
         return {"engine": self.kind, "method": _solver_label(self.solver), "t1": self.t1, "dt": self.dt,
@@ -494,8 +497,8 @@ def differentiated(engine: Engine, *, inputs: int | None = None, gradients: str 
         out = dataclasses.replace(engine, lower_linalg=False if engine.lower_linalg is None else engine.lower_linalg,
                                   checkpoint_every=every)
         return out, "reverse mode through its loop"
-    if isinstance(engine, Sampled):
-        return engine, "reverse mode through its loop"
+    if isinstance(engine, Sampled):  # the plain vmapped body: the lowered one's gradient programs compiled 3-4x slower
+        return dataclasses.replace(engine, lower_linalg="none"), "reverse mode through its loop"
     if isinstance(engine, Diffrax):
         if "adjoint" in engine.options:
             return engine, "reverse mode by the given adjoint"
