@@ -198,9 +198,8 @@ def _split(x, n):
     return x[:n], x[n:2 * n], x[2 * n:3 * n], x[3 * n:4 * n], x[4 * n:5 * n], x[5 * n:]
 
 
-def flat_rhs(problem: TrackingProblem, controller: Controller, t, x):
-    """(d x/dt, d(ΔE, ∫e²)/dt, Signals) of one draw at (t, x), x the flat dynamic state."""
-    q, qd, qc, qcd, e_int, ctrl = _split(x, problem.n)
+def parts_rhs(problem: TrackingProblem, controller: Controller, t, q, qd, qc, qcd, e_int, ctrl):
+    """:func:`flat_rhs` on the state's parts (q, q̇, q_c, q̇_c, ∫e, z) as separate arrays."""
     y = ClosedLoopState(q, qd, qc, qcd, e_int, ctrl, None, None, None)
     sig = closed_loop_signals(problem, controller, t, y)
     fd = jnp.concatenate([qd, sig.qdd, qcd, sig.qcdd, sig.e, sig.ctrl_dot])
@@ -208,17 +207,55 @@ def flat_rhs(problem: TrackingProblem, controller: Controller, t, x):
     return fd, fq, sig
 
 
+def flat_rhs(problem: TrackingProblem, controller: Controller, t, x):
+    """(d x/dt, d(ΔE, ∫e²)/dt, Signals) of one draw at (t, x), x the flat dynamic state."""
+    return parts_rhs(problem, controller, t, *_split(x, problem.n))
+
+
+def _state_parts(x, n, fixed_nominal: bool):
+    """The parts of x; with ``fixed_nominal`` the nominal motion's (q, q̇) of Eq. (13) held out of
+    every outer derivative (``stop_gradient``; q_c, q̇_c are the controlled actual system's):
+    exact when the differentiated inputs do not enter Eq. (13) (the gains, the actual parameters)."""
+    q, qd, qc, qcd, e_int, ctrl = _split(x, n)
+    if fixed_nominal:
+        q, qd = jax.lax.stop_gradient(q), jax.lax.stop_gradient(qd)
+    return q, qd, qc, qcd, e_int, ctrl
+
+
+def _flat(parts, fixed_nominal: bool):
+    """``rhs(problem, controller, t, x)`` of a parts right-hand side (:func:`parts_rhs`)."""
+    def rhs(problem, controller, t, x):
+        return parts(problem, controller, t, *_state_parts(x, problem.n, fixed_nominal))
+
+    rhs.parts, rhs.fixed_nominal = parts, fixed_nominal
+    return rhs
+
+
 def _linearise(rhs, problem, controller, t, x):
     """f, ∂f/∂x and ∂f/∂t of both parts at (t, x) in one forward-mode pass, the signals and
-    d(δq̈)/dt = ∂δq̈/∂t + ∂δq̈/∂x·f (for the interpolated max‖δq̈‖∞)."""
-    def g(z):
-        fd, fq, sig = rhs(problem, controller, z[0], z[1:])
+    d(δq̈)/dt = ∂δq̈/∂t + ∂δq̈/∂x·f (for the interpolated max‖δq̈‖∞).
+
+    The Jacobian is taken with respect to the state's parts as separate arrays (t, q, q̇, q_c,
+    q̇_c, ∫e, z) of ``rhs`` from :func:`_flat`: with a fixed nominal the nominal parts q, q̇ carry
+    the Jacobian's own tangents but no outer derivative, so a differentiated program (tuning, the
+    worst-case search) holds no derivative of the nominal FECM side (a flat x would pass the
+    outer tangent of any of its entries to all of them)."""
+    parts, fixed = getattr(rhs, "parts", None), getattr(rhs, "fixed_nominal", False)
+    if parts is None:  # a plain rhs(problem, controller, t, x)
+        def parts(problem, controller, t, *ps):
+            return rhs(problem, controller, t, jnp.concatenate(ps))
+
+    def g(tz, *ps):
+        fd, fq, sig = parts(problem, controller, tz, *ps)
         return (fd, fq, sig.dqdd), (fd, fq, sig)
 
-    z = jnp.concatenate([jnp.reshape(t, (1,)).astype(x.dtype), x])
-    (jd, jq, jdq), (fd, fq, sig) = jax.jacfwd(g, has_aux=True)(z)
-    dqdd_dot = jdq[:, 0] + jnp.sum(jdq[:, 1:] * fd[None, :], axis=1)
-    return (fd, fq), jd[:, 1:], jq[:, 1:], jd[:, 0], jq[:, 0], sig, dqdd_dot
+    ps = _state_parts(x, problem.n, fixed)
+    tz = jnp.asarray(t, x.dtype)
+    blocks, (fd, fq, sig) = jax.jacfwd(g, argnums=tuple(range(1 + len(ps))), has_aux=True)(tz, *ps)
+    jd, jq, jdq = (jnp.concatenate(out[1:], axis=1) for out in blocks)
+    ft, ftq, fdq = (out[0] for out in blocks)
+    dqdd_dot = fdq + jnp.sum(jdq * fd[None, :], axis=1)
+    return (fd, fq), jd, jq, ft, ftq, sig, dqdd_dot
 
 
 def hermite_absmax(p0, m0, p1, m1, h):
@@ -500,13 +537,14 @@ def _final_state(problem, lane: _Lane) -> ClosedLoopState:
 
 @eqx.filter_jit
 def _kernel(problems, axes, controller, ctrl_axis, method, ctrl, t1, dt0, max_steps, lower_linalg,
-            linsolve, extrema, stage_loop, reverse_steps, checkpoints):
+            linsolve, extrema, stage_loop, reverse_steps, checkpoints, fixed_nominal):
     tab = _tableau(method)
     t0 = problems.t0
     # the small linear algebra scalar by scalar for the paper's sizes, whole-vector formulas for
     # more joints (the scalar form's program grows with the flops: VECTOR_LOWERING_MIN_N)
-    rhs = (lower_small_linalg(flat_rhs, vector=problems.n >= VECTOR_LOWERING_MIN_N) if lower_linalg
-           else flat_rhs)
+    parts = (lower_small_linalg(parts_rhs, vector=problems.n >= VECTOR_LOWERING_MIN_N) if lower_linalg
+             else parts_rhs)
+    rhs = _flat(parts, fixed_nominal)
     dtype = jnp.result_type(float)
     floor = clip_floor(t1, dtype)
     hmin = DT_MIN_FRACTION * (t1 - t0)
@@ -593,6 +631,7 @@ def simulate_adaptive_batch(
     stage_loop: bool = True,
     gradients: str = "forward",
     checkpoints: int | None = None,
+    fixed_nominal: bool = False,
 ) -> SimulationResult:
     """Integrate a batch of closed loops with per-draw adaptive steps (one compiled call).
 
@@ -622,8 +661,15 @@ def simulate_adaptive_batch(
     gradient is that of the discrete solution along the step sequence taken.  Measured: see
     benchmarks/gradient_adaptive.py (forward mode over a few gains is cheaper than reverse mode:
     :func:`smcjax.batch.dispatch.plan_gradients` picks it); a rejected attempt whose candidate
-    overflows to inf would make a reverse-mode gradient NaN.  (Over 80 lines: one validation per
-    keyword.)
+    overflows to inf would make a reverse-mode gradient NaN.
+
+    ``fixed_nominal``: the differentiated inputs do not enter the nominal system of Eq. (13)
+    (true of the gains and of the actual parameters: tuning and the worst-case search set it), so
+    its states q, q̇ are held out of the outer derivative (``jax.lax.stop_gradient``; the
+    Rosenbrock Jacobian keeps their columns).  Same numbers and the same gradient; the
+    differentiated program then holds no derivative of the nominal FECM side (measured on the
+    4-joint arm, benchmarks/fixed_nominal.py).  Wrong if a nominal parameter is differentiated.
+    (Over 80 lines: one validation per keyword.)
     """
     method = _check_method(method)
     if not t1 > problems.t0:
@@ -643,6 +689,8 @@ def simulate_adaptive_batch(
         raise ConfigError(f"checkpoints must be a positive integer (or None), got {checkpoints!r}")
     if extrema not in ("hermite", "steps"):
         raise ConfigError(f"extrema must be 'hermite' or 'steps', got {extrema!r}")
+    if not isinstance(fixed_nominal, bool):
+        raise ConfigError(f"fixed_nominal must be True or False, got {fixed_nominal!r}")
     if linsolve not in LINEAR_SOLVERS:
         raise ConfigError(f"linsolve must be one of {', '.join(LINEAR_SOLVERS)}, got {linsolve!r}")
     ctrl_axis = 0 if batch_controller else None
@@ -657,7 +705,7 @@ def simulate_adaptive_batch(
                    None if dt0 is None else jnp.asarray(float(dt0)),
                    jnp.asarray(int(max_steps)), bool(lower_linalg), linsolve, extrema,
                    bool(stage_loop), int(max_steps) if gradients == "reverse" else None,
-                   None if checkpoints is None else int(checkpoints))
+                   None if checkpoints is None else int(checkpoints), fixed_nominal)
 
 
 def simulate_adaptive_batch_from_params(

@@ -118,15 +118,19 @@ def plan_gradients(
     gradients: str = "auto",
     checkpoints: int | None = None,
     implementation=None,
+    fixed_nominal: bool = False,
 ) -> GradientPlan:
     """The forward and the differentiated engine of ``simulate_batch(..., **simulate_kwargs)``:
     :func:`~smcjax.batch.engine.select_engine` with ``purpose="gradient"`` (the one rule; see it),
-    and the same engine for a plain run (for the adaptive kernel: its forward-mode loop)."""
+    and the same engine for a plain run (for the adaptive kernel: its forward-mode loop).
+    ``fixed_nominal``: only inputs outside the nominal system of Eq. (13) are differentiated
+    (:func:`~smcjax.batch.engine.differentiated`)."""
     fwd, why = select_engine({k: v for k, v in simulate_kwargs.items() if k != "gradients"}, problem, controller,
                              method=engine, implementation=implementation)
     if gradients == "auto" and simulate_kwargs.get("gradients") is not None:
         gradients = simulate_kwargs["gradients"]
-    grad, mode = differentiated(fwd, inputs=inputs, gradients=gradients, checkpoints=checkpoints)
+    grad, mode = differentiated(fwd, inputs=inputs, gradients=gradients, checkpoints=checkpoints,
+                                fixed_nominal=fixed_nominal)
     return GradientPlan(fwd, grad, f"{why}; {mode}")
 
 

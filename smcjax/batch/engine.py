@@ -63,7 +63,7 @@ FORWARD_MODE_MAX_INPUTS = 8
 _COMMON = frozenset({"t1", "dt", "solver", "max_steps"})
 _FIXED_ONLY = frozenset({"unroll", "chunk_size", "checkpoint_every", "lower_linalg"})
 _ADAPTIVE_ONLY = frozenset({"rtol", "atol", "adaptive_method", "pcoeff", "icoeff", "linsolve", "extrema",
-                            "stage_loop", "gradients", "checkpoints", "lower_linalg"})
+                            "stage_loop", "gradients", "checkpoints", "lower_linalg", "fixed_nominal"})
 
 
 def _given(kw: Mapping) -> set[str]:
@@ -464,7 +464,7 @@ def _adaptive(kw, problem, controller, why) -> tuple[Adaptive, str]:
 
 
 def differentiated(engine: Engine, *, inputs: int | None = None, gradients: str = "auto",
-                   checkpoints: int | None = None) -> tuple[Engine, str]:
+                   checkpoints: int | None = None, fixed_nominal: bool = False) -> tuple[Engine, str]:
     """The engine a differentiated run of ``engine`` uses, and the AD mode's reason (the one rule).
 
     :class:`FixedStep`: reverse mode through its vmapped loop (``lower_linalg=False``: the
@@ -473,6 +473,12 @@ def differentiated(engine: Engine, *, inputs: int | None = None, gradients: str 
     (the differentiated scalars) ≤ :data:`FORWARD_MODE_MAX_INPUTS`, else its checkpointed
     reverse mode with ``checkpoints`` stored states (``gradients`` forces one); :class:`Diffrax`:
     ``RecursiveCheckpointAdjoint(checkpoints)`` unless an adjoint is given.
+
+    ``fixed_nominal``: the caller differentiates only inputs that do not enter the nominal system
+    of Eq. (13) (gains, actual parameters: tuning and the worst-case search), so the adaptive
+    kernel holds the nominal states out of the derivative
+    (:func:`~smcjax.batch.adaptive.simulate_adaptive_batch`'s ``fixed_nominal``): the same
+    gradient from a smaller program.
     """
     if gradients not in ("auto", "forward", "reverse"):
         raise ConfigError(f"gradients must be 'auto', 'forward' or 'reverse', got {gradients!r}")
@@ -487,7 +493,11 @@ def differentiated(engine: Engine, *, inputs: int | None = None, gradients: str 
         else:
             mode, why = gradients, f"{gradients} mode: given"
         ckpt = engine.checkpoints if engine.checkpoints is not None else checkpoints
-        return dataclasses.replace(engine, mode=mode, checkpoints=ckpt if mode == "reverse" else None), why
+        out = dataclasses.replace(engine, mode=mode, checkpoints=ckpt if mode == "reverse" else None)
+        if fixed_nominal:
+            out = dataclasses.replace(out, options=tuple(sorted({**dict(out.options), "fixed_nominal": True}.items())))
+            why += "; the nominal motion (Eq. (13)) held out of the derivative"
+        return out, why
     if gradients == "forward":
         raise ConfigError(f"gradients='forward' needs the adaptive kernel, not {engine.kind!r}")
     if isinstance(engine, FixedStep):

@@ -161,7 +161,7 @@ def _engine(sim: Engine | Mapping, which: str) -> Engine:
         return sim
     if "method" in sim:
         return select_engine(sim)[0]
-    plan = plan_gradients(sim)
+    plan = plan_gradients(sim, fixed_nominal=True)  # tuning and its adversary: gains, actual parameters
     return plan.forward if which == "forward" else plan.gradient
 
 
@@ -459,7 +459,8 @@ def training_plan(example, controller, *, t1: float, dt: float | None = None, rt
     if solver is not None and not isinstance(solver, str):
         kw["solver"] = solver
     plan = plan_gradients(kw, example.problem(), controller, engine=method, inputs=inputs,
-                          gradients=gradients, checkpoints=checkpoints, implementation=implementation)
+                          gradients=gradients, checkpoints=checkpoints, implementation=implementation,
+                          fixed_nominal=True)  # the gains do not enter the nominal system, Eq. (13)
     return setup, plan
 
 

@@ -75,7 +75,7 @@ def gradient_plan(engine: Engine, inputs: int | None = None) -> GradientPlan:
     scalars per point: :func:`~smcjax.batch.engine.differentiated` (on the fixed-step kernel its
     vmapped loop, ``lower_linalg=False``; on the adaptive kernel forward mode for few inputs, else
     its checkpointed reverse mode)."""
-    grad, why = differentiated(engine, inputs=inputs)
+    grad, why = differentiated(engine, inputs=inputs, fixed_nominal=True)  # actual parameters only
     return GradientPlan(engine, grad, why)
 
 

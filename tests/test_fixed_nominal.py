@@ -1,0 +1,82 @@
+"""``fixed_nominal``: the adaptive kernel holds the nominal motion (Eq. (13)) out of the derivative.
+
+Tuning differentiates the gains and the worst-case search the actual parameters; neither enters
+the nominal system of Eq. (13), so d(q, q̇)/dθ ≡ 0 and ``jax.lax.stop_gradient`` on the nominal
+states is exact.  Without it the Rosenbrock step's dense solve with W mixes the nominal rows with
+the controlled ones, and the differentiated program carries a (numerically zero) derivative of the
+whole nominal FECM side: on the 4-joint arm's training step 62,391 StableHLO operations against
+40,504 with the nominal held out (benchmarks/fixed_nominal.py).  Oracle: the same jvp with and
+without it (the values bitwise, the tangents to round-off), and central differences.
+"""
+
+import re
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from smcjax.batch import example_builder
+from smcjax.batch.adaptive import simulate_adaptive_batch_from_params
+from smcjax.batch.engine import Adaptive, differentiated
+from smcjax.control.controllers import make_controller
+from smcjax.errors import ConfigError
+from smcjax.systems import get_example
+
+KW = dict(t1=0.05, rtol=1e-6, atol=1e-9, method="rodas5p")
+
+
+def _ops(text: str) -> int:
+    return len(re.findall(r"^\s*(?:%\S+ = )?\"?(?:stablehlo|chlo|mhlo|func\.call|call)\b", text, re.M))
+
+
+@pytest.fixture(scope="module")
+def case():
+    ex = get_example("spherical-pendulum")
+    act = ex.actual_params
+    params = {"m": jnp.array([act["m"], 6.3]), "g": jnp.array([act["g"], 9.9]),
+              "cd": jnp.array([act["cd"], 0.5])}
+    ctrl = make_controller("diag-smc", ex.gains["diag-smc"])
+    build = example_builder(ex)
+
+    def loss(gamma, m, fixed):  # a tuning loss's terms: ∫e² and ΔE (Eq. (58))
+        c = eqx.tree_at(lambda c: c.gamma, ctrl, gamma)
+        r = simulate_adaptive_batch_from_params(build, {**params, "m": m}, c, fixed_nominal=fixed, **KW)
+        return jnp.sum(r.metrics.integral_squared_error) + 1e-3 * jnp.sum(r.metrics.control_cost)
+
+    def jvp(fixed):  # the tangent along (Γ, m): a gain and an actual parameter at once
+        return jax.jit(lambda g, m: jax.jvp(lambda a, b: loss(a, b, fixed), (g, m),
+                                            (jnp.ones_like(g), jnp.ones_like(m))))
+
+    return dict(ctrl=ctrl, params=params, jvp=jvp)
+
+
+def test_fixed_nominal_gives_the_same_derivative_from_a_smaller_program(case):
+    g, m = case["ctrl"].gamma, case["params"]["m"]
+    progs = {fixed: case["jvp"](fixed).lower(g, m) for fixed in (False, True)}
+    ops = {fixed: _ops(p.as_text()) for fixed, p in progs.items()}
+    assert ops[True] < 0.9 * ops[False], ops  # measured: 10,765 against 13,986 here
+    plain, fixed = progs[False].compile(), progs[True].compile()
+    (v0, t0), (v1, t1) = plain(g, m), fixed(g, m)
+    np.testing.assert_allclose(float(v1), float(v0), rtol=1e-12)  # the same primal (XLA may fuse it differently)
+    np.testing.assert_allclose(float(t1), float(t0), rtol=1e-9)
+    # the jvp along (1, 1) against central differences d/ds L(Γ + s, m + s) (the compiled primal)
+    h = 1e-4
+    fd = (float(fixed(g + h, m + h)[0]) - float(fixed(g - h, m - h)[0])) / (2 * h)
+    np.testing.assert_allclose(float(t1), fd, rtol=1e-3)
+
+
+def test_differentiated_sets_it_only_when_asked():
+    eng = Adaptive(t1=0.1, rtol=1e-6, atol=1e-9, method="rodas5p")
+    plain, why = differentiated(eng, inputs=2)
+    fixed, why_fixed = differentiated(eng, inputs=2, fixed_nominal=True)
+    assert "fixed_nominal" not in dict(plain.options)
+    assert dict(fixed.options)["fixed_nominal"] is True and "Eq. (13)" in why_fixed
+    assert fixed.to_dict()["fixed_nominal"] is True  # recorded in tuning.json / worst_case.json
+
+
+def test_bad_fixed_nominal_is_refused(case):
+    with pytest.raises(ConfigError, match="fixed_nominal must be True or False"):
+        simulate_adaptive_batch_from_params(example_builder(get_example("spherical-pendulum")),
+                                            case["params"], case["ctrl"], fixed_nominal="yes", **KW)
