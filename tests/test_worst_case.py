@@ -20,6 +20,7 @@ from smcjax.studies.worst_case_search import (
     GRADIENT_COST,
     WORST_CASE_METRICS,
     ParameterBox,
+    forward_program,
     make_worst_case_setup,
     metric_value,
     objective_for,
@@ -225,10 +226,20 @@ def test_adaptive_setup_searches_on_the_adaptive_kernel_in_forward_mode():
     assert (obj.plan.engine, obj.plan.gradients) == ("adaptive", "forward")
     ctrl = s.controller()
     z0 = np.array([[0.3, -0.2, 0.5], [-0.6, 0.4, -0.1]])
-    v, g, div = obj.value_and_grad(z0, ctrl, 2.0)
+    lines = []
+    v, g, div = obj.value_and_grad(z0, ctrl, 2.0, lines.append)
+    assert lines[0].startswith("compiling the search's gradient program (2 points, adaptive rodas5p, forward mode")
+    assert lines[-1].startswith("compiled the search's gradient program") and len(obj._compiled) == 1
     assert not div.any() and g.shape == z0.shape
     v_fwd, _ = obj.forward(z0, ctrl)
     np.testing.assert_allclose(v, v_fwd, rtol=1e-12)
+    # two forward batches and an ascent step: the forward runs reuse the compiled gradient program
+    assert forward_program(s) == "gradient"
+    assert forward_program(make_worst_case_setup(SYSTEM, **{k: v for k, v in SETUP.items() if k != "traj_points"})) \
+        == "forward"  # the fixed-step kernel: its forward program is another loop (scalarised)
+    v_grad, div_grad = obj.forward(z0, ctrl, program="gradient")
+    np.testing.assert_allclose(v_grad, v_fwd, rtol=1e-12)
+    assert not div_grad.any()
     h = 1e-3
     d = s.box.d
     plus = np.repeat(z0, d, axis=0) + h * np.tile(np.eye(d), (2, 1))

@@ -22,6 +22,10 @@ def _progress(step: int, values) -> None:
           file=sys.stderr, flush=True)
 
 
+def _log(line: str) -> None:
+    print(line, file=sys.stderr, flush=True)
+
+
 #: the files a worst-case search writes into --out (a folder holding them is not overwritten)
 RESULT_FILES = ("worst_case.json", "worst_case.png")
 
@@ -73,7 +77,8 @@ def worst_case_command(args) -> int:
         sweep_starts=args.sweep_starts, steps=args.steps, budget=args.budget, sweep_draws=args.draws, lr=args.lr,
         corners={"auto": "auto", "yes": True, "no": False}[args.corners], verify=not args.no_verify,
         settings=s["settings"], method=args.method, checkpoint_every=args.checkpoint_every,
-        traj_points=args.traj_points, out=out, callback=_progress, implementation=implementation_from_args(args))
+        traj_points=args.traj_points, out=out, callback=_progress, implementation=implementation_from_args(args),
+        log=_log)
     print_worst_case(r.report)
     print(f"wrote {os.path.join(out, 'worst_case.json')}")
     if not args.no_plot:

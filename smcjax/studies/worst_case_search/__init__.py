@@ -16,6 +16,9 @@ from smcjax.studies.worst_case_search.objective import objective_for as objectiv
 from smcjax.studies.worst_case_search.objective import search_engine as search_engine
 from smcjax.studies.worst_case_search.report import print_worst_case as print_worst_case
 from smcjax.studies.worst_case_search.search import FORMAT as FORMAT
+from smcjax.studies.worst_case_search.search import (
+    FORWARD_BATCHES_ON_GRADIENT_PROGRAM as FORWARD_BATCHES_ON_GRADIENT_PROGRAM,
+)
 from smcjax.studies.worst_case_search.search import GRADIENT_COST as GRADIENT_COST
 from smcjax.studies.worst_case_search.search import MAX_CORNERS as MAX_CORNERS
 from smcjax.studies.worst_case_search.search import REFERENCE_STEP_FACTOR as REFERENCE_STEP_FACTOR
@@ -23,6 +26,7 @@ from smcjax.studies.worst_case_search.search import REFERENCE_TOL_FACTOR as REFE
 from smcjax.studies.worst_case_search.search import SearchPlan as SearchPlan
 from smcjax.studies.worst_case_search.search import WorstCaseResult as WorstCaseResult
 from smcjax.studies.worst_case_search.search import WorstCaseSetup as WorstCaseSetup
+from smcjax.studies.worst_case_search.search import forward_program as forward_program
 from smcjax.studies.worst_case_search.search import make_worst_case_setup as make_worst_case_setup
 from smcjax.studies.worst_case_search.search import plan_search as plan_search
 from smcjax.studies.worst_case_search.search import reference_settings as reference_settings

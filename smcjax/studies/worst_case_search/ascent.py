@@ -33,7 +33,8 @@ def _adam(lr: float, steps: int):
 
 
 def ascend(objective: WorstCaseObjective, controller, z0, *, steps: int, lr: float, scale: float,
-           callback: Callable[[int, np.ndarray], None] | None = None) -> AscentPath:
+           callback: Callable[[int, np.ndarray], None] | None = None,
+           log: Callable[[str], None] | None = None, forward_program: str = "forward") -> AscentPath:
     """Projected Adam ascent of all K starts at once: ``z ← Π_[−1,1](z + Adam(∂J/∂z / J_ref))``.
 
     A start whose value or gradient is not finite (or whose run diverged) stays where it is from
@@ -47,7 +48,7 @@ def ascend(objective: WorstCaseObjective, controller, z0, *, steps: int, lr: flo
     zs, vals, divs = [z], [], []
     stopped = False
     for t in range(int(steps)):
-        v, g, div = objective.value_and_grad(z, controller, scale)
+        v, g, div = objective.value_and_grad(z, controller, scale, log)
         vals.append(v)
         divs.append(div)
         if callback is not None:
@@ -66,7 +67,7 @@ def ascend(objective: WorstCaseObjective, controller, z0, *, steps: int, lr: flo
         vals.append(vals[-1])
         divs.append(divs[-1])
     else:
-        v, div = objective.forward(z, controller)
+        v, div = objective.forward(z, controller, log, forward_program)
         vals.append(v)
         divs.append(div)
     return AscentPath(np.stack(zs), np.stack(vals), np.stack(divs), len(vals) - 1, not stopped, stopped)

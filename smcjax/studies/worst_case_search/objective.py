@@ -3,6 +3,7 @@ forward and gradient programs (cached by content)."""
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import functools
 import math
@@ -18,7 +19,7 @@ from smcjax.batch.dispatch import GradientPlan
 from smcjax.batch.engine import Engine, FixedStep, Sampled, as_engine, differentiated, engine_key, select_engine
 from smcjax.closedloop.settings import SolverSettings
 from smcjax.errors import ConfigError
-from smcjax.studies.cache import ProgramCache
+from smcjax.studies.cache import ProgramCache, announced_compile
 from smcjax.studies.uncertainty import ParameterBox
 from smcjax.systems import PaperExample, system_key
 
@@ -111,6 +112,7 @@ class WorstCaseObjective:
                                   else jax.value_and_grad(self._scaled_total, has_aux=True))
         self.forward_s: list[float] = []
         self.gradient_s: list[float] = []
+        self._compiled: set[tuple[str, int]] = set()  # (program, points) already compiled
 
     def _values(self, z, controller, engine):
         # a digital implementation's measurement noise: every point sees the noise stream of draw 0
@@ -138,28 +140,51 @@ class WorstCaseObjective:
                                      out_axes=(0, None))(tangents)
         return (jnp.sum(v) / scale, (v, diverged)), dv.T / scale
 
-    def forward(self, z, controller) -> tuple[np.ndarray, np.ndarray]:
-        """(J, diverged) of a batch z (K, d), as NumPy; records the wall time."""
+    def _announced(self, program: str, k: int, log):
+        """:func:`~smcjax.studies.cache.announced_compile` around the first call of ``program`` for k points
+        (its compile, and that call's run), nothing after it."""
+        key = (program, k)
+        if key in self._compiled:
+            return contextlib.nullcontext()
+        self._compiled.add(key)
+        if log is None:
+            return contextlib.nullcontext()
+        what = (f"the search's {program} program ({k} points, {self.plan.engine} {self.plan.method}"
+                + (f", {self.plan.gradients} mode" if program == "gradient" else "") + "; with its first run)")
+        return announced_compile(log, what)
+
+    def forward(self, z, controller, log=None, program: str = "forward") -> tuple[np.ndarray, np.ndarray]:
+        """(J, diverged) of a batch z (K, d), as NumPy; records the wall time.  ``log``: compile lines.
+        ``program="gradient"``: J from the compiled gradient program (its derivative discarded), so a
+        search with few forward batches compiles one program, not two (:func:`forward_program`)."""
         t = time.perf_counter()
-        v, div = jax.block_until_ready(self._forward(jnp.asarray(z), _strongly_typed(controller)))
+        with self._announced(program, len(z), log):
+            if program == "gradient":
+                (_, (v, div)), _ = self._vg(jnp.asarray(z), _strongly_typed(controller),
+                                            jnp.asarray(1.0, jnp.result_type(float)))
+                v, div = jax.block_until_ready((v, div))
+            else:
+                v, div = jax.block_until_ready(self._forward(jnp.asarray(z), _strongly_typed(controller)))
         self.forward_s.append(time.perf_counter() - t)
         return np.asarray(v, dtype=float), np.asarray(div, dtype=bool)
 
-    def value_and_grad(self, z, controller, scale: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    def value_and_grad(self, z, controller, scale: float, log=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(J (K,), ∂J/∂z (K, d), diverged (K,)): one compiled forward + reverse sweep of the batch."""
         t = time.perf_counter()
-        (_, (v, div)), g = jax.block_until_ready(
-            self._vg(jnp.asarray(z), _strongly_typed(controller), jnp.asarray(scale, jnp.result_type(float))))
+        with self._announced("gradient", len(z), log):
+            (_, (v, div)), g = jax.block_until_ready(
+                self._vg(jnp.asarray(z), _strongly_typed(controller), jnp.asarray(scale, jnp.result_type(float))))
         self.gradient_s.append(time.perf_counter() - t)
         return np.asarray(v, dtype=float), np.asarray(g, dtype=float) * scale, np.asarray(div, dtype=bool)
 
-    def evaluate(self, z, controller, lanes: int) -> tuple[np.ndarray, np.ndarray, int]:
+    def evaluate(self, z, controller, lanes: int, log=None,
+                 program: str = "forward") -> tuple[np.ndarray, np.ndarray, int]:
         """(J, diverged, lanes computed) of any number of points, ``lanes`` at a time (last batch padded)."""
         z = np.asarray(z, dtype=float)
         m = z.shape[0]
         n_batches = math.ceil(m / lanes)
         zp = np.concatenate([z, np.repeat(z[-1:], n_batches * lanes - m, axis=0)])
-        parts = [self.forward(zp[i * lanes:(i + 1) * lanes], controller) for i in range(n_batches)]
+        parts = [self.forward(zp[i * lanes:(i + 1) * lanes], controller, log, program) for i in range(n_batches)]
         v = np.concatenate([p[0] for p in parts])[:m]
         div = np.concatenate([p[1] for p in parts])[:m]
         return v, div, n_batches * lanes

@@ -70,7 +70,7 @@ import numpy as np
 
 from smcjax._io import write_json
 from smcjax.batch.dispatch import GRADIENT_ENGINES
-from smcjax.batch.engine import Engine, Sampled
+from smcjax.batch.engine import Adaptive, Engine, Sampled
 from smcjax.closedloop.implementation import split_drawn
 from smcjax.closedloop.settings import SolverSettings
 from smcjax.closedloop.simulate import STATUS_NAMES, simulate
@@ -106,6 +106,12 @@ FORMAT = "smcjax-worst-case/1"
 #: t1 = 0.1 s) 11.3 at K = 8.  Every run also reports its own ratio (timing.measured_gradient_cost)
 #: and the count with it (simulations.measured_equivalent).
 GRADIENT_COST = 10
+#: a search on the adaptive kernel whose forward batches (sweep, corners, final point) are at most this many
+#: evaluates them with the compiled gradient program (its value; :func:`forward_program`): one compile instead
+#: of two.  Measured (the 4-joint arm, ``--budget 40``: 3 starts, 6 sweep draws, 3 forward batches): the
+#: forward program's first call 56.3 s (its compile), a forward batch 0.22 s, the gradient program's first
+#: call 113.6 s
+FORWARD_BATCHES_ON_GRADIENT_PROGRAM = 4
 #: reference re-simulation: fixed step divided by this, or tolerances divided by REFERENCE_TOL_FACTOR
 REFERENCE_STEP_FACTOR = 4
 REFERENCE_TOL_FACTOR = 100.0
@@ -315,11 +321,23 @@ def _reference_run(setup: WorstCaseSetup, params: Mapping[str, float], traj_poin
                             "unit": ex.unit}}
 
 
-def _initial_sweep(setup: WorstCaseSetup, objective: WorstCaseObjective, controller):
+def forward_program(setup: WorstCaseSetup) -> str:
+    """``"gradient"`` when the search's forward batches (sweep, corners, the final point) are at most
+    :data:`FORWARD_BATCHES_ON_GRADIENT_PROGRAM`, it takes an ascent step and runs on the adaptive kernel
+    (whose forward and differentiated runs are the same loop): they then reuse the compiled gradient
+    program; else ``"forward"`` (a program of its own, cheaper per batch)."""
+    plan = setup.plan
+    batches = plan.lanes(plan.sweep_draws) // plan.starts + 1
+    batches += plan.lanes(plan.n_corners) // plan.starts if plan.corners else 0
+    few = plan.steps >= 1 and batches <= FORWARD_BATCHES_ON_GRADIENT_PROGRAM
+    return "gradient" if few and isinstance(setup.engine, Adaptive) else "forward"
+
+
+def _initial_sweep(setup: WorstCaseSetup, objective: WorstCaseObjective, controller, log=None):
     """Draws 0..N₀−1 of the uncertainty set (as ``smcjax sweep --seed``): (z, J, diverged, lanes)."""
     params = setup.uncertainty.sample(setup.seed, np.arange(setup.plan.sweep_draws))
     z = setup.box.z_of(params)
-    v, div, lanes = objective.evaluate(z, controller, setup.plan.starts)
+    v, div, lanes = objective.evaluate(z, controller, setup.plan.starts, log, forward_program(setup))
     return z, v, div, lanes
 
 
@@ -443,20 +461,22 @@ class _SearchRun:
         return self.corners_z[where["corner"]]
 
 
-def _search(setup: WorstCaseSetup, callback) -> _SearchRun:
-    """Run the sweep, the ascent from the K starts and the corners."""
+def _search(setup: WorstCaseSetup, callback, log=None) -> _SearchRun:
+    """Run the sweep, the ascent from the K starts and the corners (``log``: a line per compile)."""
     objective = objective_for(setup.example, setup.box, setup.metric, setup.engine)
     before = (len(objective.forward_s), len(objective.gradient_s))
     controller = setup.controller()
-    sweep_z, sweep_v, sweep_div, sweep_lanes = _initial_sweep(setup, objective, controller)
+    sweep_z, sweep_v, sweep_div, sweep_lanes = _initial_sweep(setup, objective, controller, log)
     finite = np.abs(sweep_v[np.isfinite(sweep_v) & ~sweep_div])
     scale = float(finite.max()) if finite.size and finite.max() > 0 else 1.0
     z0, origins = _start_points(setup, sweep_z, sweep_v, sweep_div)
-    path = ascend(objective, controller, z0, steps=setup.plan.steps, lr=setup.lr, scale=scale, callback=callback)
+    path = ascend(objective, controller, z0, steps=setup.plan.steps, lr=setup.lr, scale=scale, callback=callback,
+                  log=log, forward_program=forward_program(setup))
     corners_z, corner_v, corner_div, corner_lanes = None, np.zeros(0), np.zeros(0, bool), 0
     if setup.plan.corners:
         corners_z = setup.box.corners()
-        corner_v, corner_div, corner_lanes = objective.evaluate(corners_z, controller, setup.plan.starts)
+        corner_v, corner_div, corner_lanes = objective.evaluate(corners_z, controller, setup.plan.starts, log,
+                                                                forward_program(setup))
     return _SearchRun(objective, before, sweep_z, sweep_v, sweep_div, origins, scale, path, corners_z, corner_v,
                       corner_div, {"sweep": sweep_lanes, "corners": corner_lanes})
 
@@ -506,7 +526,8 @@ def worst_case(example, controller: str | None = None, gains: Mapping | None = N
                reference: SolverSettings | None = None, t1=None, dt=None, rtol=None, atol=None, solver=None,
                max_steps=None, settings: SolverSettings | None = None, method: str = "auto",
                checkpoint_every: int | None = None, traj_points: int = 401, out: str | None = None,
-               callback: Callable[[int, np.ndarray], None] | None = None, implementation=None) -> WorstCaseResult:
+               callback: Callable[[int, np.ndarray], None] | None = None, implementation=None,
+               log: Callable[[str], None] | None = None) -> WorstCaseResult:
     """Search the actual-parameter box of ``spread`` for the worst ``metric`` (see the module docstring).
 
     * ``controller``/``gains``/``spread``/``dist``/``fixed``/``seed`` and the solver options (or one
@@ -519,7 +540,8 @@ def worst_case(example, controller: str | None = None, gains: Mapping | None = N
     * ``verify``: re-simulate the worst point with ``reference`` (default :func:`reference_settings`).
     * ``method``/``checkpoint_every``: :func:`~smcjax.batch.simulate_batch`'s integration path
       (``"auto"``: the fixed-step kernel for a fixed explicit step) and gradient checkpointing.
-    * ``out``: write ``out/worst_case.json``; ``callback(step, values)`` after each ascent step.
+    * ``out``: write ``out/worst_case.json``; ``callback(step, values)`` after each ascent step;
+      ``log(line)``: the engine and a line when each program's compile starts and ends (with a heartbeat).
     * ``implementation``: a digital implementation — every run is the sampled-data loop (the
       reference re-simulation too, with sub-steps ``REFERENCE_STEP_FACTOR`` finer; no e(t) saved);
       its measurement noise is the stream of draw 0 at every point.  ``spread`` may then also
@@ -533,8 +555,11 @@ def worst_case(example, controller: str | None = None, gains: Mapping | None = N
         corners=corners, verify=verify, reference=reference, settings=settings, method=method,
         checkpoint_every=checkpoint_every, t1=t1, dt=dt, rtol=rtol, atol=atol, solver=solver, max_steps=max_steps,
         implementation=implementation)
+    if log is not None:
+        log(f"engine: {setup.engine.kind} {setup.engine.to_dict().get('method', '')}; "
+            f"{setup.plan.starts} starts from a {setup.plan.sweep_draws}-draw sweep, {setup.plan.steps} ascent step(s)")
     t0 = time.perf_counter()
-    run = _search(setup, callback)
+    run = _search(setup, callback, log)
     best = _best(run.candidates())
     if best is None:
         raise ConfigError("worst case: every simulated point diverged or is not finite; check the step and gains")
@@ -573,6 +598,7 @@ def worst_case(example, controller: str | None = None, gains: Mapping | None = N
     return result
 
 
-__all__ = ["FORMAT", "GRADIENT_COST", "MAX_CORNERS", "REFERENCE_STEP_FACTOR", "REFERENCE_TOL_FACTOR",
-           "SearchPlan", "WorstCaseResult", "WorstCaseSetup", "make_worst_case_setup", "plan_search",
+__all__ = ["FORMAT", "FORWARD_BATCHES_ON_GRADIENT_PROGRAM", "GRADIENT_COST", "MAX_CORNERS", "REFERENCE_STEP_FACTOR",
+           "REFERENCE_TOL_FACTOR", "SearchPlan", "WorstCaseResult", "WorstCaseSetup", "forward_program",
+           "make_worst_case_setup", "plan_search",
            "reference_settings", "worst_case"]
