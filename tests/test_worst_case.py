@@ -87,6 +87,7 @@ def test_report_is_complete_and_consistent(result):
         r = json.load(f)
     for key in JSON_KEYS:
         assert key in r, key
+    assert r["timing"]["forward_program"] == "forward"  # the fixed-step kernel: a forward program of its own
     sims = r["simulations"]
     assert sims["total"] == sims["sweep"] + sims["ascent"] + sims["final_iterates"] + sims["corners"]
     assert sims["ascent"] == GRADIENT_COST * sims["ascent_gradient_evaluations"]

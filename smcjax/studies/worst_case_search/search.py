@@ -587,6 +587,7 @@ def worst_case(example, controller: str | None = None, gains: Mapping | None = N
     report["starts"] = _start_paths(setup, run.path, run.origins)
     report["stopped_early"] = run.path.stopped_early
     report["timing"] = _timing(run.objective, *run.calls_before, setup.plan.starts, time.perf_counter() - t0)
+    report["timing"]["forward_program"] = forward_program(setup)  # "gradient": forward batches on its program
     report["engine"] = run.objective.plan.to_dict()  # how the runs were integrated and differentiated
     report["simulations"] = _simulations(setup, run.path, run.lanes, setup.reference is not None, report["timing"])
     if trajectory is not None:
