@@ -24,7 +24,7 @@ from smcjax.control.controllers import make_controller
 from smcjax.errors import ConfigError
 from smcjax.systems import get_example
 
-KW = dict(t1=0.05, rtol=1e-6, atol=1e-9, method="rodas5p")
+KW = dict(t1=0.05, rtol=1e-6, atol=1e-9)
 
 
 def _ops(text: str) -> int:
@@ -40,31 +40,41 @@ def case():
     ctrl = make_controller("diag-smc", ex.gains["diag-smc"])
     build = example_builder(ex)
 
-    def loss(gamma, m, fixed):  # a tuning loss's terms: ∫e² and ΔE (Eq. (58))
+    def loss(gamma, m, fixed, method):  # a tuning loss's terms: ∫e² and ΔE (Eq. (58))
         c = eqx.tree_at(lambda c: c.gamma, ctrl, gamma)
-        r = simulate_adaptive_batch_from_params(build, {**params, "m": m}, c, fixed_nominal=fixed, **KW)
-        return jnp.sum(r.metrics.integral_squared_error) + 1e-3 * jnp.sum(r.metrics.control_cost)
+        r = simulate_adaptive_batch_from_params(build, {**params, "m": m}, c, fixed_nominal=fixed, method=method,
+                                                **KW)
+        return jnp.stack([jnp.sum(r.metrics.integral_squared_error), jnp.sum(r.metrics.control_cost)])
 
-    def jvp(fixed):  # the tangent along (Γ, m): a gain and an actual parameter at once
-        return jax.jit(lambda g, m: jax.jvp(lambda a, b: loss(a, b, fixed), (g, m),
+    def jvp(fixed, method):  # the tangent along (Γ, m): a gain and an actual parameter at once
+        return jax.jit(lambda g, m: jax.jvp(lambda a, b: loss(a, b, fixed, method), (g, m),
                                             (jnp.ones_like(g), jnp.ones_like(m))))
 
     return dict(ctrl=ctrl, params=params, jvp=jvp)
 
 
-def test_fixed_nominal_gives_the_same_derivative_from_a_smaller_program(case):
+def test_fixed_nominal_makes_the_rosenbrock_gradient_program_smaller(case):
+    """Rodas5P (the dense solve with W): lowered only; its numbers are checked against central
+    differences by tests/test_worst_case.py (the search's gradient program sets fixed_nominal)."""
     g, m = case["ctrl"].gamma, case["params"]["m"]
-    progs = {fixed: case["jvp"](fixed).lower(g, m) for fixed in (False, True)}
-    ops = {fixed: _ops(p.as_text()) for fixed, p in progs.items()}
-    assert ops[True] < 0.9 * ops[False], ops  # measured: 10,765 against 13,986 here
+    ops = {fixed: _ops(case["jvp"](fixed, "rodas5p").lower(g, m).as_text()) for fixed in (False, True)}
+    assert ops[True] < 0.9 * ops[False], ops  # measured: 10,765 against 13,986
+
+
+def test_fixed_nominal_gives_the_same_derivative(case):
+    """Dormand–Prince 5 (its stages combine the flat state too): 7,608 against 8,591 operations."""
+    g, m = case["ctrl"].gamma, case["params"]["m"]
+    progs = {fixed: case["jvp"](fixed, "dopri5").lower(g, m) for fixed in (False, True)}
+    assert _ops(progs[True].as_text()) < _ops(progs[False].as_text())
     plain, fixed = progs[False].compile(), progs[True].compile()
     (v0, t0), (v1, t1) = plain(g, m), fixed(g, m)
-    np.testing.assert_allclose(float(v1), float(v0), rtol=1e-12)  # the same primal (XLA may fuse it differently)
-    np.testing.assert_allclose(float(t1), float(t0), rtol=1e-9)
-    # the jvp along (1, 1) against central differences d/ds L(Γ + s, m + s) (the compiled primal)
+    np.testing.assert_allclose(v1, v0, rtol=1e-12)  # the same primal (XLA may fuse it differently)
+    np.testing.assert_allclose(t1, t0, rtol=1e-9)  # ∫e² and ΔE
+    # d∫e²/ds along (1, 1) against central differences of L(Γ + s, m + s) (the compiled primal); ΔE's
+    # sensitivity is below its discretisation error at rtol 1e-6 (tests/test_adaptive.py), so not ΔE
     h = 1e-4
-    fd = (float(fixed(g + h, m + h)[0]) - float(fixed(g - h, m - h)[0])) / (2 * h)
-    np.testing.assert_allclose(float(t1), fd, rtol=1e-3)
+    fd = (float(fixed(g + h, m + h)[0][0]) - float(fixed(g - h, m - h)[0][0])) / (2 * h)
+    np.testing.assert_allclose(float(t1[0]), fd, rtol=1e-3)
 
 
 def test_differentiated_sets_it_only_when_asked():
