@@ -90,3 +90,23 @@ def test_bad_fixed_nominal_is_refused(case):
     with pytest.raises(ConfigError, match="fixed_nominal must be True or False"):
         simulate_adaptive_batch_from_params(example_builder(get_example("spherical-pendulum")),
                                             case["params"], case["ctrl"], fixed_nominal="yes", **KW)
+
+
+@pytest.mark.slow  # two checkpointed reverse-mode programs (~1 min each cold on 2 cores)
+def test_reverse_mode_gradient_is_the_same_with_a_fixed_nominal(case):
+    """Reverse mode (the worst-case search over > 8 parameters, tuning per-coordinate gains): jax.grad
+    through the checkpointed loop with and without the option."""
+    g, m = case["ctrl"].gamma, case["params"]["m"]
+    params, ctrl = case["params"], case["ctrl"]
+    build = example_builder(get_example("spherical-pendulum"))
+
+    def loss(gamma, mass, fixed):
+        c = eqx.tree_at(lambda c: c.gamma, ctrl, gamma)
+        r = simulate_adaptive_batch_from_params(build, {**params, "m": mass}, c, fixed_nominal=fixed,
+                                                method="dopri5", gradients="reverse", max_steps=400, **KW)
+        return jnp.sum(r.metrics.integral_squared_error)
+
+    plain = jax.jit(jax.grad(lambda a, b: loss(a, b, False), argnums=(0, 1)))(g, m)
+    fixed = jax.jit(jax.grad(lambda a, b: loss(a, b, True), argnums=(0, 1)))(g, m)
+    for p, f in zip(plain, fixed, strict=True):
+        np.testing.assert_allclose(np.asarray(f), np.asarray(p), rtol=1e-9)
