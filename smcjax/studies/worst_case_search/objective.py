@@ -160,20 +160,22 @@ class WorstCaseObjective:
         t = time.perf_counter()
         with self._announced(program, len(z), log):
             if program == "gradient":
-                (_, (v, div)), _ = self._vg(jnp.asarray(z), _strongly_typed(controller),
-                                            jnp.asarray(1.0, jnp.result_type(float)))
-                v, div = jax.block_until_ready((v, div))
+                (_, (v, div)), _ = self._gradient_batch(z, controller, 1.0)
             else:
                 v, div = jax.block_until_ready(self._forward(jnp.asarray(z), _strongly_typed(controller)))
         self.forward_s.append(time.perf_counter() - t)
         return np.asarray(v, dtype=float), np.asarray(div, dtype=bool)
 
+    def _gradient_batch(self, z, controller, scale: float):
+        """The compiled gradient program on a batch: ``((J_total, (J, diverged)), ∂J_total/∂z)``."""
+        return jax.block_until_ready(
+            self._vg(jnp.asarray(z), _strongly_typed(controller), jnp.asarray(scale, jnp.result_type(float))))
+
     def value_and_grad(self, z, controller, scale: float, log=None) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(J (K,), ∂J/∂z (K, d), diverged (K,)): one compiled forward + reverse sweep of the batch."""
         t = time.perf_counter()
         with self._announced("gradient", len(z), log):
-            (_, (v, div)), g = jax.block_until_ready(
-                self._vg(jnp.asarray(z), _strongly_typed(controller), jnp.asarray(scale, jnp.result_type(float))))
+            (_, (v, div)), g = self._gradient_batch(z, controller, scale)
         self.gradient_s.append(time.perf_counter() - t)
         return np.asarray(v, dtype=float), np.asarray(g, dtype=float) * scale, np.asarray(div, dtype=bool)
 

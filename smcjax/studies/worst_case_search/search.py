@@ -333,11 +333,12 @@ def forward_program(setup: WorstCaseSetup) -> str:
     return "gradient" if few and isinstance(setup.engine, Adaptive) else "forward"
 
 
-def _initial_sweep(setup: WorstCaseSetup, objective: WorstCaseObjective, controller, log=None):
+def _initial_sweep(setup: WorstCaseSetup, objective: WorstCaseObjective, controller, log=None,
+                   program: str = "forward"):
     """Draws 0..N₀−1 of the uncertainty set (as ``smcjax sweep --seed``): (z, J, diverged, lanes)."""
     params = setup.uncertainty.sample(setup.seed, np.arange(setup.plan.sweep_draws))
     z = setup.box.z_of(params)
-    v, div, lanes = objective.evaluate(z, controller, setup.plan.starts, log, forward_program(setup))
+    v, div, lanes = objective.evaluate(z, controller, setup.plan.starts, log, program)
     return z, v, div, lanes
 
 
@@ -466,17 +467,18 @@ def _search(setup: WorstCaseSetup, callback, log=None) -> _SearchRun:
     objective = objective_for(setup.example, setup.box, setup.metric, setup.engine)
     before = (len(objective.forward_s), len(objective.gradient_s))
     controller = setup.controller()
-    sweep_z, sweep_v, sweep_div, sweep_lanes = _initial_sweep(setup, objective, controller, log)
+    program = forward_program(setup)  # the program of the forward batches
+    sweep_z, sweep_v, sweep_div, sweep_lanes = _initial_sweep(setup, objective, controller, log, program)
     finite = np.abs(sweep_v[np.isfinite(sweep_v) & ~sweep_div])
     scale = float(finite.max()) if finite.size and finite.max() > 0 else 1.0
     z0, origins = _start_points(setup, sweep_z, sweep_v, sweep_div)
     path = ascend(objective, controller, z0, steps=setup.plan.steps, lr=setup.lr, scale=scale, callback=callback,
-                  log=log, forward_program=forward_program(setup))
+                  log=log, forward_program=program)
     corners_z, corner_v, corner_div, corner_lanes = None, np.zeros(0), np.zeros(0, bool), 0
     if setup.plan.corners:
         corners_z = setup.box.corners()
         corner_v, corner_div, corner_lanes = objective.evaluate(corners_z, controller, setup.plan.starts, log,
-                                                                forward_program(setup))
+                                                                program)
     return _SearchRun(objective, before, sweep_z, sweep_v, sweep_div, origins, scale, path, corners_z, corner_v,
                       corner_div, {"sweep": sweep_lanes, "corners": corner_lanes})
 
