@@ -31,7 +31,21 @@ defines them (else rtol = 1e-6, atol = 1e-9).  Engines:
                        with explicit DP5(4) (diffrax's controller).  Its cost per draw does not
                        depend on N, so ``--cpeer-draws ROW=K`` times only the first K draws
                        (defaults: W2 64, W3 16 — a W3 trajectory costs ~7 s of C); the run is
-                       made once per row and reused for every N ≥ K.
+                       made once per row and reused for every N ≥ K;
+* ``crodas5p``         (adaptive rows) the C program with Rodas5P: smcjax's tableau and step
+                       controller, a forward-difference Jacobian once per accepted step, dense
+                       LU — the stiff peer of ``smcjax-auto``;
+* ``cvode``            (adaptive rows) the C program with SUNDIALS CVODES' variable-order BDF
+                       (dense Newton, its own difference-quotient Jacobian), linked against the
+                       system's SUNDIALS (Debian ``libsundials-dev``; ``$SUNDIALS_DIR``).
+
+``--rtols R1 R2 ...`` measures every adaptive row at each relative tolerance (atol scaled
+with it, the contract's atol/rtol ratio), so that engines can be compared *at equal accuracy*:
+the notes interpolate each C peer's cost (log–log, between its measured tolerances) at the
+``dev fine`` an smcjax engine reached, and say whether the targets of issue 24 are met.
+``--whole-process`` times ``smcjax sweep`` for each row and N as a user runs it (a fresh
+process, empty compile cache; wall and CPU seconds), and ``--readme README.md`` rewrites the
+performance table between the README's ``engine-table`` markers from this run.
 
 The JAX engines run in a fresh worker process each (``XLA_FLAGS`` with ``--devices`` host
 devices, default all cores; the draws are sharded over them with ``shard_map``, each device's
@@ -94,7 +108,10 @@ ROWS = {
                      adaptive=False, fine_dt=5e-7),
 }
 DEFAULT_ROWS = ("W1-fixed", "W1-adaptive", "W2", "W3")
-ENGINES = ("smcjax-fixed", "smcjax-auto", "smcjax-dp5", "diffrax", "numba", "cpeer")
+ENGINES = ("smcjax-fixed", "smcjax-auto", "smcjax-dp5", "diffrax", "numba", "cpeer", "crodas5p", "cvode")
+#: the C program's engines -> its integrator (c_peer.METHODS; fixed rows: the DP5 grid)
+C_ENGINES = {"cpeer": "dopri5", "crodas5p": "rodas5p", "cvode": "cvode-bdf"}
+C_LABELS = {"cpeer": "C DP5", "crodas5p": "C Rodas5P", "cvode": "CVODE BDF"}
 JAX_ENGINES = ("smcjax-fixed", "smcjax-auto", "smcjax-dp5", "diffrax")
 ADAPTIVE_ENGINES = ("smcjax-auto", "smcjax-dp5")
 #: draws the C peer times per row by default (its cost per draw does not depend on N)
@@ -170,8 +187,8 @@ def worst_dev(metrics: dict, ref: dict, names) -> tuple[float, str]:
 
 
 def run_cpeer(row: dict, gains: dict, p: dict, t1: float, rtol, atol, repeats: int,
-              processes: int | None) -> dict:
-    kw = dict(t1=t1, dt=row["dt"]) if not row["adaptive"] else dict(t1=t1, rtol=rtol, atol=atol)
+              processes: int | None, method: str = "dopri5") -> dict:
+    kw = dict(t1=t1, dt=row["dt"]) if not row["adaptive"] else dict(t1=t1, rtol=rtol, atol=atol, method=method)
     runs, res = [], None
     for _ in range(repeats):
         res = c_peer.simulate(row["system"], row["controller"], gains, p, processes=processes, **kw)
@@ -329,17 +346,18 @@ def _fmt(x, spec):
 
 
 def make_table(rows: list[dict]) -> str:
-    head = ("row", "N", "engine", "t1 s", "draws", "compile s", "run s", "ms/traj", "ms/10s-traj",
+    head = ("row", "N", "rtol", "engine", "t1 s", "draws", "compile s", "run s", "ms/traj", "ms/10s-traj",
             "x C", "steps", "dev C", "dev fine")
     lines = []
     for r in rows:
+        tol = f"{r['rtol']:g}" if r.get("rtol") is not None else "fixed"
         if "error" in r:
-            lines.append((r["row"], str(r["N"]), r["engine"], f"{r['t1']:g}", "", "", "NOT MEASURED",
+            lines.append((r["row"], str(r["N"]), tol, r["engine"], f"{r['t1']:g}", "", "", "NOT MEASURED",
                           "", "", "", "", "", r["error"][:60]))
             continue
         label = r["engine"] + (f" ({r['method']})" if r.get("method") else "")
         lines.append((
-            r["row"], str(r["N"]), label, f"{r['t1']:g}", str(r["draws_timed"]),
+            r["row"], str(r["N"]), tol, label, f"{r['t1']:g}", str(r["draws_timed"]),
             _fmt(r.get("compile_s"), ".2f"), f"{r['run_s']:.3f}", f"{r['ms_per_traj']:.3g}",
             f"{r['ms_per_10s_traj']:.3g}" + ("*" if r["t1"] < 10 else ""),
             _fmt(r.get("x_cpeer"), ".2f"), _fmt(r.get("steps"), ".0f"),
@@ -347,7 +365,7 @@ def make_table(rows: list[dict]) -> str:
             _fmt(r.get("dev_fine"), ".1e") + (f" ({r['dev_fine_metric']})" if r.get("dev_fine_metric") else ""),
         ))
     widths = [max(len(h), *(len(line[i]) for line in lines)) for i, h in enumerate(head)]
-    fmt = "  ".join(f"{{:<{w}}}" if i in (0, 2, 12) else f"{{:>{w}}}" for i, w in enumerate(widths))
+    fmt = "  ".join(f"{{:<{w}}}" if i in (0, 3, 13) else f"{{:>{w}}}" for i, w in enumerate(widths))
     out = [fmt.format(*head), fmt.format(*("-" * w for w in widths))]
     return "\n".join(out + [fmt.format(*line) for line in lines])
 
@@ -401,6 +419,136 @@ def speedup_notes(rows: list[dict]) -> list[str]:
     return out
 
 
+def _interp_cost(points: list[tuple[float, float]], dev: float) -> tuple[float | None, str]:
+    """log–log interpolation of ms/traj at accuracy ``dev`` from (dev_fine, ms) points of one
+    engine: (ms, how).  Outside the measured accuracies: where the peer is more accurate than
+    ``dev`` at every measured tolerance, its cheapest such point (an upper bound of its cost at
+    ``dev``); where it never gets as accurate as ``dev``, None with the reason."""
+    pts = sorted((d, ms) for d, ms in points if d > 0 and math.isfinite(d) and ms > 0)
+    if not pts:
+        return None, "no finite accuracy"
+    for (d0, m0), (d1, m1) in zip(pts[:-1], pts[1:], strict=True):
+        if d0 <= dev <= d1:
+            if d1 == d0:
+                return min(m0, m1), "equal accuracy measured"
+            w = (math.log(dev) - math.log(d0)) / (math.log(d1) - math.log(d0))
+            return math.exp(math.log(m0) + w * (math.log(m1) - math.log(m0))), "interpolated"
+    if dev > pts[-1][0]:  # the peer is more accurate at every tolerance measured: its cheapest is a bound
+        return pts[-1][1], "upper bound (peer more accurate at every measured tolerance)"
+    return None, f"peer never reached dev fine {dev:.1e} (best {pts[0][0]:.1e})"
+
+
+def equal_accuracy_notes(rows: list[dict]) -> list[str]:
+    """Issue 24's adaptive targets: each smcjax engine's cost per trajectory against each C peer's
+    at the same accuracy (``dev fine``), per row and N."""
+    out = []
+    targets = {"crodas5p": 1.5, "cvode": 5.0, "cpeer": 1.0}
+    ok = [r for r in rows if "error" not in r and r.get("dev_fine") is not None and r.get("rtol") is not None]
+    for row, n in sorted({(r["row"], r["N"]) for r in ok}):
+        cell = [r for r in ok if r["row"] == row and r["N"] == n]
+        for peer in ("crodas5p", "cvode", "cpeer"):
+            pts = [(r["dev_fine"], r["ms_per_traj"]) for r in cell if r["engine"] == peer]
+            if not pts:
+                continue
+            for r in cell:
+                if not r["engine"].startswith("smcjax"):
+                    continue
+                ms, how = _interp_cost(pts, r["dev_fine"])
+                label = r["engine"] + (f" ({r['method']})" if r.get("method") else "")
+                if ms is None:
+                    out.append(f"{row} N={n}: {label} at rtol {r['rtol']:g} (dev fine {r['dev_fine']:.1e}) vs "
+                               f"{C_LABELS[peer]}: not comparable ({how})")
+                    continue
+                x = ms / r["ms_per_traj"]
+                goal = targets[peer]
+                bound = how.startswith("upper bound")
+                verdict = ("undetermined: measure the peer at a looser tolerance" if bound and x >= goal
+                           else "MET" if x >= goal else "not met")
+                out.append(f"{row} N={n}: {label} at rtol {r['rtol']:g} (dev fine {r['dev_fine']:.1e}, "
+                           f"{r['ms_per_traj']:.3g} ms/traj) is {'at most ' if bound else ''}{x:.2f}x as fast as "
+                           f"{C_LABELS[peer]} at equal accuracy ({ms:.3g} ms/traj, {how}; target >= {goal:g}x: "
+                           f"{verdict})")
+    return out
+
+
+def whole_process(row_name: str, n: int, gains: dict, t1: float, rtol, atol, timeout: float) -> dict:
+    """``smcjax sweep`` for the row as a user runs it: fresh process, compile cache off; wall and
+    CPU seconds (user + sys of the child), peak RSS."""
+    import resource
+
+    row = ROWS[row_name]
+    defaults = c_peer.PAPER_GAINS[ROWS[row_name]["gains"]]
+    cmd = [sys.executable, "-m", "smcjax.cli", "sweep", row["system"], "--draws", str(n), "--seed", "0",
+           "--t1", f"{t1:g}", "--no-progress", "--controller", row["controller"]]
+    cmd += [x for k, v in gains.items() if k in defaults for x in ("--gain", f"{k}={v!r}")]
+    cmd += ["--rtol", f"{rtol!r}", "--atol", f"{atol!r}"] if row["adaptive"] else ["--dt", f"{row['dt']!r}"]
+    env = dict(os.environ, SMCJAX_CACHE_DIR="off")
+    with tempfile.TemporaryDirectory(prefix="engine-sweep-") as d:
+        cmd += ["--out", os.path.join(d, "out")]
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        t = time.perf_counter()
+        try:
+            proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout, env=env)
+        except subprocess.TimeoutExpired:
+            return {"error": f"timed out after {timeout:g} s", "command": "smcjax " + " ".join(cmd[3:-2])}
+        wall = time.perf_counter() - t
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+    rec = dict(command="smcjax " + " ".join(cmd[3:-2]), wall_s=wall,
+               cpu_s=(after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime),
+               max_rss_mb=after.ru_maxrss / 1024.0)
+    if proc.returncode != 0:
+        rec["error"] = f"exit {proc.returncode}: {(proc.stderr or proc.stdout).strip().splitlines()[-1:]}"
+    return rec
+
+
+README_START, README_END = "<!-- engine-table: start (benchmarks/engine.py --readme) -->", "<!-- engine-table: end -->"
+
+
+def readme_table(rows: list[dict], whole: list[dict], load, command: str) -> str:
+    """The README's performance table: ms per 10-s trajectory and dev fine per engine, one line per
+    (row, N, rtol); smcjax's whole-process sweep time where measured."""
+    cols = [e for e in ENGINES if any(r["engine"] == e and "error" not in r for r in rows)]
+    keys = sorted({(r["row"], r["N"], r.get("rtol") or 0.0) for r in rows},
+                  key=lambda k: (list(ROWS).index(k[0]), k[1], -k[2]))
+    head = ["row", "N", "rtol", *[e.replace("smcjax-", "smcjax ") for e in cols]]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for row, n, tol in keys:
+        cells = []
+        for e in cols:
+            r = next((r for r in rows
+                      if (r["row"], r["N"], r.get("rtol") or 0.0, r["engine"]) == (row, n, tol, e)), None)
+            if r is None:
+                cells.append("")
+            elif "error" in r:
+                cells.append("not measured")
+            else:
+                d = r.get("dev_fine")
+                cells.append(f"{r['ms_per_10s_traj']:.3g}" + ("*" if r["t1"] < 10 else "")
+                             + ("" if d is None or not math.isfinite(d) else f" ({d:.0e})"))
+        lines.append("| " + " | ".join([row, f"{n:,}", f"{tol:g}" if tol else "fixed", *cells]) + " |")
+    text = "\n".join(lines)
+    text += (f"\n\nms per 10-s trajectory on all cores (JAX: one host device per core; C: one process per core; "
+             "`*` scaled from a shorter horizon), in brackets the worst contract metric's relative deviation from "
+             f"a converged fixed-step reference. Load average {load[0][0]:.1f} / {load[1][0]:.1f} (before / after). "
+             f"`python {command}`")
+    for w in whole:
+        if "error" not in w:
+            text += (f"\n\nWhole process, `{w['command']}` (empty compile cache): {w['wall_s']:.1f} s wall, "
+                     f"{w['cpu_s']:.1f} CPU s, peak RSS {w['max_rss_mb']:.0f} MB.")
+    return text
+
+
+def update_readme(path: str, table: str) -> None:
+    with open(path) as f:
+        text = f.read()
+    i, j = text.find(README_START), text.find(README_END)
+    if i < 0 or j < i:
+        raise SystemExit(f"{path}: no '{README_START}' ... '{README_END}' block to rewrite")
+    with open(path, "w") as f:
+        f.write(text[: i + len(README_START)] + "\n" + table + "\n" + text[j:])
+
+
+
 def parse_args(argv=None):
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -428,6 +576,12 @@ def parse_args(argv=None):
     p.add_argument("--fine-dt", nargs="*", default=[], metavar="ROW=H",
                    help="fixed step of a row's converged reference (defaults: "
                         + ", ".join(f"{k} {v['fine_dt']:g}" for k, v in ROWS.items()) + ")")
+    p.add_argument("--rtols", nargs="+", type=float, default=None, metavar="RTOL",
+                   help="adaptive rows at each of these rtol (atol scaled alike; default: the contract's)")
+    p.add_argument("--whole-process", action="store_true",
+                   help="also time `smcjax sweep` per row and N as a user runs it (fresh process, no cache)")
+    p.add_argument("--readme", default=None, metavar="PATH",
+                   help="rewrite the table between PATH's engine-table markers from this run")
     p.add_argument("--timeout", type=float, default=3600.0, help="seconds per JAX worker (default 3600)")
     p.add_argument("--json", default=os.path.join(HERE, "engine.json"), help="output (default benchmarks/engine.json)")
     p.add_argument("--worker", nargs=2, metavar=("SPEC", "OUT"), help=argparse.SUPPRESS)
@@ -436,6 +590,8 @@ def parse_args(argv=None):
         return a
     if a.repeats < 1 or any(n < 1 for n in a.sizes) or not a.t1 > 0:
         p.error("--repeats, --sizes must be >= 1 and --t1 > 0")
+    if a.rtols is not None and (a.rtol is not None or any(not 0 < r < 1 for r in a.rtols)):
+        p.error("--rtols takes values in (0, 1) and replaces --rtol")
 
     def pairs(items, opt, conv):
         out = {}
@@ -472,12 +628,16 @@ def measure_cell(a, row_name, n, gains, p, rtol, atol, adaptive_ok, adaptive_why
     for engine in a.engines:
         applies = {"smcjax-fixed": not row["adaptive"], "smcjax-auto": row["adaptive"],
                    "smcjax-dp5": row["adaptive"], "diffrax": True, "numba": row_name == "W1-fixed",
-                   "cpeer": True}[engine]
+                   "cpeer": True, "crodas5p": row["adaptive"], "cvode": row["adaptive"]}[engine]
         if not applies or n > a.max_n.get(engine, n):
             continue
-        rec = dict(row=row_name, N=n, engine=engine, t1=a.t1)
-        if engine == "cpeer" and not c_peer.available():
+        rec = dict(row=row_name, N=n, engine=engine, t1=a.t1, rtol=rtol if row["adaptive"] else None,
+                   atol=atol if row["adaptive"] else None)
+        if engine in C_ENGINES and not c_peer.available():
             recs.append({**rec, "error": "no C compiler (neither $CC nor cc on PATH)"})
+            continue
+        if engine == "cvode" and not c_peer.cvode_available():
+            recs.append({**rec, "error": "CVODE does not build here (install libsundials-dev or set $SUNDIALS_DIR)"})
             continue
         if engine in ADAPTIVE_ENGINES and not adaptive_ok:
             recs.append({**rec, "error": adaptive_why})
@@ -489,15 +649,16 @@ def measure_cell(a, row_name, n, gains, p, rtol, atol, adaptive_ok, adaptive_why
                 recs.append({**rec, "error": "numba is not installed"})
                 continue
         print(f"  {row_name} N={n} {engine} ...", flush=True)
-        if engine == "cpeer":
-            k = min(n, a.cpeer_draws.get(row_name, n))
-            if k not in cpeer_cache:
+        if engine in C_ENGINES:
+            k = min(n, a.cpeer_draws.get(row_name, n) if engine == "cpeer" else n)
+            key = (engine, k, rtol)
+            if key not in cpeer_cache:
                 res = run_cpeer(row, gains, {q: v[:k] for q, v in p.items()}, a.t1, rtol, atol,
-                                a.repeats, a.processes)
-                cpeer_cache[k] = res
+                                a.repeats, a.processes, C_ENGINES[engine])
+                cpeer_cache[key] = res
             else:
                 print(f"    (reusing the C run on the first {k} draws)", flush=True)
-            res = cpeer_cache[k]
+            res = cpeer_cache[key]
         elif engine == "numba":
             res = run_numba(gains, p, a.t1, row["dt"], a.repeats, min(n, a.numba_draws))
         else:
@@ -524,7 +685,8 @@ def check_cell(recs: list[dict], fine: dict | None) -> None:
         m = metrics[id(r)]
         if c is not None:
             r["x_cpeer"] = r["ms_per_traj"] / c["ms_per_traj"]
-            r["dev_cpeer"], r["dev_cpeer_metric"] = worst_dev(m, metrics[id(c)], METRICS)
+            if r["engine"] not in ("crodas5p", "cvode"):  # another integrator: dev fine says it
+                r["dev_cpeer"], r["dev_cpeer_metric"] = worst_dev(m, metrics[id(c)], METRICS)
         if fine is not None and "error" not in fine:
             r["dev_fine"], r["dev_fine_metric"] = worst_dev(m, fine["metrics"], CONTRACT)
 
@@ -553,7 +715,7 @@ def main(argv=None) -> int:
     if not adaptive_ok:
         notes.append(f"smcjax-adaptive: NOT MEASURED ({adaptive_why})")
     print(f"engine benchmark: rows {a.rows}, N {a.sizes}, t1 {a.t1:g} s, engines {a.engines}", flush=True)
-    rows = []
+    rows, whole = [], []
     for row_name in a.rows:
         row = ROWS[row_name]
         gains = row_gains(row_name, a.w1_gamma)
@@ -566,13 +728,22 @@ def main(argv=None) -> int:
                                   a.fine_dt[row_name], a.timeout, a.devices)
             notes.append(f"{row_name} fine reference: " + fine.get("how", f"NOT MEASURED ({fine.get('error')})")
                          + (f" ({fine['seconds']:.1f} s)" if "seconds" in fine else ""))
+        tols = [(r, r * atol / rtol) for r in a.rtols] if a.rtols and row["adaptive"] else [(rtol, atol)]
         for n in sorted(set(a.sizes)):
             p = {q: v[:n] for q, v in p_all.items()}
-            recs = measure_cell(a, row_name, n, gains, p, rtol, atol, adaptive_ok, adaptive_why, cpeer_cache)
-            check_cell(recs, fine)
-            rows.extend(recs)
+            for rt, at in tols:
+                recs = measure_cell(a, row_name, n, gains, p, rt, at, adaptive_ok, adaptive_why, cpeer_cache)
+                check_cell(recs, fine)
+                rows.extend(recs)
+                if a.whole_process:
+                    print(f"  {row_name} N={n} rtol={rt:g}: whole process `smcjax sweep` ...", flush=True)
+                    w = whole_process(row_name, n, gains, a.t1, rt, at, a.timeout)
+                    whole.append({"row": row_name, "N": n, "rtol": rt if row["adaptive"] else None, **w})
+                    took = w["error"] if "error" in w else f"{w['wall_s']:.1f} s wall, {w['cpu_s']:.1f} CPU s"
+                    print(f"    {took}", flush=True)
     load1, wall = os.getloadavg(), time.perf_counter() - t_start
     notes += speedup_notes(rows)
+    notes += equal_accuracy_notes(rows)
     for r in rows:
         if r.get("method_reason") and r["method_reason"] not in " ".join(notes):
             notes.append(f"{r['row']} smcjax-auto: {r['method_reason']}")
@@ -586,20 +757,28 @@ def main(argv=None) -> int:
         "converged fixed-step reference (worst metric in brackets).",
         f"load average before/after: {load0[0]:.2f} / {load1[0]:.2f}; total wall {wall:.0f} s",
     ]
+    for w in whole:
+        notes.append(f"whole process, `{w['command']}`: " + (w["error"] if "error" in w else
+                     f"{w['wall_s']:.1f} s wall, {w['cpu_s']:.1f} CPU s, peak RSS {w['max_rss_mb']:.0f} MB"))
     table = make_table(rows)
     print()
     print(table)
     print()
     print("\n".join(notes))
+    command = " ".join(["benchmarks/engine.py", *(argv if argv is not None else sys.argv[1:])])
+    if a.readme:
+        update_readme(a.readme, readme_table(rows, whole, (load0, load1), command))
+        print(f"rewrote the engine table in {a.readme}")
     if a.json:
-        result = dict(command=" ".join(["benchmarks/engine.py", *(argv if argv is not None else sys.argv[1:])]),
+        result = dict(command=command,
                       settings=dict(rows=a.rows, sizes=a.sizes, engines=a.engines, t1=a.t1, repeats=a.repeats,
-                                    rtol=rtol, atol=atol, w1_gamma=a.w1_gamma, devices=a.devices,
+                                    rtol=rtol, atol=atol, rtols=a.rtols, w1_gamma=a.w1_gamma, devices=a.devices,
                                     processes=a.processes, fine_draws=a.fine_draws, fine_dt=a.fine_dt,
                                     row_defs=ROWS),
                       machine=machine_info(), load_average=[load0, load1], wall_s=wall,
                       compile_cpeer_s=None if build is None else build.compile_s,
-                      rows=rows, table=table, notes=notes)
+                      rows=rows, whole_process=whole, table=table, notes=notes,
+                      sundials=c_peer.sundials_version())
         os.makedirs(os.path.dirname(os.path.abspath(a.json)), exist_ok=True)
         with open(a.json, "w") as f:
             json.dump(result, f, indent=1)

@@ -195,3 +195,85 @@ def test_engine_benchmark_helpers():
             dict(row="W1-adaptive", engine="smcjax-dp5", N=64, error="timed out")]
     notes = engine.speedup_notes(rows)
     assert len(notes) == 2 and "20.00x faster" in notes[0] and "0.50x as fast" in notes[1]
+
+
+# ---------------------------------------------------------------------------------------------
+# the stiff C peers of issue 24: Rodas5P (smcjax's tableau and controller) and CVODE BDF
+
+def _c_numbers(src: str, name: str) -> np.ndarray:
+    """The numbers of ``static const double NAME... = ...;`` in the C source."""
+    import re
+
+    m = re.search(rf"static const double {name}\b[^=]*=\s*(.*?);", src, re.S)
+    assert m, name
+    return np.array([float(x) for x in re.findall(r"[-+]?\d+\.\d*(?:e[-+]?\d+)?", m.group(1))])
+
+
+def test_c_rodas5p_tableau_is_smcjax_tableau():
+    """The C program's Rodas5P coefficients are smcjax's, digit for digit (so the two take the
+    same steps), in the W-transformed form; the d_i h ∂f/∂t terms are dropped in C."""
+    import re
+
+    from smcjax.batch.rosenbrock import rosenbrock_tableau
+
+    tab = rosenbrock_tableau("rodas5p")
+    with open(c_peer.SOURCE) as f:
+        src = f.read()
+    s = int(re.search(r"#define RS (\d+)", src).group(1))
+    assert s == tab.stages
+    assert _c_numbers(src, "RG")[0] == tab.gamma
+    for name, field in (("RA", "a"), ("RC", "C")):
+        np.testing.assert_array_equal(_c_numbers(src, name).reshape(s, s), np.asarray(getattr(tab, field)))
+    np.testing.assert_array_equal(_c_numbers(src, "RB"), np.asarray(tab.b))
+    np.testing.assert_array_equal(_c_numbers(src, "RE"), np.asarray(tab.e))
+
+
+@needs_cc
+def test_c_rodas5p_takes_the_steps_of_smcjax_rosenbrock_kernel():
+    """W2 (stiff triple pendulum, paper gains), 2 draws × 0.2 s at rtol 1e-7: the C Rodas5P takes
+    the accepted and rejected steps of ``simulate_batch(method="adaptive",
+    adaptive_method="rodas5p")`` and gives its metrics to ~1e-7 (its Jacobian is a forward
+    difference, smcjax's exact), Σ|Δu| to 1e-3 (a stiff u's increments amplify that)."""
+    import jax.numpy as jnp
+
+    from smcjax.batch import example_builder, simulate_batch
+    from smcjax.control.controllers import make_controller
+    from smcjax.studies.tune import sample_draws
+    from smcjax.systems import get_example
+
+    draws = {k: np.asarray(v) for k, v in sample_draws("triple-pendulum", 2, 0).items()}
+    gains = c_peer.PAPER_GAINS["W2"]
+    kw = dict(t1=0.2, rtol=1e-7, atol=1e-10)
+    res = c_peer.simulate("triple-pendulum", "matrix-smc", gains, draws, method="rodas5p", **kw)
+    ref = simulate_batch(example_builder(get_example("triple-pendulum")),
+                         {k: jnp.asarray(v) for k, v in draws.items()}, make_controller("matrix-smc", gains),
+                         method="adaptive", adaptive_method="rodas5p", **kw)
+    assert not res.diverged.any()
+    np.testing.assert_allclose(res.num_accepted_steps, np.asarray(ref.num_accepted_steps), atol=1)
+    np.testing.assert_allclose(res.num_rejected_steps, np.asarray(ref.num_rejected_steps), atol=1)
+    assert res.num_rejected_steps.sum() > 0
+    for q in _CPEER_METRICS:
+        tol = 1e-3 if q == "total_variation" else 1e-5
+        assert bench.rel_diff(res.metrics[q], np.asarray(getattr(ref.metrics, q))) < tol, q
+
+
+@needs_cc
+def test_cvode_peer_converges_to_the_fine_reference():
+    """CVODE BDF at rtol 1e-10 gives the converged metrics of fixed-step DP5 at h = 2.5e-6 (W2,
+    2 draws × 0.2 s) to 1e-3, in far fewer steps; an unknown method is refused by name."""
+    if not c_peer.cvode_available():
+        pytest.skip("SUNDIALS CVODES is not installed (Debian: libsundials-dev; or set $SUNDIALS_DIR)")
+    from smcjax.studies.tune import sample_draws
+
+    draws = {k: np.asarray(v) for k, v in sample_draws("triple-pendulum", 2, 0).items()}
+    gains = c_peer.PAPER_GAINS["W2"]
+    res = c_peer.simulate("triple-pendulum", "matrix-smc", gains, draws, t1=0.2, rtol=1e-10, atol=1e-13,
+                          method="cvode-bdf")
+    fine = c_peer.simulate("triple-pendulum", "matrix-smc", gains, draws, t1=0.2, dt=2.5e-6)
+    assert not res.diverged.any() and np.all(res.num_accepted_steps < fine.num_steps / 10)
+    for q in _CPEER_METRICS:
+        if q != "total_variation":  # Σ|Δu| depends on where the steps end
+            assert bench.rel_diff(res.metrics[q], fine.metrics[q]) < 1e-3, q
+    with pytest.raises(ValueError, match="method must be one of"):
+        c_peer.simulate("triple-pendulum", "matrix-smc", gains, draws, t1=0.2, rtol=1e-6, atol=1e-9,
+                        method="radau")

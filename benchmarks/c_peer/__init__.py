@@ -6,7 +6,12 @@ FECM force Q^c of Eq. (8), the compensator u (diagonal SMC Eqs. (34)-(35), or ma
 (42), (46)-(48)), the quadratures ∫e, ΔE_i = ∫|u_i| dt (Eq. (58)), ∫e_i² dt and the running
 monitors (max|e_i|, max|ė_i|, max|u_i|, Σ|Δu_i|, max‖δq̈‖∞ of Eq. (20)) — written from the
 paper's formulas with scalar arithmetic (see the C file's header for the equations, the
-Dormand–Prince 5(4) fixed-step grid and the diffrax-equivalent adaptive controller).
+Dormand–Prince 5(4) fixed-step grid and the diffrax-equivalent adaptive controller).  Adaptive
+runs take one of :data:`METHODS`: explicit DP5(4) (``"dopri5"``), the L-stable Rosenbrock
+Rodas5P with smcjax's tableau and step controller and a forward-difference Jacobian
+(``"rodas5p"``: the stiff peer of smcjax's adaptive kernel), or SUNDIALS CVODE's variable-order
+BDF with a dense Newton solver (``"cvode-bdf"``, built with ``-DWITH_CVODE`` against the system's
+SUNDIALS: Debian's ``libsundials-dev``, or ``$SUNDIALS_DIR``; :func:`cvode_available`).
 
 This module builds it with the system C compiler (``cc -O2``, cached by source hash), splits N
 draws into contiguous blocks over ``processes`` (default ``os.cpu_count()``) processes, runs them
@@ -72,6 +77,9 @@ _MAGIC, _VERSION = 0x534D43504545, 1
 DEFAULT_FLAGS = ("-O2",)
 DEFAULT_MAX_STEPS = 10_000_000  # as smcjax.simulate for adaptive runs
 INITIAL_STEPS = ("diffrax", "hairer")
+#: adaptive methods -> the C program's method code (0 is the fixed-step DP5 grid)
+METHODS = {"dopri5": 1, "rodas5p": 2, "cvode-bdf": 3}
+CVODE_LIBS = ("-lsundials_cvodes", "-lsundials_nvecserial")
 DIFFRAX_FIRST_STEP = 0.01  # diffrax 0.7.2's first step when dt0=None (see simulate's docstring)
 
 
@@ -102,27 +110,61 @@ def cache_dir() -> str:
     return os.path.join(base, f"smcjax-cpeer-{os.getuid() if hasattr(os, 'getuid') else 'user'}")
 
 
+def _cvode_flags() -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """(compile flags, link flags) of the CVODE build: ``$SUNDIALS_DIR``'s include/lib if set."""
+    root = os.environ.get("SUNDIALS_DIR")
+    inc = (f"-I{root}/include",) if root else ()
+    lib = (f"-L{root}/lib", f"-Wl,-rpath,{root}/lib") if root else ()
+    return ("-DWITH_CVODE", *inc), (*lib, *CVODE_LIBS)
+
+
+def sundials_version() -> str | None:
+    """SUNDIALS_VERSION from the headers the CVODE build compiles against (None if absent)."""
+    root = os.environ.get("SUNDIALS_DIR")
+    path = os.path.join(root or "/usr", "include", "sundials", "sundials_config.h")
+    try:
+        with open(path) as f:
+            for line in f:
+                if line.startswith("#define SUNDIALS_VERSION "):
+                    return line.split(None, 2)[2].strip().strip('"')
+    except OSError:
+        return None
+    return None
+
+
+def cvode_available() -> bool:
+    """True when the CVODE variant of the program compiles and links here."""
+    try:
+        build(cvode=True)
+    except (CompilerMissing, RuntimeError):
+        return False
+    return True
+
+
 def build(*, flags: tuple[str, ...] = DEFAULT_FLAGS, directory: str | None = None,
-          force: bool = False) -> Build:
+          force: bool = False, cvode: bool = False) -> Build:
     """Compile ``closed_loop.c`` (``cc -O2 ... -lm``) into a cache folder keyed by source + flags.
 
-    ``force`` recompiles even when the cached binary exists (to measure the compile time).
+    ``force`` recompiles even when the cached binary exists (to measure the compile time);
+    ``cvode``: the variant with method 3 (``-DWITH_CVODE``, linked to SUNDIALS CVODES).
     """
     cc = compiler()
     if cc is None:
         raise CompilerMissing("no C compiler: `cc` is not on PATH and $CC is unset")
     with open(SOURCE, "rb") as f:
         src = f.read()
-    key = hashlib.sha256(src + repr((cc, tuple(flags))).encode()).hexdigest()[:16]
+    cflags, libs = _cvode_flags() if cvode else ((), ())
+    key = hashlib.sha256(src + repr((cc, tuple(flags), cflags, libs)).encode()).hexdigest()[:16]
     directory = directory or cache_dir()
     os.makedirs(directory, exist_ok=True)
     exe = os.path.join(directory, f"closed_loop-{key}")
-    cmd = (cc, *flags, "-o", exe, SOURCE, "-lm")
+    cmd = (cc, *flags, *cflags, "-o", exe, SOURCE, *libs, "-lm")
     if os.path.exists(exe) and not force:
         return Build(exe, cmd, 0.0, True)
     tmp = f"{exe}.{os.getpid()}.tmp"
     t = time.perf_counter()
-    proc = subprocess.run([cc, *flags, "-o", tmp, SOURCE, "-lm"], capture_output=True, text=True)
+    proc = subprocess.run([cc, *flags, *cflags, "-o", tmp, SOURCE, *libs, "-lm"], capture_output=True,
+                          text=True)
     compile_s = time.perf_counter() - t
     if proc.returncode != 0:
         raise RuntimeError(f"compiling the C peer failed ({' '.join(cmd)}):\n{proc.stderr}")
@@ -170,7 +212,7 @@ def _gain_vector(controller: str, gains: dict) -> np.ndarray:
     return np.array(vals)
 
 
-def _input_file(path, system, controller, gains, actual, nominal, t1, dt, rtol, atol, adaptive,
+def _input_file(path, system, controller, gains, actual, nominal, t1, dt, rtol, atol, method,
                 max_steps, n_fixed) -> int:
     keys = PARAMS[system]
     nom = {**NOMINAL[system], **(nominal or {})}
@@ -185,7 +227,7 @@ def _input_file(path, system, controller, gains, actual, nominal, t1, dt, rtol, 
         draws[:, j] = c
     nom_vec = np.zeros(4)
     nom_vec[: len(keys)] = [float(nom[k]) for k in keys]
-    head = np.array([_MAGIC, _VERSION, SYSTEMS[system], CONTROLLERS[controller], int(adaptive), n,
+    head = np.array([_MAGIC, _VERSION, SYSTEMS[system], CONTROLLERS[controller], int(method), n,
                      max_steps, n_fixed], dtype=np.int64)
     par = np.concatenate([[t1, dt, rtol, atol], nom_vec, _gain_vector(controller, gains)])
     with open(path, "wb") as f:
@@ -198,16 +240,18 @@ def _input_file(path, system, controller, gains, actual, nominal, t1, dt, rtol, 
 def simulate(system: str, controller: str, gains: dict, actual: dict, *, t1: float,
              dt: float | None = None, rtol: float | None = None, atol: float | None = None,
              nominal: dict | None = None, max_steps: int | None = None,
-             processes: int | None = None, initial_step: str = "diffrax",
-             flags: tuple[str, ...] = DEFAULT_FLAGS) -> Result:
+             processes: int | None = None, initial_step: str | None = None,
+             method: str = "dopri5", flags: tuple[str, ...] = DEFAULT_FLAGS) -> Result:
     """Run N closed loops (``actual`` maps each of :data:`PARAMS` [system] to N values).
 
     Fixed step: ``dt`` without tolerances (Dormand–Prince 5 on t_k = k h).  Adaptive: ``rtol``
-    and ``atol`` (DP5(4), diffrax's PIDController defaults); ``dt`` is then the initial step.
-    Without ``dt``, ``initial_step`` picks it: ``"diffrax"`` (default) takes 0.01 s (clipped to
-    t₁), which is what ``diffeqsolve`` 0.7.2 — hence ``smcjax.simulate(dt=None)`` — uses: its
-    Hairer–Wanner estimate applies to a bare ``ODETerm`` only and ``diffeqsolve`` wraps every
-    term in a ``WrapTerm``; ``"hairer"`` computes that estimate (as ``smcjax.batch.stepping``).
+    and ``atol`` with ``method`` (:data:`METHODS`; DP5(4) and Rodas5P with diffrax's
+    PIDController defaults); ``dt`` is then the initial step.  Without ``dt``, ``initial_step``
+    picks it: ``"diffrax"`` (DP5's default) takes 0.01 s (clipped to t₁), which is what
+    ``diffeqsolve`` 0.7.2 — hence ``smcjax.simulate(dt=None)`` — uses: its Hairer–Wanner estimate
+    applies to a bare ``ODETerm`` only and ``diffeqsolve`` wraps every term in a ``WrapTerm``;
+    ``"hairer"`` (Rodas5P's default, as smcjax's adaptive kernel) computes that estimate (as
+    ``smcjax.batch.stepping``); CVODE always takes its own first step unless ``dt`` is given.
     The draws are split into ``processes`` contiguous blocks (default ``os.cpu_count()``), each
     run by its own process.
     """
@@ -218,17 +262,22 @@ def simulate(system: str, controller: str, gains: dict, actual: dict, *, t1: flo
     adaptive = rtol is not None
     if not adaptive and not (dt and dt > 0):
         raise ValueError("fixed-step runs need dt > 0")
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
     n_fixed = 0 if adaptive else fixed_grid_steps(t1, dt)
+    if initial_step is None:
+        initial_step = "diffrax" if method == "dopri5" else "hairer"
     if initial_step not in INITIAL_STEPS:
         raise ValueError(f"initial_step must be one of {', '.join(INITIAL_STEPS)}, got {initial_step!r}")
-    if adaptive and not dt:
-        dt = DIFFRAX_FIRST_STEP if initial_step == "diffrax" else 0.0  # 0: the C program estimates it
-    b = build(flags=flags)
+    if adaptive and not dt:  # 0: the C program estimates it (CVODE: its own estimate)
+        dt = DIFFRAX_FIRST_STEP if initial_step == "diffrax" and method != "cvode-bdf" else 0.0
+    b = build(flags=flags, cvode=method == "cvode-bdf")
     procs = max(1, int(processes or os.cpu_count() or 1))
     with tempfile.TemporaryDirectory(prefix="cpeer-") as tmp:
         inp = os.path.join(tmp, "input.bin")
         n = _input_file(inp, system, controller, gains, actual, nominal, float(t1),
-                        float(dt or 0.0), float(rtol or 0.0), float(atol or 0.0), adaptive,
+                        float(dt or 0.0), float(rtol or 0.0), float(atol or 0.0),
+                        METHODS[method] if adaptive else 0,
                         int(max_steps or DEFAULT_MAX_STEPS), n_fixed)
         blocks = [blk for blk in np.array_split(np.arange(n), min(procs, n)) if len(blk)]
         outs = [os.path.join(tmp, f"out{i}.bin") for i in range(len(blocks))]
@@ -261,5 +310,5 @@ def _result(rows, system, wall, procs, b) -> Result:
 
 
 __all__ = ["CONTROLLERS", "METRIC_COLUMNS", "NOMINAL", "PAPER_GAINS", "PARAMS", "SYSTEMS", "Build",
-           "CompilerMissing", "Result", "available", "build", "compiler", "fixed_grid_steps",
-           "simulate"]
+           "CompilerMissing", "METHODS", "Result", "available", "build", "compiler", "cvode_available",
+           "fixed_grid_steps", "simulate", "sundials_version"]

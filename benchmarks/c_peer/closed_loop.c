@@ -35,15 +35,22 @@
  *      initial step given (the driver passes 0.01 s for diffrax's dt0=None, see
  *      c_peer.simulate) or, for dt <= 0, the Hairer-Wanner estimate of diffrax's
  *      _select_initial_step.
+ *   2  adaptive Rodas5P (L-stable Rosenbrock, 8 stages, smcjax's tableau), the same controller
+ *      with error order 5, the Jacobian of the dynamic states by forward differences once per
+ *      accepted step, W = I/(h gamma) - J by LU with partial pivoting (see run_rodas);
+ *   3  CVODE's variable-order BDF (SUNDIALS CVODES, Newton + dense LU, its own Jacobian
+ *      difference quotients and step/order control; built with -DWITH_CVODE, see run_cvode).
  *   A trajectory that turns non-finite: fixed step, NaN metrics; adaptive, status 9 as soon as
  *   the step is not a finite positive number.
  * Monitors after every accepted step, from the signals at the step's end (the FSAL stage):
  *   max|e_i|, max|e_i'|, max|u_i|, sum |u_i(t_k+1) - u_i(t_k)|, max ||delta q''||_inf; at t0
- *   the extrema start from the signals at t0 and the total variation from 0.
+ *   the extrema start from the signals at t0 and the total variation from 0.  Methods 2 and 3
+ *   also take max|e|, max|e'|, max ||delta q''|| over the steps' cubic Hermite interpolants
+ *   (as smcjax's adaptive kernel for its Rosenbrock methods; see monitors_update_hermite).
  *
  * Usage:  closed_loop INPUT OUTPUT START COUNT
  *   INPUT  (binary, native endianness): 8 int64 header
- *            magic 0x534D43504545, version 1, system, controller, method, n_draws,
+ *            magic 0x534D43504545, version 1, system, controller, method (0-3 above), n_draws,
  *            max_steps, n_fixed_steps
  *          then doubles: t1, dt (fixed step; adaptive: initial step, <= 0 = the estimate),
  *            rtol, atol, nominal[4], gains[8] = (b, k, gamma, eps, mu_min, mu_max,
@@ -74,6 +81,7 @@ enum {
 };
 enum { SYS_SPHERICAL = 1, SYS_TRIPLE = 2 };
 enum { CTRL_DIAG = 1, CTRL_MATRIX = 2 };
+enum { METHOD_FIXED = 0, METHOD_DP5 = 1, METHOD_RODAS5P = 2, METHOD_CVODE = 3 };
 enum { STATUS_OK = 0, STATUS_MAX_STEPS = 1, STATUS_NONFINITE = 9 };
 
 /* Sect. 4.1 constants */
@@ -100,7 +108,7 @@ typedef struct {
 } Model;
 
 typedef struct {
-    double e[3], ed[3], u[3], dq_inf;
+    double e[3], ed[3], u[3], dq[3], dq_inf;
 } Signals;
 
 /* Dormand-Prince 5(4) as in diffrax's Dopri5: a (rows of stages 2..7), b, and b - b_hat */
@@ -246,7 +254,8 @@ static void rhs_spherical(const Model *md, const double *y, double *dy, Signals 
         dy[12 + i] = e[i];
         dy[15 + i] = fabs(u[i]);                         /* Eq. (58) */
         dy[18 + i] = e[i] * e[i];
-        dq_inf = nmax(dq_inf, fabs((aa[i] - a[i]) + md->dinv * Qc[i])); /* Eq. (55) */
+        sg->dq[i] = (aa[i] - a[i]) + md->dinv * Qc[i];          /* Eq. (55) */
+        dq_inf = nmax(dq_inf, fabs(sg->dq[i]));
         sg->e[i] = e[i];
         sg->ed[i] = ed[i];
         sg->u[i] = u[i];
@@ -294,7 +303,8 @@ static void rhs_triple(const Model *md, const double *y, double *dy, Signals *sg
         dy[12 + i] = e[i];
         dy[15 + i] = fabs(u[i]);
         dy[18 + i] = e[i] * e[i];
-        dq_inf = nmax(dq_inf, fabs((aa[i] - a[i]) + (Mainv[i][0] - Minv[i][0]) * Qc0)); /* (20) */
+        sg->dq[i] = (aa[i] - a[i]) + (Mainv[i][0] - Minv[i][0]) * Qc0; /* Eq. (20) */
+        dq_inf = nmax(dq_inf, fabs(sg->dq[i]));
         sg->e[i] = e[i];
         sg->ed[i] = ed[i];
         sg->u[i] = u[i];
@@ -383,6 +393,75 @@ static inline void monitors_update(Monitors *mo, const Signals *s) {
         mo->u_prev[i] = s->u[i];
     }
     mo->dq = nmax(mo->dq, s->dq_inf);
+}
+
+/* ---------------------------------------------------------------- step-interpolant extrema */
+/* For the implicit methods (2, 3), whose steps are long against the signals' features, the
+ * extrema are taken over each accepted step's cubic Hermite interpolants, as smcjax's adaptive
+ * kernel does for its Rosenbrock methods (smcjax.batch.adaptive.hermite_absmax and
+ * hermite_rate_absmax): max|e| over the cubic through (e, e') at the ends, max|e'| as the rate
+ * of that cubic, max ||delta q''||_inf over the cubic through (delta q'', its rate) — the rate by
+ * a forward difference along f (one more right-hand side per accepted step). */
+
+static inline double herm_absmax(double p0, double m0, double p1, double m1, double h) {
+    double dp = p0 - p1;
+    double a = 6.0 * dp + 3.0 * h * (m0 + m1), b = -6.0 * dp - h * (4.0 * m0 + 2.0 * m1), c = h * m0;
+    double best = nmax(fabs(p0), fabs(p1));
+    double disc = b * b - 4.0 * a * c;
+    if (disc < 0.0 || disc != disc) return best;
+    double sq = sqrt(disc), qq = -0.5 * (b + (b >= 0.0 ? sq : -sq));
+    double r[2] = {a != 0.0 ? qq / a : (b != 0.0 ? -c / b : 0.0), qq != 0.0 ? c / qq : 0.0};
+    for (int i = 0; i < 2; i++) {
+        double th = r[i] < 0.0 ? 0.0 : (r[i] > 1.0 ? 1.0 : r[i]);
+        double t2 = th * th, t3 = t2 * th;
+        double v = (2 * t3 - 3 * t2 + 1) * p0 + (t3 - 2 * t2 + th) * h * m0 + (3 * t2 - 2 * t3) * p1
+                   + (t3 - t2) * h * m1;
+        best = nmax(best, fabs(v));
+    }
+    return best;
+}
+
+static inline double herm_rate_absmax(double p0, double m0, double p1, double m1, double h) {
+    double a = (6.0 * (p0 - p1) + 3.0 * h * (m0 + m1)) / h;
+    double b = (6.0 * (p1 - p0) - h * (4.0 * m0 + 2.0 * m1)) / h;
+    double th = a == 0.0 ? 0.0 : -b / (2.0 * a);
+    th = th < 0.0 ? 0.0 : (th > 1.0 ? 1.0 : th);
+    return nmax(nmax(fabs(m0), fabs(m1)), fabs((a * th + b) * th + m0));
+}
+
+/* the signals at y and d(delta q'')/dt by a forward difference along f = f(y) */
+typedef struct {
+    Signals s;
+    double ddq[3];
+} Edge;
+
+static void edge_at(const Model *md, const double *y, const double *f, const Signals *sg, Edge *ed) {
+    double yt[NS], ft[NS], ny = 1.0, nf = 0.0;
+    Signals st;
+    for (int j = 0; j < NDYN; j++) {
+        ny = fmax(ny, fabs(y[j]));
+        nf = fmax(nf, fabs(f[j]));
+    }
+    ed->s = *sg;
+    if (!(nf > 0.0) || !isfinite(nf)) {
+        for (int i = 0; i < 3; i++) ed->ddq[i] = 0.0;
+        return;
+    }
+    double d = sqrt(DBL_EPSILON) * ny / nf;
+    for (int j = 0; j < NS; j++) yt[j] = y[j] + d * f[j];
+    rhs(md, yt, ft, &st);
+    for (int i = 0; i < 3; i++) ed->ddq[i] = (st.dq[i] - sg->dq[i]) / d;
+}
+
+static inline void monitors_update_hermite(Monitors *mo, const Edge *a, const Edge *b, double h) {
+    monitors_update(mo, &b->s);
+    double dq = 0.0;
+    for (int i = 0; i < 3; i++) {
+        mo->max_e[i] = nmax(mo->max_e[i], herm_absmax(a->s.e[i], a->s.ed[i], b->s.e[i], b->s.ed[i], h));
+        mo->max_ed[i] = nmax(mo->max_ed[i], herm_rate_absmax(a->s.e[i], a->s.ed[i], b->s.e[i], b->s.ed[i], h));
+        dq = nmax(dq, herm_absmax(a->s.dq[i], a->ddq[i], b->s.dq[i], b->ddq[i], h));
+    }
+    mo->dq = nmax(mo->dq, dq);
 }
 
 /* ---------------------------------------------------------------- Dormand-Prince 5(4) */
@@ -539,6 +618,345 @@ static void run_adaptive(const Model *md, double t1, double dt0, double rtol, do
     out[O_STATUS] = status;
 }
 
+/* ---------------------------------------------------------------- Rodas5P (method 2) */
+
+/* Rodas5P (Steinebach 2023) in the W-transformed form of smcjax.batch.rosenbrock (the test
+ * tests/test_c_peers.py checks these against smcjax's RODAS5P tableau):
+ *   W = I/(h gamma) - J,  k_i = W^-1 (f(y + sum_j a_ij k_j) + sum_j C_ij k_j / h),
+ *   y1 = y + sum_i b_i k_i,  err = sum_i e_i k_i   (both paper systems are autonomous:
+ *   df/dt = 0, so the d_i h df/dt terms vanish).  The quadratures (Delta E, int e^2, whose
+ *   derivatives depend on the dynamic states only) take k^q_i = h gamma (r^q_i + J_q k_i). */
+#define RS 8
+static const double RG = 0.21193756319429014;
+static const double RA[RS][RS] = {{0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0},
+    {3.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0},
+    {2.849394379747939, 0.45842242204463923, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0},
+    {-6.954028509809101, 2.489845061869568, -10.358996098473584, 0.0, 0.0, 0.0, 0.0, 0.0},
+    {2.8029986275628964, 0.5072464736228206, -0.3988312541770524, -0.04721187230404641, 0.0, 0.0, 0.0, 0.0},
+    {-7.502846399306121, 2.561846144803919, -11.627539656261098, -0.18268767659942256, 0.030198172008377946, 0.0, 0.0, 0.0},
+    {-7.502846399306121, 2.561846144803919, -11.627539656261098, -0.18268767659942256, 0.030198172008377946, 1.0, 0.0, 0.0},
+    {-7.502846399306121, 2.561846144803919, -11.627539656261098, -0.18268767659942256, 0.030198172008377946, 1.0, 1.0, 0.0}};
+static const double RC[RS][RS] = {{0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0},
+    {-14.155112264123755, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0},
+    {-17.97296035885952, -2.859693295451294, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0},
+    {147.12150275711716, -1.41221402718213, 71.68940251302358, 0.0, 0.0, 0.0, 0.0, 0.0},
+    {165.43517024871676, -0.4592823456491126, 42.90938336958603, -5.961986721573306, 0.0, 0.0, 0.0, 0.0},
+    {24.854864614690072, -3.0009227002832186, 47.4931110020768, 5.5814197821558125, -0.6610691825249471, 0.0, 0.0, 0.0},
+    {30.91273214028599, -3.1208243349937974, 77.79954646070892, 34.28646028294783, -19.097331116725623, -28.087943162872662, 0.0, 0.0},
+    {37.80277123390563, -3.2571969029072276, 112.26918849496327, 66.9347231244047, -40.06618937091002, -54.66780262877968, -9.48861652309627, 0.0}};
+static const double RB[RS] = {-7.502846399306121, 2.561846144803919, -11.627539656261098, -0.18268767659942256, 0.030198172008377946, 1.0, 1.0, 1.0};
+static const double RE[RS] = {0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 1.0};
+
+/* J = d f / d y_dyn (all NS rows, the NDYN dynamic columns) by forward differences at (y, f) */
+static void fd_jacobian(const Model *md, const double *y, const double *f, const Signals *sg,
+                        double J[NS][NDYN]) {
+    double yt[NS], ft[NS];
+    Signals tmp;
+    memcpy(yt, y, sizeof yt);
+    for (int j = 0; j < NDYN; j++) {
+        double d = sqrt(DBL_EPSILON) * fmax(fabs(y[j]), 1e-3);
+        yt[j] = y[j] + d;
+        d = yt[j] - y[j];
+        rhs(md, yt, ft, &tmp);
+        for (int i = 0; i < NDYN; i++) J[i][j] = (ft[i] - f[i]) / d;
+        /* the Delta E rows as sign(u_i) du_i (the difference of u, not of |u|: a small u_i would
+         * put the kink of |u_i| inside the difference) */
+        for (int i = 0; i < 3; i++)
+            J[15 + i][j] = (sg->u[i] > 0.0 ? 1.0 : (sg->u[i] < 0.0 ? -1.0 : 0.0)) * (tmp.u[i] - sg->u[i]) / d;
+        yt[j] = y[j];
+    }
+    /* the int e^2 rows exactly (d e_i^2 = 2 e_i (d q_c,i - d q_i)): e is a small difference of
+     * O(1) states, and a forward difference of e^2 would be off by ~d / e (~1e-3 relative) */
+    for (int i = 0; i < 3; i++) {
+        double e = y[6 + i] - y[i];
+        for (int j = 0; j < NDYN; j++) J[18 + i][j] = 0.0;
+        J[18 + i][6 + i] = 2.0 * e;
+        J[18 + i][i] = -2.0 * e;
+    }
+}
+
+/* LU with partial pivoting of the NDYN x NDYN matrix W in place; 0 if singular */
+static int lu_factor(double W[NDYN][NDYN], int piv[NDYN]) {
+    for (int c = 0; c < NDYN; c++) {
+        int p = c;
+        for (int r = c + 1; r < NDYN; r++)
+            if (fabs(W[r][c]) > fabs(W[p][c])) p = r;
+        piv[c] = p;
+        if (W[p][c] == 0.0 || W[p][c] != W[p][c]) return 0;
+        if (p != c)
+            for (int j = 0; j < NDYN; j++) {
+                double t = W[c][j];
+                W[c][j] = W[p][j];
+                W[p][j] = t;
+            }
+        double inv = 1.0 / W[c][c];
+        for (int r = c + 1; r < NDYN; r++) {
+            double l = W[r][c] * inv;
+            W[r][c] = l;
+            for (int j = c + 1; j < NDYN; j++) W[r][j] -= l * W[c][j];
+        }
+    }
+    return 1;
+}
+
+static void lu_solve(double W[NDYN][NDYN], const int piv[NDYN], double *x) {
+    for (int c = 0; c < NDYN; c++) {
+        double t = x[piv[c]];
+        x[piv[c]] = x[c];
+        x[c] = t;
+    }
+    for (int r = 1; r < NDYN; r++)
+        for (int j = 0; j < r; j++) x[r] -= W[r][j] * x[j];
+    for (int r = NDYN - 1; r >= 0; r--) {
+        for (int j = r + 1; j < NDYN; j++) x[r] -= W[r][j] * x[j];
+        x[r] /= W[r][r];
+    }
+}
+
+/* one Rodas5P step of size h from (y, f0 = f(y), J = df/dy): y1 and the error (dynamic states);
+ * 0 when W is singular */
+static int rodas_step(const Model *md, const double *y, const double *f0, double J[NS][NDYN],
+                      double h, double *y1, double *err) {
+    double W[NDYN][NDYN], k[RS][NS], yt[NS], ft[NS];
+    int piv[NDYN];
+    Signals tmp;
+    double hg = h * RG;
+    for (int i = 0; i < NDYN; i++)
+        for (int j = 0; j < NDYN; j++) W[i][j] = (i == j ? 1.0 / hg : 0.0) - J[i][j];
+    if (!lu_factor(W, piv)) return 0;
+    for (int s = 0; s < RS; s++) {
+        const double *fs = f0;
+        if (s > 0) {
+            for (int j = 0; j < NS; j++) {
+                double acc = y[j];
+                for (int r = 0; r < s; r++) acc += RA[s][r] * k[r][j];
+                yt[j] = acc;
+            }
+            rhs(md, yt, ft, &tmp);
+            fs = ft;
+        }
+        for (int j = 0; j < NS; j++) {
+            double acc = fs[j];
+            for (int r = 0; r < s; r++) acc += RC[s][r] * k[r][j] / h;
+            k[s][j] = acc;
+        }
+        lu_solve(W, piv, k[s]);
+        for (int j = NDYN; j < NS; j++) {
+            double acc = k[s][j];
+            for (int c = 0; c < NDYN; c++) acc += J[j][c] * k[s][c];
+            k[s][j] = hg * acc;
+        }
+    }
+    for (int j = 0; j < NS; j++) {
+        double acc = y[j];
+        for (int s = 0; s < RS; s++) acc += RB[s] * k[s][j];
+        y1[j] = acc;
+    }
+    for (int j = 0; j < NDYN; j++) {
+        double acc = 0.0;
+        for (int s = 0; s < RS; s++) acc += RE[s] * k[s][j];
+        err[j] = acc;
+    }
+    return 1;
+}
+
+/* scaled error RMS over the dynamic states (a NaN y1 block falls back to y0; a NaN error is inf) */
+static double scaled_error(const double *y, const double *y1, const double *err, double rtol,
+                           double atol) {
+    double acc = 0.0;
+    for (int blk = 0; blk < NDYN; blk += 3) {
+        int nan = isnan(y1[blk]) || isnan(y1[blk + 1]) || isnan(y1[blk + 2]);
+        for (int j = blk; j < blk + 3; j++) {
+            double e = isnan(err[j]) ? INFINITY : err[j];
+            double yc = nan ? y[j] : y1[j];
+            double r = e / (atol + fmax(fabs(y[j]), fabs(yc)) * rtol);
+            acc += r * r;
+        }
+    }
+    return sqrt(acc) / sqrt((double)NDYN);
+}
+
+/* adaptive Rodas5P with the controller of run_adaptive (error order 5); the first step: dt0, or
+ * the Hairer-Wanner estimate with y'' = J f0 (as smcjax.batch.stepping.initial_step);
+ * the Jacobian is formed once per accepted step, at its end */
+static void run_rodas(const Model *md, double t1, double dt0, double rtol, double atol,
+                      int64_t max_steps, double *out) {
+    double y[NS], y1[NS], f[NS], f1[NS], err[NDYN];
+    double J[NS][NDYN];
+    Signals sg, sg1;
+    Monitors mo;
+    Edge e0, e1;
+    initial_state(md, y);
+    rhs(md, y, f, &sg);
+    monitors_init(&mo, &sg);
+    edge_at(md, y, f, &sg, &e0);
+    fd_jacobian(md, y, f, &sg, J);
+    double t1_floor = t1;
+    for (int i = 0; i < 100; i++) t1_floor = nextafter(t1_floor, -INFINITY);
+    double h0 = dt0;
+    if (!(dt0 > 0.0)) {
+        double scale[NS], ydd[NDYN];
+        for (int j = 0; j < NS; j++) scale[j] = atol + fabs(y[j]) * rtol;
+        for (int i = 0; i < NDYN; i++) {
+            double acc = 0.0;
+            for (int j = 0; j < NDYN; j++) acc += J[i][j] * f[j];
+            ydd[i] = acc;
+        }
+        double d0 = rms_dyn(y, scale), d1 = rms_dyn(f, scale), d2 = rms_dyn(ydd, scale);
+        double hh = (d0 < 1e-5 || d1 < 1e-5) ? 1e-6 : 0.01 * (d0 / d1);
+        double dmax = fmax(d1, d2);
+        double hb = dmax <= 1e-15 ? fmax(1e-6, hh * 1e-3) : pow(0.01 / dmax, 1.0 / 5.0);
+        h0 = fmin(100.0 * hh, hb);
+    }
+    double tprev = 0.0, tnext = fmin(tprev + h0, t1);
+    int64_t steps = 0, accepted = 0;
+    int status = STATUS_OK;
+    while (tprev < t1) {
+        if (steps >= max_steps) {
+            status = STATUS_MAX_STEPS;
+            break;
+        }
+        double h = tnext - tprev;
+        if (!(h > 0.0) || !isfinite(h) || !rodas_step(md, y, f, J, h, y1, err)) {
+            status = STATUS_NONFINITE;
+            break;
+        }
+        double scaled = scaled_error(y, y1, err, rtol, atol);
+        int keep = scaled < 1.0;
+        double factor = 0.9 * pow(1.0 / scaled, 1.0 / 5.0);
+        double fmin_ = keep ? 1.0 : 0.2, fmax_ = keep ? 10.0 : 0.9;
+        factor = factor != factor ? factor : (factor < fmin_ ? fmin_ : (factor > fmax_ ? fmax_ : factor));
+        double next_t0 = keep ? tnext : tprev;
+        double next_t1 = next_t0 + h * factor;
+        steps++;
+        if (keep) {
+            accepted++;
+            memcpy(y, y1, sizeof y);
+            rhs(md, y, f1, &sg1);
+            memcpy(f, f1, sizeof f);
+            edge_at(md, y, f, &sg1, &e1);
+            monitors_update_hermite(&mo, &e0, &e1, h);
+            e0 = e1;
+            int finite = 1;
+            for (int j = 0; j < NDYN; j++) finite &= isfinite(y[j]) && isfinite(f[j]);
+            if (!finite) {
+                status = STATUS_NONFINITE;
+                break;
+            }
+            fd_jacobian(md, y, f, &sg1, J);
+        }
+        tprev = fmin(next_t0, t1);
+        tnext = next_t1 > t1_floor ? (keep ? t1 : tprev + 0.5 * (t1 - tprev)) : next_t1;
+    }
+    write_metrics(md, y, &mo, out);
+    out[O_STEPS] = (double)steps;
+    out[O_ACCEPTED] = (double)accepted;
+    out[O_REJECTED] = (double)(steps - accepted);
+    out[O_STATUS] = status;
+}
+
+/* ---------------------------------------------------------------- CVODE BDF (method 3) */
+#ifdef WITH_CVODE
+#include <cvodes/cvodes.h>
+#include <nvector/nvector_serial.h>
+#include <sunlinsol/sunlinsol_dense.h>
+#include <sunmatrix/sunmatrix_dense.h>
+
+/* CVODES, variable-order BDF (orders 1-5) with Newton iterations on a dense direct solver and
+ * CVODE's difference-quotient Jacobian; the NDYN dynamic states are the ODE (error-controlled at
+ * rtol, atol), Delta E and int e^2 its quadratures (CVodeQuadInit, not error-controlled, as in
+ * the other methods).  One internal step at a time (CV_ONE_STEP, stop time t1): the monitors
+ * are updated from the signals at each step's end. */
+static int cv_full(const Model *md, N_Vector y, double *full, double *dy, Signals *sg) {
+    const double *yd = N_VGetArrayPointer(y);
+    memcpy(full, yd, NDYN * sizeof(double));
+    for (int j = NDYN; j < NS; j++) full[j] = 0.0; /* the quadratures do not enter f */
+    rhs(md, full, dy, sg);
+    return 0;
+}
+
+static int cv_f(sunrealtype t, N_Vector y, N_Vector ydot, void *ud) {
+    (void)t;
+    double full[NS], dy[NS];
+    Signals sg;
+    cv_full((const Model *)ud, y, full, dy, &sg);
+    memcpy(N_VGetArrayPointer(ydot), dy, NDYN * sizeof(double));
+    for (int j = 0; j < NDYN; j++)
+        if (!isfinite(dy[j])) return 1; /* recoverable: CVODE retries with a smaller step */
+    return 0;
+}
+
+static int cv_fq(sunrealtype t, N_Vector y, N_Vector qdot, void *ud) {
+    (void)t;
+    double full[NS], dy[NS];
+    Signals sg;
+    cv_full((const Model *)ud, y, full, dy, &sg);
+    memcpy(N_VGetArrayPointer(qdot), dy + NDYN, (NS - NDYN) * sizeof(double));
+    return 0;
+}
+
+static void run_cvode(const Model *md, double t1, double dt0, double rtol, double atol,
+                      int64_t max_steps, double *out) {
+    SUNContext ctx;
+    double y[NS], dy[NS];
+    Signals sg;
+    Monitors mo;
+    int status = STATUS_OK;
+    initial_state(md, y);
+    rhs(md, y, dy, &sg);
+    monitors_init(&mo, &sg);
+    SUNContext_Create(NULL, &ctx);
+    N_Vector v = N_VNew_Serial(NDYN, ctx), vq = N_VNew_Serial(NS - NDYN, ctx);
+    memcpy(N_VGetArrayPointer(v), y, NDYN * sizeof(double));
+    N_VConst(0.0, vq);
+    void *mem = CVodeCreate(CV_BDF, ctx);
+    SUNMatrix A = SUNDenseMatrix(NDYN, NDYN, ctx);
+    SUNLinearSolver LS = SUNLinSol_Dense(v, A, ctx);
+    CVodeInit(mem, cv_f, 0.0, v);
+    CVodeSStolerances(mem, rtol, atol);
+    CVodeSetUserData(mem, (void *)md);
+    CVodeSetLinearSolver(mem, LS, A);
+    CVodeSetMaxNumSteps(mem, (long)max_steps);
+    CVodeSetStopTime(mem, t1);
+    if (dt0 > 0.0) CVodeSetInitStep(mem, dt0);
+    CVodeQuadInit(mem, cv_fq, vq);
+    Edge e0, e1;
+    edge_at(md, y, dy, &sg, &e0);
+    double t = 0.0, tprev = 0.0;
+    while (t < t1) {
+        int flag = CVode(mem, t1, v, &t, CV_ONE_STEP);
+        if (flag < 0) {
+            status = flag == CV_TOO_MUCH_WORK ? STATUS_MAX_STEPS : STATUS_NONFINITE;
+            break;
+        }
+        double full[NS];
+        cv_full(md, v, full, dy, &sg);
+        edge_at(md, full, dy, &sg, &e1);
+        monitors_update_hermite(&mo, &e0, &e1, t - tprev);
+        e0 = e1;
+        tprev = t;
+    }
+    CVodeGetQuad(mem, &t, vq);
+    memcpy(y, N_VGetArrayPointer(v), NDYN * sizeof(double));
+    memcpy(y + NDYN, N_VGetArrayPointer(vq), (NS - NDYN) * sizeof(double));
+    long nst = 0, netf = 0, nni = 0;
+    CVodeGetNumSteps(mem, &nst);
+    CVodeGetNumErrTestFails(mem, &netf);
+    CVodeGetNumNonlinSolvConvFails(mem, &nni);
+    write_metrics(md, y, &mo, out);
+    out[O_STEPS] = (double)(nst + netf + nni);
+    out[O_ACCEPTED] = (double)nst;
+    out[O_REJECTED] = (double)(netf + nni);
+    out[O_STATUS] = status;
+    N_VDestroy(v);
+    N_VDestroy(vq);
+    CVodeFree(&mem);
+    SUNLinSolFree(LS);
+    SUNMatDestroy(A);
+    SUNContext_Free(&ctx);
+}
+#endif
+
 /* ---------------------------------------------------------------- driver */
 
 static double clock_s(clockid_t id) {
@@ -575,7 +993,11 @@ int main(int argc, char **argv) {
     md.controller = (int)hdr[3];
     if (md.system != SYS_SPHERICAL && md.system != SYS_TRIPLE) return fail("unknown system");
     if (md.controller != CTRL_DIAG && md.controller != CTRL_MATRIX) return fail("unknown controller");
-    int adaptive = (int)hdr[4];
+    int method = (int)hdr[4];
+    if (method < METHOD_FIXED || method > METHOD_CVODE) return fail("unknown method");
+#ifndef WITH_CVODE
+    if (method == METHOD_CVODE) return fail("built without CVODE (-DWITH_CVODE)");
+#endif
     double t1 = par[0], dt = par[1], rtol = par[2], atol = par[3];
     memcpy(md.nom, par + 4, sizeof md.nom);
     const double *gains = par + 8;
@@ -592,8 +1014,14 @@ int main(int argc, char **argv) {
         memcpy(md.act, act + 4 * (start + i), sizeof md.act);
         prepare(&md);
         double t = clock_s(CLOCK_MONOTONIC), c = clock_s(CLOCK_PROCESS_CPUTIME_ID);
-        if (adaptive)
+        if (method == METHOD_DP5)
             run_adaptive(&md, t1, dt, rtol, atol, max_steps, out);
+        else if (method == METHOD_RODAS5P)
+            run_rodas(&md, t1, dt, rtol, atol, max_steps, out);
+#ifdef WITH_CVODE
+        else if (method == METHOD_CVODE)
+            run_cvode(&md, t1, dt, rtol, atol, max_steps, out);
+#endif
         else
             run_fixed(&md, t1, dt, n_fixed, out);
         out[O_SECONDS] = clock_s(CLOCK_MONOTONIC) - t;
