@@ -43,9 +43,10 @@ defines them (else rtol = 1e-6, atol = 1e-9).  Engines:
 with it, the contract's atol/rtol ratio), so that engines can be compared *at equal accuracy*:
 the notes interpolate each C peer's cost (log–log, between its measured tolerances) at the
 ``dev fine`` an smcjax engine reached, and say whether the targets of issue 24 are met.
-``--whole-process`` times ``smcjax sweep`` for each row and N as a user runs it (a fresh
-process, empty compile cache; wall and CPU seconds), and ``--readme README.md`` rewrites the
-performance table between the README's ``engine-table`` markers from this run.
+``--whole-process`` times ``smcjax sweep`` for each row at the largest N (the middle of
+``--rtols``) as a user runs it (a fresh process, empty compile cache; wall and CPU seconds),
+and ``--readme README.md`` rewrites the performance table between the README's
+``engine-table`` markers from this run.
 
 The JAX engines run in a fresh worker process each (``XLA_FLAGS`` with ``--devices`` host
 devices, default all cores; the draws are sharded over them with ``shard_map``, each device's
@@ -572,6 +573,8 @@ def parse_args(argv=None):
     p.add_argument("--cpeer-draws", nargs="*", default=[], metavar="ROW=K",
                    help="draws the C peer times per row (defaults: "
                         + ", ".join(f"{k} {v}" for k, v in CPEER_DRAWS.items()) + "; others: all N)")
+    p.add_argument("--stiff-peer-draws", type=int, default=256, metavar="K",
+                   help="draws crodas5p and cvode time at most (cost per draw independent of N; default 256)")
     p.add_argument("--fine-draws", type=int, default=8, help="draws checked against the fine reference (0: none)")
     p.add_argument("--fine-dt", nargs="*", default=[], metavar="ROW=H",
                    help="fixed step of a row's converged reference (defaults: "
@@ -579,7 +582,8 @@ def parse_args(argv=None):
     p.add_argument("--rtols", nargs="+", type=float, default=None, metavar="RTOL",
                    help="adaptive rows at each of these rtol (atol scaled alike; default: the contract's)")
     p.add_argument("--whole-process", action="store_true",
-                   help="also time `smcjax sweep` per row and N as a user runs it (fresh process, no cache)")
+                   help="also time `smcjax sweep` per row at the largest N as a user runs it (fresh process, "
+                        "no compile cache)")
     p.add_argument("--readme", default=None, metavar="PATH",
                    help="rewrite the table between PATH's engine-table markers from this run")
     p.add_argument("--timeout", type=float, default=3600.0, help="seconds per JAX worker (default 3600)")
@@ -650,7 +654,7 @@ def measure_cell(a, row_name, n, gains, p, rtol, atol, adaptive_ok, adaptive_why
                 continue
         print(f"  {row_name} N={n} {engine} ...", flush=True)
         if engine in C_ENGINES:
-            k = min(n, a.cpeer_draws.get(row_name, n) if engine == "cpeer" else n)
+            k = min(n, a.cpeer_draws.get(row_name, n) if engine == "cpeer" else a.stiff_peer_draws)
             key = (engine, k, rtol)
             if key not in cpeer_cache:
                 res = run_cpeer(row, gains, {q: v[:k] for q, v in p.items()}, a.t1, rtol, atol,
@@ -735,7 +739,7 @@ def main(argv=None) -> int:
                 recs = measure_cell(a, row_name, n, gains, p, rt, at, adaptive_ok, adaptive_why, cpeer_cache)
                 check_cell(recs, fine)
                 rows.extend(recs)
-                if a.whole_process:
+                if a.whole_process and n == max(a.sizes) and (rt, at) == tols[len(tols) // 2]:
                     print(f"  {row_name} N={n} rtol={rt:g}: whole process `smcjax sweep` ...", flush=True)
                     w = whole_process(row_name, n, gains, a.t1, rt, at, a.timeout)
                     whole.append({"row": row_name, "N": n, "rtol": rt if row["adaptive"] else None, **w})

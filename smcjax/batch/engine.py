@@ -61,7 +61,7 @@ FORWARD_MODE_MAX_INPUTS = 8
 
 # options of each engine (simulate_batch keywords); anything else is diffrax-only
 _COMMON = frozenset({"t1", "dt", "solver", "max_steps"})
-_FIXED_ONLY = frozenset({"unroll", "chunk_size", "checkpoint_every", "lower_linalg"})
+_FIXED_ONLY = frozenset({"unroll", "chunk_size", "checkpoint_every", "lower_linalg", "backend"})
 _ADAPTIVE_ONLY = frozenset({"rtol", "atol", "adaptive_method", "pcoeff", "icoeff", "linsolve", "extrema",
                             "stage_loop", "gradients", "checkpoints", "lower_linalg", "fixed_nominal"})
 
@@ -168,7 +168,9 @@ class FixedStep(Engine):
     ``dt``: the step (the uniform grid h = (t1 − t0)/n ≤ dt); ``solver``: an explicit diffrax
     Runge–Kutta solver (default Dormand–Prince 5); ``lower_linalg``: the scalarised loop body
     (``False``: ``vmap`` of the per-draw step, what reverse mode differentiates);
-    ``checkpoint_every``: steps per gradient checkpoint; ``unroll``, ``chunk_size`` as the kernel.
+    ``checkpoint_every``: steps per gradient checkpoint; ``unroll``, ``chunk_size`` as the kernel;
+    ``backend``: ``"xla"`` (default) or ``"c"`` (the scalarised step as generated C, forward runs
+    only: :func:`~smcjax.batch.fixed_step.simulate_fixed_step_batch`).
     """
 
     kind: ClassVar[str] = "fixed-step"
@@ -179,11 +181,12 @@ class FixedStep(Engine):
     chunk_size: int | None = eqx.field(static=True, default=None)
     checkpoint_every: int | None = eqx.field(static=True, default=None)
     lower_linalg: bool | None = eqx.field(static=True, default=None)
+    backend: str | None = eqx.field(static=True, default=None)
 
     def _kw(self) -> dict:
         return _record({"t1": self.t1, "dt": self.dt, "solver": self.solver, "unroll": self.unroll,
                         "chunk_size": self.chunk_size, "checkpoint_every": self.checkpoint_every,
-                        "lower_linalg": self.lower_linalg})
+                        "lower_linalg": self.lower_linalg, "backend": self.backend})
 
     def run(self, build, params, controller, *, batch_controller=False, draw_index=None) -> SimulationResult:
         return simulate_fixed_step_batch_from_params(build, params, controller, batch_controller=batch_controller,
@@ -192,7 +195,8 @@ class FixedStep(Engine):
     def to_dict(self) -> dict:
         return _record({"engine": self.kind, "method": _solver_label(self.solver), "t1": self.t1, "dt": self.dt,
                         "gradients": self.gradients, "unroll": self.unroll, "chunk_size": self.chunk_size,
-                        "checkpoint_every": self.checkpoint_every, "lower_linalg": self.lower_linalg})
+                        "checkpoint_every": self.checkpoint_every, "lower_linalg": self.lower_linalg,
+                        "backend": self.backend})
 
 
 class Adaptive(Engine):

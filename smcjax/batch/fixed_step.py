@@ -258,6 +258,55 @@ def _soa_step(problems, axes, controller, ctrl_axis, carry0, step_kw):
     return step, scalars0, functools.partial(_join, specs=c_specs, treedef=c_def, nb=nb)
 
 
+# --- the same step as generated C (backend="c") -----------------------------------------------
+
+#: ``backend`` values of the fixed-step kernel: XLA's loop, or the scalarised step as generated C
+BACKENDS = ("xla", "c")
+
+
+def _native_loop(problems, axes, controller, ctrl_axis, y0, step_kw):
+    """The scalarised step (:func:`_soa_step`'s per-draw jaxpr evaluated scalar by scalar) as one
+    C function over blocks of lanes (:mod:`smcjax.batch._native`), all steps in one host call:
+    ``(dyn, monitors)`` after the last step, draws on axis 0.  Forward only (no derivative)."""
+    from smcjax.batch._native import native_steps
+
+    dyn0 = tuple(getattr(y0, f) for f in DYNAMIC_FIELDS)
+    t0 = jnp.asarray(step_kw["t0"], y0.q.dtype)
+    k1_0, _ = eqx.filter_vmap(lane_rhs, in_axes=(axes, ctrl_axis, None, 0))(problems, controller, t0, dyn0)
+    carry0 = (dyn0, y0.monitors, k1_0)
+    leaves, batched, rebuild = _param_leaves(problems, axes, controller, ctrl_axis)
+    c_leaves, c_def = jax.tree_util.tree_flatten(carry0)
+    p_specs = [_per_draw(x, b) for x, b in zip(leaves, batched, strict=True)]
+    c_specs = [_per_draw(x, True) for x in c_leaves]
+
+    def flat_step(k, *flat):
+        problem, ctrl = rebuild(flat[: len(leaves)])
+        carry = jax.tree_util.tree_unflatten(c_def, flat[len(leaves):])
+        return jax.tree_util.tree_leaves(_lane_step(problem, ctrl, k, carry, **step_kw))
+
+    k_spec = jax.ShapeDtypeStruct((), jnp.asarray(0).dtype)
+    closed = jax.make_jaxpr(flat_step)(k_spec, *p_specs, *c_specs)
+    p_sizes = [math.prod(sp.shape) for sp in p_specs]
+    c_sizes = [math.prod(sp.shape) for sp in c_specs]
+
+    def lane(k, *scalars):  # one draw, every input and output a scalar
+        ps, cs = scalars[:sum(p_sizes)], scalars[sum(p_sizes):]
+        ins = [pack_scalars(part, sp.shape) for part, sp in zip(_parts(ps, p_sizes), p_specs, strict=True)]
+        ins += [pack_scalars(part, sp.shape) for part, sp in zip(_parts(cs, c_sizes), c_specs, strict=True)]
+        outs = evaluate_scalar(closed.jaxpr, closed.consts, scalar_objects(k), *ins)
+        return [jnp.asarray(e, sp.dtype) for o, sp in zip(outs, c_specs, strict=True) for e in o.reshape(-1)]
+
+    scalar_specs = [jax.ShapeDtypeStruct((), sp.dtype) for sp, m in zip(p_specs + c_specs, p_sizes + c_sizes,
+                                                                       strict=True) for _ in range(m)]
+    step = jax.make_jaxpr(lane)(k_spec, *scalar_specs)
+    nb = c_leaves[0].shape[0]
+    p_rows = [jnp.broadcast_to(s, (nb,)) for x, b in zip(leaves, batched, strict=True) for s in _scalars(x, b)]
+    c_rows = [e for x in c_leaves for e in _scalars(x, True)]
+    rows = native_steps(step, p_rows, c_rows, 0, step_kw["n"])
+    dyn, mon, _ = _join(list(rows), specs=c_specs, treedef=c_def, nb=nb)
+    return dyn, mon
+
+
 # --- the kernel ----------------------------------------------------------------------------------
 
 def _scalarised_loop(problems, axes, controller, ctrl_axis, y0, step_kw):
@@ -313,11 +362,14 @@ def _run_steps(step, carry, n, unroll, checkpoint_every):
 
 @eqx.filter_jit
 def _kernel(problems, axes, controller, ctrl_axis, t1, dt, tab: Tableau, unroll, checkpoint_every,
-            lower_linalg):
+            lower_linalg, backend="xla"):
     t0 = problems.t0
     n = fixed_grid_steps(t0, t1, dt)
     y0 = eqx.filter_vmap(initial_state, in_axes=(axes, ctrl_axis))(problems, controller)
     step_kw = dict(tab=tab, n=n, t0=t0, t1=t1)
+    if backend == "c":
+        dyn, mon = _native_loop(problems, axes, controller, ctrl_axis, y0, step_kw)
+        return _result(problems, axes, ClosedLoopState(*dyn, monitors=mon), t1, n)
     if not lower_linalg:
         loop = _vmapped_loop
     elif problems.n <= SCALARISE_MAX_N:
@@ -326,7 +378,11 @@ def _kernel(problems, axes, controller, ctrl_axis, t1, dt, tab: Tableau, unroll,
         loop = functools.partial(_vmapped_loop, lane=lower_small_linalg(lane_rhs, vector=True))
     step, carry, to_axis0 = loop(problems, axes, controller, ctrl_axis, y0, step_kw)
     dyn, mon, _ = to_axis0(_run_steps(step, carry, n, unroll, checkpoint_every))
-    final = ClosedLoopState(*dyn, monitors=mon)
+    return _result(problems, axes, ClosedLoopState(*dyn, monitors=mon), t1, n)
+
+
+def _result(problems, axes, final: ClosedLoopState, t1, n) -> SimulationResult:
+    """The batched result of the final states after n steps (metrics, divergence verdict)."""
     metrics = eqx.filter_vmap(Metrics.from_state, in_axes=(axes, 0, None))(problems, final, t1)
     nb = final.q.shape[0]
     verdict = eqx.filter_vmap(check_divergence, in_axes=(axes, 0, 0, 0))(
@@ -357,6 +413,7 @@ def simulate_fixed_step_batch(
     unroll: int = 1,
     checkpoint_every: int | None = None,
     lower_linalg: bool = True,
+    backend: str = "xla",
 ) -> SimulationResult:
     """Integrate a batch of closed loops on a fixed grid (one compiled call, no chunking).
 
@@ -366,7 +423,10 @@ def simulate_fixed_step_batch(
     ``checkpoint_every``: steps per gradient checkpoint (bounds reverse-mode memory).
     ``lower_linalg``: the scalarised struct-of-arrays loop body, each draw's small matrix algebra
     unrolled elementwise (see the module docstring); ``False``: ``vmap`` of the per-draw step,
-    with XLA's batched LAPACK/dot calls.
+    with XLA's batched LAPACK/dot calls.  ``backend``: ``"xla"`` (the loop XLA compiles), or
+    ``"c"``: the scalarised step generated as C and compiled by the system's compiler, the whole
+    loop in one host call (:mod:`smcjax.batch._native`; forward runs only, ≤ 3 joints, a
+    primitive it cannot translate or a missing compiler is a :class:`ConfigError`).
     Returns a batched :class:`SimulationResult` (no trajectory) with the metrics of
     :func:`smcjax.simulate.simulate` on the same grid.
     """
@@ -384,10 +444,37 @@ def simulate_fixed_step_batch(
             raise ConfigError(f"{name} must be a positive integer, got {v!r}")
     ctrl_axis = 0 if batch_controller else None
     ce = None if checkpoint_every is None else int(checkpoint_every)
-    return _kernel(
-        problems, axes, controller, ctrl_axis, float(t1), float(dt), tab, int(unroll), ce,
-        bool(lower_linalg),
-    )
+    _check_backend(backend, problems, lower_linalg, checkpoint_every)
+    try:
+        return _kernel(
+            problems, axes, controller, ctrl_axis, float(t1), float(dt), tab, int(unroll), ce,
+            bool(lower_linalg), backend,
+        )
+    except (_native_errors()) as err:
+        raise ConfigError(f"fixed-step kernel, backend='c': {err}; use backend='xla'") from None
+
+
+def _native_errors() -> tuple:
+    from smcjax.batch._native import BuildError, Unsupported
+
+    return (BuildError, Unsupported)
+
+
+def _check_backend(backend, problems, lower_linalg, checkpoint_every) -> None:
+    """``backend`` is one of :data:`BACKENDS`; ``"c"`` needs the scalarised body and a compiler."""
+    if backend not in BACKENDS:
+        raise ConfigError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    if backend != "c":
+        return
+    if not lower_linalg or problems.n > SCALARISE_MAX_N or checkpoint_every is not None:
+        raise ConfigError(f"backend='c' runs the scalarised loop body only (lower_linalg=True, at most "
+                          f"{SCALARISE_MAX_N} joints, no checkpoint_every), got lower_linalg={lower_linalg}, "
+                          f"{problems.n} joints")
+    from smcjax.batch._native import available
+
+    ok, why = available()
+    if not ok:
+        raise ConfigError(f"backend='c': {why}")
 
 
 def _leading_size(tree) -> int:
@@ -424,6 +511,7 @@ def simulate_fixed_step_batch_from_params(
     chunk_size: int | None = None,
     checkpoint_every: int | None = None,
     lower_linalg: bool = True,
+    backend: str = "xla",
 ) -> SimulationResult:
     """``simulate_batch(build, params, controller, method="fixed-step")``.
 
@@ -436,7 +524,7 @@ def simulate_fixed_step_batch_from_params(
         return simulate_fixed_step_batch(
             problems, axes, controller, batch_controller=batch_controller, t1=t1, dt=dt,
             solver=solver, unroll=unroll, checkpoint_every=checkpoint_every,
-            lower_linalg=lower_linalg,
+            lower_linalg=lower_linalg, backend=backend,
         )
     if int(chunk_size) != chunk_size or chunk_size < 1:
         raise ConfigError(f"chunk_size must be a positive integer, got {chunk_size!r}")
@@ -448,13 +536,14 @@ def simulate_fixed_step_batch_from_params(
         problems, axes = build_batch(build, p)
         r = simulate_fixed_step_batch(
             problems, axes, c, batch_controller=batch_controller, t1=t1, dt=dt, solver=solver,
-            unroll=unroll, checkpoint_every=checkpoint_every, lower_linalg=lower_linalg,
+            unroll=unroll, checkpoint_every=checkpoint_every, lower_linalg=lower_linalg, backend=backend,
         )
         parts.append(jax.tree_util.tree_map(lambda x, k=stop - start: x[:k], r))
     return jax.tree_util.tree_map(lambda *xs: jnp.concatenate(xs), *parts)
 
 
 __all__ = [
+    "BACKENDS",
     "Tableau",
     "build_batch",
     "lane_rhs",

@@ -1,0 +1,41 @@
+"""The fixed-step kernel's scalarised step as generated C (internal to :mod:`smcjax.batch`).
+
+* :mod:`.codegen`: a scalar jaxpr -> C source of a loop over steps and blocks of lanes;
+* :mod:`.build`: the system compiler, the shared-library cache, the host call from JAX.
+
+:func:`native_steps` is what :mod:`smcjax.batch.fixed_step` calls (``backend="c"``);
+:func:`available` says whether it can run here (a C compiler) and why not.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+
+from smcjax.batch._native.build import BuildError as BuildError
+from smcjax.batch._native.build import compiler, load, run_steps
+from smcjax.batch._native.codegen import Unsupported as Unsupported
+from smcjax.batch._native.codegen import c_source
+
+
+def available() -> tuple[bool, str]:
+    """(True, "") when a C compiler is found, else (False, the reason)."""
+    if compiler() is None:
+        return False, "no C compiler (`cc` not on PATH and $CC unset)"
+    return True, ""
+
+
+def native_steps(step, p_rows, c_rows, k0: int, k1: int) -> list:
+    """Steps k0 … k1 − 1 of the scalar step jaxpr ``step`` (inputs k, the parameters, the carry;
+    outputs the new carry) over the lanes of the (N,) vectors ``p_rows`` and ``c_rows``; returns
+    the carry rows in their dtypes.  Raises :class:`Unsupported` or :class:`BuildError`."""
+    fn = load(c_source(step, len(p_rows), len(c_rows)),
+              c_source(step, len(p_rows), len(c_rows), simd_math=False))
+    dtypes = [r.dtype for r in c_rows]
+    params = jnp.stack([jnp.asarray(r, jnp.float64) for r in p_rows]) if p_rows else \
+        jnp.zeros((0, c_rows[0].shape[0]), jnp.float64)
+    carry = jnp.stack([jnp.asarray(r, jnp.float64) for r in c_rows])
+    out = run_steps(fn, params, carry, k0, k1)
+    return [out[i].astype(dt) for i, dt in enumerate(dtypes)]
+
+
+__all__ = ["BuildError", "Unsupported", "available", "native_steps"]

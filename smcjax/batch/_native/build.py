@@ -1,0 +1,109 @@
+"""Compile generated C with the system compiler, cache the shared library, call it from JAX.
+
+:func:`load` builds ``cc -O3 -march=native -fopenmp-simd -ffp-contract=off -shared`` (linked to
+glibc's vector math library ``libmvec`` where the source declares it; without it if that link
+fails), cached by the source's hash under ``$SMCJAX_NATIVE_DIR`` (default: the user cache folder,
+``$XDG_CACHE_HOME/smcjax/native`` or ``~/.cache/smcjax/native``), and returns the ``ctypes``
+entry point.  :func:`run_steps` calls it from inside a jitted computation through
+``jax.pure_callback`` (the whole loop in one call; ``ctypes`` releases the GIL, so the host
+devices of a sharded batch run their blocks in parallel).  :func:`compiler` is None where no C
+compiler exists; the caller then keeps the XLA loop.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+import threading
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from smcjax.batch._native.codegen import BLOCK
+
+FLAGS = ("-O3", "-march=native", "-fopenmp-simd", "-ffp-contract=off", "-fPIC", "-shared")
+_LOCK = threading.Lock()
+
+
+class BuildError(RuntimeError):
+    """The C compiler rejected the generated source (the message holds its output)."""
+
+
+def compiler() -> str | None:
+    """``$CC`` if set (and found), else ``cc`` on PATH, else None."""
+    cc = os.environ.get("CC")
+    return shutil.which(cc) if cc else shutil.which("cc")
+
+
+def cache_dir() -> str:
+    root = os.environ.get("SMCJAX_NATIVE_DIR")
+    if root:
+        return root
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return os.path.join(base, "smcjax", "native")
+
+
+def _compile(cc: str, src_path: str, out: str, libs: tuple[str, ...]) -> subprocess.CompletedProcess:
+    return subprocess.run([cc, *FLAGS, "-o", out, src_path, *libs, "-lm"], capture_output=True, text=True)
+
+
+@functools.lru_cache(maxsize=64)
+def load(source: str, fallback_source: str | None = None):
+    """The ``smcjax_run`` entry point of ``source`` compiled (``fallback_source``: the same without
+    libmvec, built when linking ``-lmvec`` fails).  Raises :class:`BuildError`."""
+    cc = compiler()
+    if cc is None:
+        raise BuildError("no C compiler (`cc` not on PATH and $CC unset)")
+    key = hashlib.sha256((source + repr((cc, FLAGS))).encode()).hexdigest()[:20]
+    folder = cache_dir()
+    os.makedirs(folder, exist_ok=True)
+    lib = os.path.join(folder, f"step-{key}.so")
+    with _LOCK:
+        if not os.path.exists(lib):
+            with tempfile.TemporaryDirectory(prefix="smcjax-native-") as tmp:
+                src = os.path.join(tmp, "step.c")
+                with open(src, "w") as f:
+                    f.write(source)
+                part = os.path.join(tmp, "step.so")
+                proc = _compile(cc, src, part, ("-lmvec",))
+                if proc.returncode != 0 and fallback_source is not None:
+                    with open(src, "w") as f:
+                        f.write(fallback_source)
+                    proc = _compile(cc, src, part, ())
+                if proc.returncode != 0:
+                    raise BuildError(f"{cc} failed on the generated step:\n{proc.stderr[-2000:]}")
+                os.replace(part, lib)
+        fn = ctypes.CDLL(lib).smcjax_run
+    fn.restype = None
+    fn.argtypes = [ctypes.c_int64, ctypes.c_int64, ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p]
+    return fn
+
+
+def run_steps(fn, params: jax.Array, carry: jax.Array, k0: int, k1: int) -> jax.Array:
+    """Steps k0 … k1 − 1 of the compiled loop on the (scalars, lanes) float64 arrays ``params``
+    and ``carry`` (lanes padded to a multiple of :data:`BLOCK` by repeating the last lane);
+    returns the new carry.  Runs on the host through ``jax.pure_callback``."""
+    lanes = carry.shape[1]
+    pad = (-lanes) % BLOCK
+
+    def padded(x):
+        return jnp.concatenate([x, jnp.repeat(x[:, -1:], pad, axis=1)], axis=1) if pad else x
+
+    def host(p, s):
+        p = np.ascontiguousarray(p, dtype=np.float64)
+        s = np.array(s, dtype=np.float64, order="C", copy=True)
+        fn(s.shape[1], int(k0), int(k1), p.ctypes.data, s.ctypes.data)
+        return s
+
+    p, s = padded(params), padded(carry)
+    out = jax.pure_callback(host, jax.ShapeDtypeStruct(s.shape, jnp.float64), p, s, vmap_method="sequential")
+    return out[:, :lanes]
+
+
+__all__ = ["FLAGS", "BuildError", "cache_dir", "compiler", "load", "run_steps"]
