@@ -17,7 +17,9 @@ Rows (the closed loops of the paper, actual parameters as ``smcjax sweep SYSTEM 
 The contract tolerance is ``smcjax.batch.adaptive.DEFAULT_RTOL/DEFAULT_ATOL`` when that module
 defines them (else rtol = 1e-6, atol = 1e-9).  Engines:
 
-* ``smcjax-fixed``     ``simulate_batch(method="fixed-step")`` (fixed rows);
+* ``smcjax-fixed``     ``simulate_batch(method="fixed-step", backend="xla")`` (fixed rows: XLA's loop);
+* ``smcjax-fixed-c``   the same with ``backend="c"``: the scalarised step as generated C (the
+                       sweep's default loop where a C compiler exists);
 * ``smcjax-auto``      ``simulate_batch(method="adaptive", adaptive_method=M)`` with M the method
                        :func:`smcjax.batch.adaptive.choose_method` picks for the row's first draw
                        (Rodas5P for the paper's SMC loops; the choice and its reason are recorded);
@@ -109,11 +111,12 @@ ROWS = {
                      adaptive=False, fine_dt=5e-7),
 }
 DEFAULT_ROWS = ("W1-fixed", "W1-adaptive", "W2", "W3")
-ENGINES = ("smcjax-fixed", "smcjax-auto", "smcjax-dp5", "diffrax", "numba", "cpeer", "crodas5p", "cvode")
+ENGINES = ("smcjax-fixed", "smcjax-fixed-c", "smcjax-auto", "smcjax-dp5", "diffrax", "numba", "cpeer", "crodas5p",
+           "cvode")
 #: the C program's engines -> its integrator (c_peer.METHODS; fixed rows: the DP5 grid)
 C_ENGINES = {"cpeer": "dopri5", "crodas5p": "rodas5p", "cvode": "cvode-bdf"}
 C_LABELS = {"cpeer": "C DP5", "crodas5p": "C Rodas5P", "cvode": "CVODE BDF"}
-JAX_ENGINES = ("smcjax-fixed", "smcjax-auto", "smcjax-dp5", "diffrax")
+JAX_ENGINES = ("smcjax-fixed", "smcjax-fixed-c", "smcjax-auto", "smcjax-dp5", "diffrax")
 ADAPTIVE_ENGINES = ("smcjax-auto", "smcjax-dp5")
 #: draws the C peer times per row by default (its cost per draw does not depend on N)
 CPEER_DRAWS = {"W2": 64, "W3": 16}
@@ -271,8 +274,8 @@ def jax_worker(spec_path: str, out_path: str) -> int:
     dt = spec.get("dt", row["dt"])
     p = draws(row["system"], n)
     choice = None
-    if engine == "smcjax-fixed":
-        kw = dict(method="fixed-step", t1=t1, dt=dt)
+    if engine in ("smcjax-fixed", "smcjax-fixed-c"):
+        kw = dict(method="fixed-step", t1=t1, dt=dt, backend="c" if engine == "smcjax-fixed-c" else "xla")
     elif engine in ADAPTIVE_ENGINES:
         if engine == "smcjax-auto":
             first = build({k: jax.numpy.asarray(v[0]) for k, v in p.items()})
@@ -414,9 +417,12 @@ def speedup_notes(rows: list[dict]) -> list[str]:
                 out.append(f"N={n}: W1 {engine} at the contract tolerance is {fixed / adaptive:.2f}x faster "
                            f"than W1 fixed-step smcjax (target >= 10x)")
         c = cost("W1-fixed", "cpeer", n)
-        if fixed and c:
-            out.append(f"N={n}: W1 fixed-step smcjax is {c / fixed:.2f}x as fast as the C peer per trajectory "
-                       f"(target {'>= 3' if n >= 1024 else '>= 0.5'})")
+        for engine, label in (("smcjax-fixed", "XLA loop"), ("smcjax-fixed-c", "generated-C loop")):
+            mine = cost("W1-fixed", engine, n)
+            if mine and c:
+                goal = 1.5 if n >= 1024 else 1.0  # issue 24
+                out.append(f"N={n}: W1 fixed-step smcjax ({label}) is {c / mine:.2f}x as fast as the C peer per "
+                           f"trajectory (issue 24 target >= {goal:g}x: {'MET' if c / mine >= goal else 'not met'})")
     return out
 
 
@@ -630,7 +636,8 @@ def measure_cell(a, row_name, n, gains, p, rtol, atol, adaptive_ok, adaptive_why
     row = ROWS[row_name]
     recs = []
     for engine in a.engines:
-        applies = {"smcjax-fixed": not row["adaptive"], "smcjax-auto": row["adaptive"],
+        applies = {"smcjax-fixed": not row["adaptive"], "smcjax-fixed-c": not row["adaptive"],
+                   "smcjax-auto": row["adaptive"],
                    "smcjax-dp5": row["adaptive"], "diffrax": True, "numba": row_name == "W1-fixed",
                    "cpeer": True, "crodas5p": row["adaptive"], "cvode": row["adaptive"]}[engine]
         if not applies or n > a.max_n.get(engine, n):

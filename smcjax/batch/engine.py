@@ -169,8 +169,10 @@ class FixedStep(Engine):
     Runge–Kutta solver (default Dormand–Prince 5); ``lower_linalg``: the scalarised loop body
     (``False``: ``vmap`` of the per-draw step, what reverse mode differentiates);
     ``checkpoint_every``: steps per gradient checkpoint; ``unroll``, ``chunk_size`` as the kernel;
-    ``backend``: ``"xla"`` (default) or ``"c"`` (the scalarised step as generated C, forward runs
-    only: :func:`~smcjax.batch.fixed_step.simulate_fixed_step_batch`).
+    ``backend``: ``"xla"`` (the default), ``"c"`` (the scalarised step as generated C, forward
+    runs only: :func:`~smcjax.batch.fixed_step.simulate_fixed_step_batch`) or ``"auto"`` (C where
+    it applies and builds, else XLA: what :func:`select_engine` picks for runs that are never
+    differentiated, ``forward_only=True``).
     """
 
     kind: ClassVar[str] = "fixed-step"
@@ -196,7 +198,8 @@ class FixedStep(Engine):
         return _record({"engine": self.kind, "method": _solver_label(self.solver), "t1": self.t1, "dt": self.dt,
                         "gradients": self.gradients, "unroll": self.unroll, "chunk_size": self.chunk_size,
                         "checkpoint_every": self.checkpoint_every, "lower_linalg": self.lower_linalg,
-                        "backend": self.backend})
+                        # the loop's code generator changes round-off only: recorded when forced
+                        "backend": None if self.backend in (None, "auto") else self.backend})
 
 
 class Adaptive(Engine):
@@ -339,7 +342,7 @@ def _check_checkpoints(checkpoints) -> None:
 def select_engine(settings, problem: TrackingProblem | None = None, controller: Controller | None = None, *,
                   method: str = "auto", purpose: str = "simulate", inputs: int | None = None,
                   gradients: str = "auto", checkpoints: int | None = None,
-                  implementation=None) -> tuple[Engine, str]:
+                  implementation=None, forward_only: bool = False) -> tuple[Engine, str]:
     """The engine for ``settings`` and why: the one place that decides.
 
     ``settings``: a :class:`~smcjax.closedloop.settings.SolverSettings` or ``simulate_batch``
@@ -361,7 +364,10 @@ def select_engine(settings, problem: TrackingProblem | None = None, controller: 
       one); diffrax with ``RecursiveCheckpointAdjoint(checkpoints)``;
     * ``implementation`` (a digital :class:`~smcjax.closedloop.implementation.Implementation`):
       :class:`Sampled`, sub-steps of at most the set-up's ``dt`` (:func:`sampled_sub_step`) with its
-      explicit ``solver``; ``method`` must then be ``"auto"`` or ``"sampled"``.
+      explicit ``solver``; ``method`` must then be ``"auto"`` or ``"sampled"``;
+    * ``forward_only`` (a run that is never differentiated, e.g. a sweep): the fixed-step kernel's
+      loop as generated C (``backend="auto"``) where a C compiler exists, the system has at most
+      :data:`~smcjax.batch.fixed_step.SCALARISE_MAX_N` joints and no backend is given.
     """
     kw = _keywords(settings)
     if implementation is not None:
@@ -401,6 +407,8 @@ def select_engine(settings, problem: TrackingProblem | None = None, controller: 
             if bad:
                 raise ConfigError(f"method 'diffrax': {', '.join(bad)} only apply to 'fixed-step'")
             engine = Diffrax(float(kw.pop("t1", 10.0)), kw)
+    if forward_only and purpose == "simulate" and isinstance(engine, FixedStep):
+        engine, why = _native_choice(engine, problem, why)
     if purpose == "gradient":
         if gradients == "auto" and isinstance(engine, Adaptive) and given_mode is not None:
             gradients = given_mode  # simulate_batch(..., gradients="reverse") is the caller's choice
@@ -428,6 +436,19 @@ def _sampled(kw: dict, implementation, method: str, purpose: str, gradients: str
     if purpose == "gradient":
         why += "; reverse mode through its loop"
     return Sampled(float(kw.get("t1", 10.0)), dt, implementation, solver), why
+
+
+def _native_choice(engine: FixedStep, problem, why: str) -> tuple[FixedStep, str]:
+    """``backend="auto"`` for a forward-only fixed-step run where the generated-C loop applies."""
+    from smcjax.batch._native import available
+    from smcjax.batch.fixed_step import SCALARISE_MAX_N
+
+    ok, _ = available()
+    if (engine.backend is not None or engine.lower_linalg is False or engine.checkpoint_every is not None
+            or not ok or (problem is not None and problem.n > SCALARISE_MAX_N)):
+        return engine, why
+    return (dataclasses.replace(engine, backend="auto"),
+            f"{why}; its loop as generated C (the system's cc; XLA where the translation does not apply)")
 
 
 def _fixed(kw: dict, why: str) -> tuple[FixedStep, str]:

@@ -261,14 +261,14 @@ def _soa_step(problems, axes, controller, ctrl_axis, carry0, step_kw):
 # --- the same step as generated C (backend="c") -----------------------------------------------
 
 #: ``backend`` values of the fixed-step kernel: XLA's loop, or the scalarised step as generated C
-BACKENDS = ("xla", "c")
+BACKENDS = ("xla", "c", "auto")
 
 
 def _native_loop(problems, axes, controller, ctrl_axis, y0, step_kw):
     """The scalarised step (:func:`_soa_step`'s per-draw jaxpr evaluated scalar by scalar) as one
     C function over blocks of lanes (:mod:`smcjax.batch._native`), all steps in one host call:
     ``(dyn, monitors)`` after the last step, draws on axis 0.  Forward only (no derivative)."""
-    from smcjax.batch._native import native_steps
+    from smcjax.batch._native import native_steps, step_key
 
     dyn0 = tuple(getattr(y0, f) for f in DYNAMIC_FIELDS)
     t0 = jnp.asarray(step_kw["t0"], y0.q.dtype)
@@ -298,11 +298,11 @@ def _native_loop(problems, axes, controller, ctrl_axis, y0, step_kw):
 
     scalar_specs = [jax.ShapeDtypeStruct((), sp.dtype) for sp, m in zip(p_specs + c_specs, p_sizes + c_sizes,
                                                                        strict=True) for _ in range(m)]
-    step = jax.make_jaxpr(lane)(k_spec, *scalar_specs)
     nb = c_leaves[0].shape[0]
     p_rows = [jnp.broadcast_to(s, (nb,)) for x, b in zip(leaves, batched, strict=True) for s in _scalars(x, b)]
     c_rows = [e for x in c_leaves for e in _scalars(x, True)]
-    rows = native_steps(step, p_rows, c_rows, 0, step_kw["n"])
+    key = step_key(closed, len(p_rows), len(c_rows))
+    rows = native_steps(key, lambda: jax.make_jaxpr(lane)(k_spec, *scalar_specs), p_rows, c_rows, 0, step_kw["n"])
     dyn, mon, _ = _join(list(rows), specs=c_specs, treedef=c_def, nb=nb)
     return dyn, mon
 
@@ -367,9 +367,15 @@ def _kernel(problems, axes, controller, ctrl_axis, t1, dt, tab: Tableau, unroll,
     n = fixed_grid_steps(t0, t1, dt)
     y0 = eqx.filter_vmap(initial_state, in_axes=(axes, ctrl_axis))(problems, controller)
     step_kw = dict(tab=tab, n=n, t0=t0, t1=t1)
-    if backend == "c":
-        dyn, mon = _native_loop(problems, axes, controller, ctrl_axis, y0, step_kw)
-        return _result(problems, axes, ClosedLoopState(*dyn, monitors=mon), t1, n)
+    if backend in ("c", "auto") and _native_applies(problems, lower_linalg, checkpoint_every):
+        from smcjax.batch._native import BuildError, Unsupported
+
+        try:
+            dyn, mon = _native_loop(problems, axes, controller, ctrl_axis, y0, step_kw)
+            return _result(problems, axes, ClosedLoopState(*dyn, monitors=mon), t1, n)
+        except (BuildError, Unsupported):
+            if backend == "c":
+                raise  # "auto": the XLA loop below
     if not lower_linalg:
         loop = _vmapped_loop
     elif problems.n <= SCALARISE_MAX_N:
@@ -426,7 +432,8 @@ def simulate_fixed_step_batch(
     with XLA's batched LAPACK/dot calls.  ``backend``: ``"xla"`` (the loop XLA compiles), or
     ``"c"``: the scalarised step generated as C and compiled by the system's compiler, the whole
     loop in one host call (:mod:`smcjax.batch._native`; forward runs only, ≤ 3 joints, a
-    primitive it cannot translate or a missing compiler is a :class:`ConfigError`).
+    primitive it cannot translate or a missing compiler is a :class:`ConfigError`); ``"auto"``:
+    ``"c"`` where it applies and builds, else the XLA loop.
     Returns a batched :class:`SimulationResult` (no trajectory) with the metrics of
     :func:`smcjax.simulate.simulate` on the same grid.
     """
@@ -458,6 +465,14 @@ def _native_errors() -> tuple:
     from smcjax.batch._native import BuildError, Unsupported
 
     return (BuildError, Unsupported)
+
+
+def _native_applies(problems, lower_linalg, checkpoint_every) -> bool:
+    """The generated-C loop applies: the scalarised body, no checkpoints, a C compiler."""
+    from smcjax.batch._native import available
+
+    return (bool(lower_linalg) and problems.n <= SCALARISE_MAX_N and checkpoint_every is None
+            and available()[0])
 
 
 def _check_backend(backend, problems, lower_linalg, checkpoint_every) -> None:

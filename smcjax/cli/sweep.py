@@ -83,7 +83,7 @@ def sweep_command(args) -> int:
             fixed=fixed, chunk=args.chunk, settings=s["settings"], method=args.method,
             trajectories=n_traj, traj_points=args.traj_points, tolerances=tol, out=out,
             resume=args.resume, progress=not args.no_progress, shard=args.shard, client=client,
-            implementation=requested,
+            implementation=requested, backend=args.backend,
         )
     wall = time.perf_counter() - t0
     if args.shard is not None:

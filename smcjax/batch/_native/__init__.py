@@ -9,7 +9,10 @@
 
 from __future__ import annotations
 
+import hashlib
+
 import jax.numpy as jnp
+import numpy as np
 
 from smcjax.batch._native.build import BuildError as BuildError
 from smcjax.batch._native.build import compiler, load, run_steps
@@ -24,12 +27,27 @@ def available() -> tuple[bool, str]:
     return True, ""
 
 
-def native_steps(step, p_rows, c_rows, k0: int, k1: int) -> list:
-    """Steps k0 … k1 − 1 of the scalar step jaxpr ``step`` (inputs k, the parameters, the carry;
-    outputs the new carry) over the lanes of the (N,) vectors ``p_rows`` and ``c_rows``; returns
-    the carry rows in their dtypes.  Raises :class:`Unsupported` or :class:`BuildError`."""
-    fn = load(c_source(step, len(p_rows), len(c_rows)),
-              c_source(step, len(p_rows), len(c_rows), simd_math=False))
+def step_key(closed, n_params: int, n_carry: int) -> str:
+    """A key of the step a ``closed`` per-draw jaxpr generates (its text and constants)."""
+    h = hashlib.sha256(str(closed.jaxpr).encode())
+    for cst in closed.consts:
+        a = np.asarray(cst)
+        h.update(repr((a.dtype.str, a.shape)).encode() + a.tobytes())
+    h.update(repr((n_params, n_carry, __file__)).encode())
+    return h.hexdigest()
+
+
+def native_steps(key: str, make_step, p_rows, c_rows, k0: int, k1: int) -> list:
+    """Steps k0 … k1 − 1 of the scalar step jaxpr ``make_step()`` (inputs k, the parameters, the
+    carry; outputs the new carry; called only when no library is cached for ``key``) over the
+    lanes of the (N,) vectors ``p_rows`` and ``c_rows``; returns the carry rows in their dtypes.
+    Raises :class:`Unsupported` or :class:`BuildError`."""
+    def sources():
+        step = make_step()
+        return (c_source(step, len(p_rows), len(c_rows)),
+                c_source(step, len(p_rows), len(c_rows), simd_math=False))
+
+    fn = load(key, sources)
     dtypes = [r.dtype for r in c_rows]
     params = jnp.stack([jnp.asarray(r, jnp.float64) for r in p_rows]) if p_rows else \
         jnp.zeros((0, c_rows[0].shape[0]), jnp.float64)
@@ -38,4 +56,4 @@ def native_steps(step, p_rows, c_rows, k0: int, k1: int) -> list:
     return [out[i].astype(dt) for i, dt in enumerate(dtypes)]
 
 
-__all__ = ["BuildError", "Unsupported", "available", "native_steps"]
+__all__ = ["BuildError", "Unsupported", "available", "native_steps", "step_key"]

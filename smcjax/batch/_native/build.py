@@ -1,8 +1,12 @@
 """Compile generated C with the system compiler, cache the shared library, call it from JAX.
 
-:func:`load` builds ``cc -O3 -march=native -fopenmp-simd -ffp-contract=off -shared`` (linked to
+:func:`load` builds ``cc -O3 -march=native -fno-math-errno -fno-trapping-math -fopenmp-simd -ffp-contract=off -shared``
+(no ``-ffast-math``: IEEE results, NaN and infinities kept; ``-ffp-contract=off``: no fused
+multiply-adds XLA would not make), cached under a key of what the source is generated from (the
+per-draw step's jaxpr), so a later process skips the scalarisation, the code generation and the
+compiler (linked to
 glibc's vector math library ``libmvec`` where the source declares it; without it if that link
-fails), cached by the source's hash under ``$SMCJAX_NATIVE_DIR`` (default: the user cache folder,
+fails), under ``$SMCJAX_NATIVE_DIR`` (default: the user cache folder,
 ``$XDG_CACHE_HOME/smcjax/native`` or ``~/.cache/smcjax/native``), and returns the ``ctypes``
 entry point.  :func:`run_steps` calls it from inside a jitted computation through
 ``jax.pure_callback`` (the whole loop in one call; ``ctypes`` releases the GIL, so the host
@@ -20,6 +24,7 @@ import shutil
 import subprocess
 import tempfile
 import threading
+from collections.abc import Callable
 
 import jax
 import jax.numpy as jnp
@@ -27,7 +32,8 @@ import numpy as np
 
 from smcjax.batch._native.codegen import BLOCK
 
-FLAGS = ("-O3", "-march=native", "-fopenmp-simd", "-ffp-contract=off", "-fPIC", "-shared")
+FLAGS = ("-O3", "-march=native", "-fno-math-errno", "-fno-trapping-math", "-fopenmp-simd", "-ffp-contract=off",
+         "-fPIC", "-shared")
 _LOCK = threading.Lock()
 
 
@@ -53,19 +59,36 @@ def _compile(cc: str, src_path: str, out: str, libs: tuple[str, ...]) -> subproc
     return subprocess.run([cc, *FLAGS, "-o", out, src_path, *libs, "-lm"], capture_output=True, text=True)
 
 
+def library_path(key: str) -> str | None:
+    """The cached library for ``key`` (a digest of what the source is generated from), or None."""
+    cc = compiler()
+    if cc is None:
+        return None
+    digest = hashlib.sha256((key + repr((cc, FLAGS))).encode()).hexdigest()[:24]
+    return os.path.join(cache_dir(), f"step-{digest}.so")
+
+
+def load(key: str, sources: Callable[[], tuple[str, str]]):
+    """The ``smcjax_run`` entry point cached for ``key``; on a miss ``sources()`` gives the C source
+    and the same without libmvec (built when linking ``-lmvec`` fails), compiled and stored.
+    Raises :class:`BuildError`."""
+    return _load(key, sources)
+
+
 @functools.lru_cache(maxsize=64)
-def load(source: str, fallback_source: str | None = None):
-    """The ``smcjax_run`` entry point of ``source`` compiled (``fallback_source``: the same without
-    libmvec, built when linking ``-lmvec`` fails).  Raises :class:`BuildError`."""
+def _entry(lib: str):
+    return ctypes.CDLL(lib).smcjax_run
+
+
+def _load(key, sources):
     cc = compiler()
     if cc is None:
         raise BuildError("no C compiler (`cc` not on PATH and $CC unset)")
-    key = hashlib.sha256((source + repr((cc, FLAGS))).encode()).hexdigest()[:20]
-    folder = cache_dir()
-    os.makedirs(folder, exist_ok=True)
-    lib = os.path.join(folder, f"step-{key}.so")
+    lib = library_path(key)
+    os.makedirs(os.path.dirname(lib), exist_ok=True)
     with _LOCK:
         if not os.path.exists(lib):
+            source, fallback_source = sources()
             with tempfile.TemporaryDirectory(prefix="smcjax-native-") as tmp:
                 src = os.path.join(tmp, "step.c")
                 with open(src, "w") as f:
@@ -79,7 +102,7 @@ def load(source: str, fallback_source: str | None = None):
                 if proc.returncode != 0:
                     raise BuildError(f"{cc} failed on the generated step:\n{proc.stderr[-2000:]}")
                 os.replace(part, lib)
-        fn = ctypes.CDLL(lib).smcjax_run
+        fn = _entry(lib)
     fn.restype = None
     fn.argtypes = [ctypes.c_int64, ctypes.c_int64, ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p]
     return fn
@@ -106,4 +129,4 @@ def run_steps(fn, params: jax.Array, carry: jax.Array, k0: int, k1: int) -> jax.
     return out[:, :lanes]
 
 
-__all__ = ["FLAGS", "BuildError", "cache_dir", "compiler", "load", "run_steps"]
+__all__ = ["FLAGS", "BuildError", "cache_dir", "compiler", "library_path", "load", "run_steps"]

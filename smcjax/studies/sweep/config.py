@@ -18,7 +18,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from smcjax.batch.engine import Engine, select_engine
+from smcjax.batch.engine import Engine, FixedStep, select_engine
 from smcjax.closedloop.implementation import DRAWN_PARAMETERS, Implementation
 from smcjax.closedloop.metrics import METRIC_INFO
 from smcjax.closedloop.settings import SolverSettings
@@ -238,7 +238,8 @@ def sweep_config(ex, name, gains, settings, method, uset, table, seed, layout, t
 
 def make_setup(example, controller=None, gains=None, *, draws=None, spread=None, dist="uniform",
                seed=0, fixed=None, params=None, chunk=1000, settings=None, method=None,
-               trajectories=0, traj_points=201, implementation=None, **solver_options) -> SweepSetup:
+               trajectories=0, traj_points=201, implementation=None, backend=None,
+               **solver_options) -> SweepSetup:
     """Validate :func:`~smcjax.studies.sweep.run_sweep`'s arguments into a :class:`SweepSetup`.
 
     ``solver_options``: ``t1, dt, rtol, atol, solver, max_steps`` (or one ``settings``);
@@ -262,7 +263,9 @@ def make_setup(example, controller=None, gains=None, *, draws=None, spread=None,
     if trajectories and int(traj_points) < 2:
         raise ConfigError(f"traj_points must be >= 2, got {traj_points}")
     engine, why = select_engine(settings, ex.problem(), ctrl, method="auto" if method is None else method,
-                                implementation=implementation)
+                                implementation=implementation, forward_only=backend is None)
+    if backend is not None:
+        engine, why = _forced_backend(engine, why, backend)
     if implementation is not None and trajectories:
         raise ConfigError("saved trajectories (trajectories > 0, --plot) are not available for a digital "
                           "implementation (the sampled loop keeps none); give trajectories=0")
@@ -303,6 +306,17 @@ def _implementation_of(engine: Mapping | None) -> Implementation | str:
     return CONTINUOUS if record is None else Implementation.from_dict(record)
 
 
+def _forced_backend(engine, why: str, backend: str):
+    """``engine`` with the fixed-step loop's ``backend`` (``"xla"``/``"c"``) as given."""
+    from smcjax.batch.fixed_step import BACKENDS
+
+    if backend not in BACKENDS[:2]:
+        raise ConfigError(f"backend (--backend) must be one of {', '.join(BACKENDS[:2])}, got {backend!r}")
+    if not isinstance(engine, FixedStep):
+        raise ConfigError(f"backend (--backend) applies to the fixed-step kernel, not the {engine.kind!r} engine")
+    return dataclasses.replace(engine, backend=backend), f"{why}; loop backend {backend!r} (given)"
+
+
 def setup_from_config(config: Mapping, params: Mapping[str, np.ndarray] | None = None) -> SweepSetup:
     """The :class:`SweepSetup` that a ``sweep.json`` configuration describes (for merges and Dask workers).
 
@@ -329,7 +343,8 @@ def setup_from_config(config: Mapping, params: Mapping[str, np.ndarray] | None =
         fixed=physical, params=params, chunk=config["chunk"], settings=SolverSettings(**sim),
         method=method, trajectories=config["trajectories"]["count"],
         traj_points=config["trajectories"]["points"],
-        implementation=_implementation_of(config.get("engine")))
+        implementation=_implementation_of(config.get("engine")),
+        backend=(config.get("engine") or {}).get("backend"))
     diff = config_differences(config, setup.config)
     if diff:
         raise ConfigError(f"sweep.json does not describe a sweep this smcjax can rebuild (differs in: "

@@ -187,7 +187,7 @@ class ChunkEvaluator:
             engine, why = sim, reason
         else:
             engine, why = select_engine(sim, example.problem(), controller,
-                                        method="auto" if method is None else method)
+                                        method="auto" if method is None else method, forward_only=True)
         if save_ts is not None:
             if not isinstance(engine, Diffrax):
                 raise ConfigError(f"saved trajectories (save_ts) need the diffrax engine, not {engine.kind!r}")

@@ -96,6 +96,7 @@ def run_sweep(
     client=None,
     retries: int = DEFAULT_RETRIES,
     implementation=None,
+    backend: str | None = None,
 ) -> SweepResult:
     """Simulate ``draws`` uncertain actual systems of a paper ``example`` with one controller.
 
@@ -119,11 +120,14 @@ def run_sweep(
       keyed by the draw's index (chunking never changes it); ``saturation_fraction_any`` per draw.
     * ``client``: a ``distributed.Client``; every chunk is a Dask task, tried ``retries`` more
       times after an error (:mod:`~smcjax.studies.sweep.distributed`).
+    * ``backend``: the fixed-step kernel's loop, ``"xla"`` or ``"c"`` (generated C); default: C
+      where it applies (:func:`~smcjax.batch.select_engine` with ``forward_only``), else XLA.
     """
     setup = make_setup(example, controller, gains, draws=draws, spread=spread, dist=dist, seed=seed,
                        fixed=fixed, params=params, chunk=chunk, settings=settings, method=method,
                        trajectories=trajectories, traj_points=traj_points, t1=t1, dt=dt, rtol=rtol,
-                       atol=atol, solver=solver, max_steps=max_steps, implementation=implementation)
+                       atol=atol, solver=solver, max_steps=max_steps, implementation=implementation,
+                       backend=backend)
     tolerances = check_tolerances(tolerances)
     shard = _check_engine(shard, client, out)
     store = SweepStore.open(out, setup.config, setup.config_sha256, resume=resume, join=shard is not None)

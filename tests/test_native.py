@@ -1,0 +1,157 @@
+"""The fixed-step kernel's loop as generated C (``backend="c"``, smcjax/batch/_native).
+
+Oracles: the C translation of a scalar jaxpr gives what JAX computes for the same jaxpr (every
+translated primitive, NaN/±0 edge cases, ``cond``, a gather with a traced index), and the whole
+kernel with ``backend="c"`` gives the XLA loop's metrics to round-off on both paper systems.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from smcjax.batch._native import available
+from smcjax.batch._native.build import load
+from smcjax.batch._native.codegen import BLOCK, Unsupported, c_source
+from smcjax.errors import ConfigError
+
+needs_cc = pytest.mark.skipif(not available()[0], reason="no C compiler: the generated-C loop cannot be built")
+
+
+def _step(k, p, s0, s1, s2):
+    """A made-up step using the primitives the scalarised closed loop holds."""
+    x = s0 + p * k.astype(jnp.float64) - 0.5
+    y = jnp.maximum(x, s1)  # NaN-propagating
+    z = jnp.where(x > 0, jnp.sqrt(jnp.abs(x)), jnp.sin(x)) + jnp.cos(y) * jnp.exp(-jnp.abs(s2))
+    idx = (x > s1).astype(jnp.int32)
+    w = jnp.stack([z, y])[idx]  # a gather with a traced index
+    c = jax.lax.cond(x > 1.0, lambda a: a * 2.0, lambda a: a - 1.0, w)
+    v = x**3 + jnp.sign(s2) * jnp.minimum(jnp.atan2(y, 1.0 + z * z), 3.0) + jnp.clip(s2, -1.0, 1.0)
+    t = jnp.where(jnp.isfinite(v), v, 7.0) / (1.0 + jnp.abs(p))
+    return [c * 0.5, jnp.tanh(t) + jnp.log1p(jnp.abs(w)), (s2 * 0.9 + jnp.floor(x)) % 5.0]
+
+
+def _closed():
+    f64 = jax.ShapeDtypeStruct((), jnp.float64)
+    return jax.make_jaxpr(_step)(jax.ShapeDtypeStruct((), jnp.int64), f64, f64, f64, f64)
+
+
+@needs_cc
+@pytest.mark.parametrize("simd_math", [True, False])
+def test_generated_c_computes_what_jax_computes(simd_math):
+    """Three steps of the made-up step over 16 lanes (random values, a NaN, ±0, ±inf): the C
+    translation equals ``jax.vmap`` of the jaxpr to a few ulp (libmvec's vector sin/cos/exp may
+    differ from scalar libm by ≤ 4 ulp), NaN where JAX gives NaN."""
+    closed = _closed()
+    src = c_source(closed, 1, 3, simd_math=simd_math)
+    fn = load(f"test-{simd_math}-" + src, lambda: (src, c_source(closed, 1, 3, simd_math=False)))
+    lanes = 2 * BLOCK
+    rng = np.random.default_rng(3)
+    P = rng.normal(size=(1, lanes))
+    S = rng.normal(size=(3, lanes)) * 2
+    S[0, 1], S[1, 2], S[2, 3], S[2, 4], S[0, 5] = np.nan, np.inf, -0.0, 0.0, -np.inf
+    out = S.copy()
+    fn(lanes, 0, 3, P.ctypes.data, out.ctypes.data)
+    want = [jnp.asarray(S[i]) for i in range(3)]
+    for k in range(3):
+        want = jax.vmap(lambda p, a, b, c, k=k: _step(jnp.int64(k), p, a, b, c))(jnp.asarray(P[0]), *want)
+    want = np.stack([np.asarray(w) for w in want])
+    np.testing.assert_array_equal(np.isnan(out), np.isnan(want))
+    ok = ~np.isnan(want)
+    np.testing.assert_allclose(out[ok], want[ok], rtol=1e-13, atol=1e-14)
+
+
+def test_unsupported_primitive_is_named():
+    closed = jax.make_jaxpr(lambda k, p, a: [jax.lax.erf_inv(a) * p])(jnp.int64(0), 0.5, 0.5)
+    with pytest.raises(Unsupported, match="erf_inv"):
+        c_source(closed, 1, 1)
+
+
+# --- the kernel ------------------------------------------------------------------------------------
+
+def _metrics(system, controller, n, t1, dt, backend, draws_seed=0, change=None):
+    from smcjax.batch import example_builder, simulate_batch
+    from smcjax.control.controllers import make_controller
+    from smcjax.studies.tune import sample_draws
+    from smcjax.systems import get_example
+
+    ex = get_example(system)
+    p = {k: np.array(v) for k, v in sample_draws(system, n, draws_seed).items()}
+    if change:
+        for k, (i, v) in change.items():
+            p[k][i] = v
+    res = simulate_batch(example_builder(ex), {k: jnp.asarray(v) for k, v in p.items()},
+                         make_controller(controller, ex.gains[controller]), method="fixed-step", t1=t1, dt=dt,
+                         backend=backend)
+    return res
+
+
+_NAMES = ("max_abs_error", "max_abs_error_rate", "control_cost", "max_abs_control", "total_variation",
+          "integral_squared_error", "final_abs_error", "max_uncertainty_inf_norm")
+
+
+def _rel(a, b):
+    a, b = np.asarray(a), np.asarray(b)
+    return float(np.max(np.abs(a - b)) / np.max(np.abs(b)))
+
+
+@needs_cc
+@pytest.mark.parametrize("system,controller,dt", [("spherical-pendulum", "diag-smc", 1e-4),
+                                                   ("triple-pendulum", "matrix-smc", 1e-5)])
+def test_c_backend_gives_the_xla_loops_metrics(system, controller, dt):
+    """9 draws (not a multiple of the block: padded lanes), 200 steps: every metric equal to the
+    XLA loop's to round-off (the small e = q_c − q amplifies it to ~1e-9 of max|e|)."""
+    c = _metrics(system, controller, 9, 200 * dt, dt, "c")
+    x = _metrics(system, controller, 9, 200 * dt, dt, "xla")
+    for q in _NAMES:
+        assert _rel(getattr(c.metrics, q), getattr(x.metrics, q)) < 1e-8, q
+    np.testing.assert_array_equal(np.asarray(c.diverged), np.asarray(x.diverged))
+    np.testing.assert_array_equal(np.asarray(c.num_steps), np.asarray(x.num_steps))
+
+
+@needs_cc
+def test_c_backend_flags_a_diverging_draw_and_spares_the_others():
+    """One draw with an absurd actual gravity (g = 1e12) turns non-finite: flagged for that draw
+    alone, the other draws' metrics as in a batch without it."""
+    bad = _metrics("spherical-pendulum", "diag-smc", 4, 0.02, 1e-4, "c", change={"g": (1, 1e12)})
+    good = _metrics("spherical-pendulum", "diag-smc", 4, 0.02, 1e-4, "c")
+    div = np.asarray(bad.diverged)
+    assert div[1] and not div[[0, 2, 3]].any()
+    for q in ("max_abs_error", "control_cost"):
+        a, b = np.asarray(getattr(bad.metrics, q)), np.asarray(getattr(good.metrics, q))
+        np.testing.assert_array_equal(a[[0, 2, 3]], b[[0, 2, 3]])
+
+
+def test_backend_errors_name_the_option():
+    with pytest.raises(ConfigError, match="backend must be one of"):
+        _metrics("spherical-pendulum", "diag-smc", 2, 0.001, 1e-4, "fortran")
+    if available()[0]:
+        from smcjax.batch import example_builder, simulate_batch
+        from smcjax.control.controllers import make_controller
+        from smcjax.systems import get_example
+
+        ex = get_example("spherical-pendulum")
+        with pytest.raises(ConfigError, match="backend='c' runs the scalarised loop body only"):
+            simulate_batch(example_builder(ex), {"m": jnp.array([5.0, 5.1])},
+                           make_controller("diag-smc", ex.gains["diag-smc"]), method="fixed-step", t1=0.001,
+                           dt=1e-4, backend="c", lower_linalg=False)
+
+
+def test_forward_only_selection_and_record():
+    """A sweep (forward_only) gets backend 'auto' where a compiler exists, not recorded in the
+    engine's dict (round-off only); a differentiated run never gets it; a forced backend is recorded."""
+    import dataclasses
+
+    from smcjax.batch.engine import select_engine
+    from smcjax.systems import get_example
+
+    ex = get_example("spherical-pendulum")
+    kw = dict(t1=0.1, dt=1e-4)
+    fwd, why = select_engine(kw, ex.problem(), forward_only=True)
+    plain, _ = select_engine(kw, ex.problem())
+    grad, _ = select_engine(kw, ex.problem(), purpose="gradient", forward_only=True)
+    assert plain.backend is None and grad.backend is None
+    if available()[0]:
+        assert fwd.backend == "auto" and "generated C" in why
+    assert "backend" not in fwd.to_dict()
+    assert dataclasses.replace(fwd, backend="c").to_dict()["backend"] == "c"
