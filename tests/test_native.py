@@ -13,6 +13,7 @@ import pytest
 from smcjax.batch._native import available
 from smcjax.batch._native.build import load
 from smcjax.batch._native.codegen import BLOCK, Unsupported, c_source
+from smcjax.batch._native.vector import vector_source
 from smcjax.errors import ConfigError
 
 needs_cc = pytest.mark.skipif(not available()[0], reason="no C compiler: the generated-C loop cannot be built")
@@ -37,13 +38,14 @@ def _closed():
 
 
 @needs_cc
+@pytest.mark.parametrize("vector", [False, True])
 @pytest.mark.parametrize("simd_math", [True, False])
-def test_generated_c_computes_what_jax_computes(simd_math):
+def test_generated_c_computes_what_jax_computes(simd_math, vector):
     """Three steps of the made-up step over 16 lanes (random values, a NaN, ±0, ±inf): the C
     translation equals ``jax.vmap`` of the jaxpr to a few ulp (libmvec's vector sin/cos/exp may
     differ from scalar libm by ≤ 4 ulp), NaN where JAX gives NaN."""
     closed = _closed()
-    src = c_source(closed, 1, 3, simd_math=simd_math)
+    src = (vector_source(closed, 1, 3, mvec=simd_math) if vector else c_source(closed, 1, 3, simd_math=simd_math))
     fn = load(f"test-{simd_math}-" + src, lambda: (src, c_source(closed, 1, 3, simd_math=False)))
     lanes = 2 * BLOCK
     rng = np.random.default_rng(3)

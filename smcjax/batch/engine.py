@@ -38,8 +38,10 @@ import diffrax
 import equinox as eqx
 import jax
 
+from smcjax.batch._native import available as native_available
 from smcjax.batch.adaptive import ADAPTIVE_METHODS, EXPLICIT, choose_method, simulate_adaptive_batch_from_params
-from smcjax.batch.fixed_step import simulate_fixed_step_batch_from_params
+from smcjax.batch.fixed_step import BACKENDS as BACKENDS
+from smcjax.batch.fixed_step import SCALARISE_MAX_N, simulate_fixed_step_batch_from_params
 from smcjax.batch.sampled import simulate_sampled_batch_from_params
 from smcjax.closedloop.implementation import Implementation
 from smcjax.closedloop.simulate import SimulationResult, simulate
@@ -440,10 +442,7 @@ def _sampled(kw: dict, implementation, method: str, purpose: str, gradients: str
 
 def _native_choice(engine: FixedStep, problem, why: str) -> tuple[FixedStep, str]:
     """``backend="auto"`` for a forward-only fixed-step run where the generated-C loop applies."""
-    from smcjax.batch._native import available
-    from smcjax.batch.fixed_step import SCALARISE_MAX_N
-
-    ok, _ = available()
+    ok, _ = native_available()
     if (engine.backend is not None or engine.lower_linalg is False or engine.checkpoint_every is not None
             or not ok or (problem is not None and problem.n > SCALARISE_MAX_N)):
         return engine, why
@@ -543,6 +542,6 @@ def differentiated(engine: Engine, *, inputs: int | None = None, gradients: str 
     raise ConfigError(f"differentiated: unknown engine {type(engine).__name__}")
 
 
-__all__ = ["Adaptive", "DEFAULT_SUB_STEP", "Diffrax", "ENGINE_METHODS", "Engine", "FORWARD_MODE_MAX_INPUTS",
+__all__ = ["Adaptive", "BACKENDS", "DEFAULT_SUB_STEP", "Diffrax", "ENGINE_METHODS", "Engine", "FORWARD_MODE_MAX_INPUTS",
            "FixedStep", "METHODS", "PURPOSES", "Sampled", "adaptive_eligible", "as_engine", "differentiated",
            "engine_key", "fixed_step_eligible", "sampled_sub_step", "select_engine"]

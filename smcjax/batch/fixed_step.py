@@ -41,6 +41,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from smcjax.batch._lowering import evaluate_scalar, lower_small_linalg, pack_scalars, scalar_objects
+from smcjax.batch._native import BuildError, Unsupported, available, native_steps, step_key
 from smcjax.closedloop.divergence import check_divergence
 from smcjax.closedloop.metrics import Metrics
 from smcjax.closedloop.signals import (
@@ -268,8 +269,6 @@ def _native_loop(problems, axes, controller, ctrl_axis, y0, step_kw):
     """The scalarised step (:func:`_soa_step`'s per-draw jaxpr evaluated scalar by scalar) as one
     C function over blocks of lanes (:mod:`smcjax.batch._native`), all steps in one host call:
     ``(dyn, monitors)`` after the last step, draws on axis 0.  Forward only (no derivative)."""
-    from smcjax.batch._native import native_steps, step_key
-
     dyn0 = tuple(getattr(y0, f) for f in DYNAMIC_FIELDS)
     t0 = jnp.asarray(step_kw["t0"], y0.q.dtype)
     k1_0, _ = eqx.filter_vmap(lane_rhs, in_axes=(axes, ctrl_axis, None, 0))(problems, controller, t0, dyn0)
@@ -282,7 +281,8 @@ def _native_loop(problems, axes, controller, ctrl_axis, y0, step_kw):
     def flat_step(k, *flat):
         problem, ctrl = rebuild(flat[: len(leaves)])
         carry = jax.tree_util.tree_unflatten(c_def, flat[len(leaves):])
-        return jax.tree_util.tree_leaves(_lane_step(problem, ctrl, k, carry, **step_kw))
+        return jax.tree_util.tree_leaves(  # no fusion barrier: it only steers XLA
+            _lane_step(problem, ctrl, k, carry, barrier=False, **step_kw))
 
     k_spec = jax.ShapeDtypeStruct((), jnp.asarray(0).dtype)
     closed = jax.make_jaxpr(flat_step)(k_spec, *p_specs, *c_specs)
@@ -368,8 +368,6 @@ def _kernel(problems, axes, controller, ctrl_axis, t1, dt, tab: Tableau, unroll,
     y0 = eqx.filter_vmap(initial_state, in_axes=(axes, ctrl_axis))(problems, controller)
     step_kw = dict(tab=tab, n=n, t0=t0, t1=t1)
     if backend in ("c", "auto") and _native_applies(problems, lower_linalg, checkpoint_every):
-        from smcjax.batch._native import BuildError, Unsupported
-
         try:
             dyn, mon = _native_loop(problems, axes, controller, ctrl_axis, y0, step_kw)
             return _result(problems, axes, ClosedLoopState(*dyn, monitors=mon), t1, n)
@@ -462,15 +460,11 @@ def simulate_fixed_step_batch(
 
 
 def _native_errors() -> tuple:
-    from smcjax.batch._native import BuildError, Unsupported
-
     return (BuildError, Unsupported)
 
 
 def _native_applies(problems, lower_linalg, checkpoint_every) -> bool:
     """The generated-C loop applies: the scalarised body, no checkpoints, a C compiler."""
-    from smcjax.batch._native import available
-
     return (bool(lower_linalg) and problems.n <= SCALARISE_MAX_N and checkpoint_every is None
             and available()[0])
 
@@ -485,8 +479,6 @@ def _check_backend(backend, problems, lower_linalg, checkpoint_every) -> None:
         raise ConfigError(f"backend='c' runs the scalarised loop body only (lower_linalg=True, at most "
                           f"{SCALARISE_MAX_N} joints, no checkpoint_every), got lower_linalg={lower_linalg}, "
                           f"{problems.n} joints")
-    from smcjax.batch._native import available
-
     ok, why = available()
     if not ok:
         raise ConfigError(f"backend='c': {why}")

@@ -1,6 +1,7 @@
 """The fixed-step kernel's scalarised step as generated C (internal to :mod:`smcjax.batch`).
 
 * :mod:`.codegen`: a scalar jaxpr -> C source of a loop over steps and blocks of lanes;
+* :mod:`.vector`: the same as explicit SIMD code (vector extensions, libmvec), the default;
 * :mod:`.build`: the system compiler, the shared-library cache, the host call from JAX.
 
 :func:`native_steps` is what :mod:`smcjax.batch.fixed_step` calls (``backend="c"``);
@@ -18,6 +19,7 @@ from smcjax.batch._native.build import BuildError as BuildError
 from smcjax.batch._native.build import compiler, load, run_steps
 from smcjax.batch._native.codegen import Unsupported as Unsupported
 from smcjax.batch._native.codegen import c_source
+from smcjax.batch._native.vector import vector_source
 
 
 def available() -> tuple[bool, str]:
@@ -42,10 +44,13 @@ def native_steps(key: str, make_step, p_rows, c_rows, k0: int, k1: int) -> list:
     carry; outputs the new carry; called only when no library is cached for ``key``) over the
     lanes of the (N,) vectors ``p_rows`` and ``c_rows``; returns the carry rows in their dtypes.
     Raises :class:`Unsupported` or :class:`BuildError`."""
-    def sources():
+    def sources():  # the vector code with libmvec; else the scalar code with libm only
         step = make_step()
-        return (c_source(step, len(p_rows), len(c_rows)),
-                c_source(step, len(p_rows), len(c_rows), simd_math=False))
+        try:
+            first = vector_source(step, len(p_rows), len(c_rows))
+        except Unsupported:  # e.g. float32: the scalar translation
+            first = c_source(step, len(p_rows), len(c_rows))
+        return first, c_source(step, len(p_rows), len(c_rows), simd_math=False)
 
     fn = load(key, sources)
     dtypes = [r.dtype for r in c_rows]

@@ -128,6 +128,25 @@ class _Emitter:
         self.lines.append(f"const {_ctype(dtype)} {name} = {expr};")
         return name
 
+    # the hooks the vector emitter (:class:`_VectorEmitter`) overrides
+    def lit(self, x, dtype) -> str:
+        return _c(x, dtype)
+
+    def sel(self, test: str, a: str, b: str, dtype) -> str:
+        """``a`` where ``test`` holds, else ``b``."""
+        return f"({test} ? {a} : {b})"
+
+    def all_equal(self, items) -> str:
+        """``v == k`` for every (v, k, dtype) of ``items``."""
+        return "(" + " & ".join(f"({v} == {k})" for v, k, _ in items) + ")"
+
+    def index_is(self, index: str, b: int, is_bool: bool, dtype) -> str:
+        """The test that a ``cond``/``select_n`` index picks case ≤ ``b`` (a bool index: False)."""
+        return f"!{index}" if is_bool and b == 0 else f"({index} <= {b})"
+
+    def clamp_index(self, v: str, r: int, dtype) -> str:
+        return self.define(dtype, f"({v} < 0 ? 0 : ({v} > {r} ? {r} : {v}))")
+
     def jaxpr(self, jaxpr, consts, args: list[np.ndarray]) -> list[np.ndarray]:
         """Emit ``jaxpr`` on the object arrays ``args``; returns its outputs (object arrays)."""
         env: dict = {}
@@ -154,7 +173,7 @@ class _Emitter:
                 for x, v in zip(ins, eqn.invars, strict=True):
                     if x.shape != ():
                         raise Unsupported(f"{name} on a non-scalar operand {v.aval}")
-                scal = [_c(x[()], v.aval.dtype) for x, v in zip(ins, eqn.invars, strict=True)]
+                scal = [self.lit(x[()], v.aval.dtype) for x, v in zip(ins, eqn.invars, strict=True)]
                 outs = [_scalar(o) for o in self.equation(eqn, scal)]
             for o, val in zip(eqn.outvars, outs, strict=True):
                 env[o] = val
@@ -174,7 +193,7 @@ class _Emitter:
             fv = eqn.params.get("fill_value")
             if fv is None and not _is_float(out_dt):
                 raise Unsupported("an integer gather with traced indices in fill mode")
-            fill = _literal(np.nan if fv is None else fv, out_dt)
+            fill = self.lit(np.nan if fv is None else fv, out_dt)
         if name == "gather":
             dims, sizes = eqn.params["dimension_numbers"], eqn.params["slice_sizes"]
             ivd = eqn.invars[1].aval.ndim - 1  # jax puts the index vector in the last dimension
@@ -189,8 +208,7 @@ class _Emitter:
         if len(combos) > MAX_INDEX_COMBINATIONS:
             raise Unsupported(f"{name} with {len(combos)} index combinations")
         dts = [eqn.invars[1 + i].aval.dtype for i, _ in traced]
-        clamped = [rest[i][idx] if fill is not None else
-                   self.define(dt, f"({rest[i][idx]} < 0 ? 0 : ({rest[i][idx]} > {r} ? {r} : {rest[i][idx]}))")
+        clamped = [rest[i][idx] if fill is not None else self.clamp_index(rest[i][idx], r, dt)
                    for (i, idx), r, dt in zip(traced, ranges, dts, strict=True)]
         picks = []
         for combo in combos:
@@ -201,10 +219,10 @@ class _Emitter:
         out = np.empty(picks[0].shape, object)
         last = -2 if fill is None else -1  # clamped: the last combination is the default; fill: the fill value
         for pos in np.ndindex(out.shape):
-            expr = _c(picks[-1][pos], out_dt) if fill is None else fill
+            expr = self.lit(picks[-1][pos], out_dt) if fill is None else fill
             for combo, pick in zip(combos[last::-1], picks[last::-1], strict=True):
-                test = " & ".join(f"({v} == {k})" for v, k in zip(clamped, combo, strict=True))
-                expr = f"(({test}) ? {_c(pick[pos], out_dt)} : {expr})"
+                test = self.all_equal([(v, k, dt) for v, k, dt in zip(clamped, combo, dts, strict=True)])
+                expr = self.sel(test, self.lit(pick[pos], out_dt), expr, out_dt)
             out[pos] = self.define(out_dt, expr)
         return [out]
 
@@ -227,10 +245,10 @@ class _Emitter:
             dt = o.aval.dtype
             arr = np.empty(outs[0][j].shape, object)
             for pos in np.ndindex(arr.shape):
-                expr = _c(outs[-1][j][pos], dt)
+                expr = self.lit(outs[-1][j][pos], dt)
                 for b in range(len(outs) - 2, -1, -1):
-                    test = f"!{index}" if idx_is_bool and b == 0 else f"{index} <= {b}"
-                    expr = f"({test} ? {_c(outs[b][j][pos], dt)} : {expr})"
+                    test = self.index_is(index, b, idx_is_bool, eqn.invars[0].aval.dtype)
+                    expr = self.sel(test, self.lit(outs[b][j][pos], dt), expr, dt)
                 arr[pos] = self.define(dt, expr)
             res.append(arr)
         return res

@@ -18,7 +18,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from smcjax.batch.engine import Engine, FixedStep, select_engine
+from smcjax.batch.engine import BACKENDS, Engine, FixedStep, select_engine
 from smcjax.closedloop.implementation import DRAWN_PARAMETERS, Implementation
 from smcjax.closedloop.metrics import METRIC_INFO
 from smcjax.closedloop.settings import SolverSettings
@@ -308,8 +308,6 @@ def _implementation_of(engine: Mapping | None) -> Implementation | str:
 
 def _forced_backend(engine, why: str, backend: str):
     """``engine`` with the fixed-step loop's ``backend`` (``"xla"``/``"c"``) as given."""
-    from smcjax.batch.fixed_step import BACKENDS
-
     if backend not in BACKENDS[:2]:
         raise ConfigError(f"backend (--backend) must be one of {', '.join(BACKENDS[:2])}, got {backend!r}")
     if not isinstance(engine, FixedStep):
