@@ -41,8 +41,12 @@ def test_program_cache_stores_loads_and_matches_plain_jit(tmp_path, monkeypatch)
     key = program_key(setup, "test_program_cache")
     assert key is not None and key != program_key(setup, "another evaluator")
 
+    # XLA's loop: a sweep's default generated-C loop calls back into the host, which jax.export cannot
+    # serialise (test_the_generated_c_loop_is_not_cached_and_says_why)
+    xla = dataclasses.replace(setup.engine, backend="xla")
+
     def evaluator(program):
-        return ChunkEvaluator(setup.example, setup.controller, setup.settings, setup.layout.per_chunk, setup.names,
+        return ChunkEvaluator(setup.example, setup.controller, xla, setup.layout.per_chunk, setup.names,
                               program_key=program)
 
     idx = setup.layout.indices(0)
@@ -89,3 +93,21 @@ def test_store_program_only_for_the_code_this_process_runs(tmp_path, monkeypatch
     assert sweep_eval._store_program(str(tmp_path / "file" / "k.jaxexport"), FakeExported()).startswith("not stored")
     assert sweep_eval._store_program(path, FakeExported()) == "stored"
     assert open(path, "rb").read() == b"program" and os.listdir(tmp_path / "cache") == ["k.jaxexport"]
+
+
+def test_the_generated_c_loop_is_not_cached_and_says_why(tmp_path, monkeypatch):
+    """With the sweep's default fixed-step loop as generated C (a host callback), the program cache
+    reports itself unavailable, with the reason, and the chunk is computed all the same."""
+    from smcjax.batch._native import available
+
+    if not available()[0]:
+        pytest.skip("no C compiler: the sweep runs XLA's loop")
+    monkeypatch.setattr(sweep_eval, "program_cache_dir", lambda: str(tmp_path))
+    kw = {k: v for k, v in SETUP.items() if k != "progress"}
+    setup = make_setup(SYSTEM, CONTROLLER, **kw)
+    assert setup.engine.backend == "auto"
+    ev = ChunkEvaluator(setup.example, setup.controller, setup.engine, setup.layout.per_chunk, setup.names,
+                        program_key=program_key(setup, "test_program_cache_c"))
+    out = compute_chunk(setup, ev, setup.layout.indices(0))
+    assert ev.program_cache.startswith("unavailable (") and "host_callback" in ev.program_cache
+    assert os.listdir(tmp_path) == [] and np.all(np.isfinite(out["max_abs_error"]))
