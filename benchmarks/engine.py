@@ -674,7 +674,9 @@ def measure_cell(a, row_name, n, gains, p, rtol, atol, adaptive_ok, adaptive_why
             res = run_numba(gains, p, a.t1, row["dt"], a.repeats, min(n, a.numba_draws))
         else:
             spec = dict(engine=engine, row=row_name, n=n, t1=a.t1, rtol=rtol, atol=atol,
-                        repeats=a.repeats, devices=a.devices, gains=gains, extra=a.adaptive_kw)
+                        repeats=a.repeats, gains=gains, extra=a.adaptive_kw,
+                        # the generated-C loop splits the draws over the cores itself (one host device)
+                        devices=1 if engine == "smcjax-fixed-c" else a.devices)
             res = run_jax_worker(spec, a.timeout)
         if "error" in res:
             recs.append({**rec, "error": res["error"]})

@@ -53,7 +53,8 @@ def test_generated_c_computes_what_jax_computes(simd_math, vector):
     S = rng.normal(size=(3, lanes)) * 2
     S[0, 1], S[1, 2], S[2, 3], S[2, 4], S[0, 5] = np.nan, np.inf, -0.0, 0.0, -np.inf
     out = S.copy()
-    fn(lanes, 0, 3, P.ctypes.data, out.ctypes.data)
+    fn(lanes, 0, BLOCK, 0, 3, P.ctypes.data, out.ctypes.data)  # two calls on disjoint lane ranges
+    fn(lanes, BLOCK, lanes, 0, 3, P.ctypes.data, out.ctypes.data)
     want = [jnp.asarray(S[i]) for i in range(3)]
     for k in range(3):
         want = jax.vmap(lambda p, a, b, c, k=k: _step(jnp.int64(k), p, a, b, c))(jnp.asarray(P[0]), *want)

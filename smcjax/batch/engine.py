@@ -368,7 +368,7 @@ def select_engine(settings, problem: TrackingProblem | None = None, controller: 
       :class:`Sampled`, sub-steps of at most the set-up's ``dt`` (:func:`sampled_sub_step`) with its
       explicit ``solver``; ``method`` must then be ``"auto"`` or ``"sampled"``;
     * ``forward_only`` (a run that is never differentiated, e.g. a sweep): the fixed-step kernel's
-      loop as generated C (``backend="auto"``) where a C compiler exists, the system has at most
+      loop as generated C (``backend="auto"``) on a CPU backend where a C compiler exists, the system has at most
       :data:`~smcjax.batch.fixed_step.SCALARISE_MAX_N` joints and no backend is given.
     """
     kw = _keywords(settings)
@@ -443,6 +443,7 @@ def _sampled(kw: dict, implementation, method: str, purpose: str, gradients: str
 def _native_choice(engine: FixedStep, problem, why: str) -> tuple[FixedStep, str]:
     """``backend="auto"`` for a forward-only fixed-step run where the generated-C loop applies."""
     ok, _ = native_available()
+    ok = ok and jax.default_backend() == "cpu"  # on an accelerator XLA's loop stays on the device
     if (engine.backend is not None or engine.lower_linalg is False or engine.checkpoint_every is not None
             or not ok or (problem is not None and problem.n > SCALARISE_MAX_N)):
         return engine, why

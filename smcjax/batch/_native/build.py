@@ -9,13 +9,14 @@ glibc's vector math library ``libmvec`` where the source declares it; without it
 fails), under ``$SMCJAX_NATIVE_DIR`` (default: the user cache folder,
 ``$XDG_CACHE_HOME/smcjax/native`` or ``~/.cache/smcjax/native``), and returns the ``ctypes``
 entry point.  :func:`run_steps` calls it from inside a jitted computation through
-``jax.pure_callback`` (the whole loop in one call; ``ctypes`` releases the GIL, so the host
-devices of a sharded batch run their blocks in parallel).  :func:`compiler` is None where no C
+``jax.pure_callback`` (the whole loop in one call, its lanes split over one thread per core:
+``ctypes`` releases the GIL).  :func:`compiler` is None where no C
 compiler exists; the caller then keeps the XLA loop.
 """
 
 from __future__ import annotations
 
+import concurrent.futures
 import ctypes
 import functools
 import hashlib
@@ -104,8 +105,22 @@ def _load(key, sources):
                 os.replace(part, lib)
         fn = _entry(lib)
     fn.restype = None
-    fn.argtypes = [ctypes.c_int64, ctypes.c_int64, ctypes.c_int64, ctypes.c_void_p, ctypes.c_void_p]
+    fn.argtypes = [ctypes.c_int64] * 5 + [ctypes.c_void_p, ctypes.c_void_p]
     return fn
+
+
+def _threads() -> int:
+    """Threads per call: the cores this process may use."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+@functools.lru_cache(maxsize=1)
+def _pool() -> concurrent.futures.ThreadPoolExecutor:
+    """One pool for every call (several host devices' calls share its threads)."""
+    return concurrent.futures.ThreadPoolExecutor(max_workers=_threads(), thread_name_prefix="smcjax-native")
 
 
 def run_steps(fn, params: jax.Array, carry: jax.Array, k0: int, k1: int) -> jax.Array:
@@ -121,7 +136,15 @@ def run_steps(fn, params: jax.Array, carry: jax.Array, k0: int, k1: int) -> jax.
     def host(p, s):
         p = np.ascontiguousarray(p, dtype=np.float64)
         s = np.array(s, dtype=np.float64, order="C", copy=True)
-        fn(s.shape[1], int(k0), int(k1), p.ctypes.data, s.ctypes.data)
+        n = s.shape[1]
+        blocks = n // BLOCK
+        parts = max(1, min(_threads(), blocks))
+        cuts = [BLOCK * (blocks * i // parts) for i in range(parts + 1)]
+        jobs = [(cuts[i], cuts[i + 1]) for i in range(parts) if cuts[i + 1] > cuts[i]]
+        if len(jobs) == 1:
+            fn(n, 0, n, int(k0), int(k1), p.ctypes.data, s.ctypes.data)
+        else:  # ctypes releases the GIL: the ranges run on all cores
+            list(_pool().map(lambda r: fn(n, r[0], r[1], int(k0), int(k1), p.ctypes.data, s.ctypes.data), jobs))
         return s
 
     p, s = padded(params), padded(carry)

@@ -4,10 +4,11 @@
 :func:`smcjax.batch._lowering.evaluate_scalar` leaves after it has unrolled a draw's step into
 scalar arithmetic) into a C translation unit with one entry point::
 
-    void smcjax_run(int64_t lanes, int64_t k0, int64_t k1, const double *P, double *S)
+    void smcjax_run(int64_t lanes, int64_t b0, int64_t b1, int64_t k0, int64_t k1, const double *P, double *S)
 
 ``P`` holds the parameters and ``S`` the loop carry, one row of ``lanes`` doubles per scalar
-(struct of arrays, ``lanes`` a multiple of :data:`BLOCK`).  For each block of :data:`BLOCK`
+(struct of arrays, ``lanes`` a multiple of :data:`BLOCK`); the call runs the lanes b0 … b1 − 1
+(multiples of :data:`BLOCK`: threads take disjoint ranges).  For each block of :data:`BLOCK`
 lanes it runs the steps k = k0 … k1 − 1 with the carry held in a small array, the step's body
 inside a ``#pragma omp simd`` loop over the block's lanes — what XLA's ~200 separate loop fusions
 per step (one per output vector) do, in one pass that the compiler vectorises across lanes.
@@ -374,8 +375,8 @@ def c_source(closed, n_params: int, n_carry: int, *, simd_math: bool = True) -> 
 #define NS {n_carry}
 #define BLOCK {BLOCK}
 
-void smcjax_run(int64_t lanes, int64_t k0, int64_t k1, const double *P, double *S) {{
-    for (int64_t b = 0; b < lanes; b += BLOCK) {{
+void smcjax_run(int64_t lanes, int64_t b0, int64_t b1, int64_t k0, int64_t k1, const double *P, double *S) {{
+    for (int64_t b = b0; b < b1; b += BLOCK) {{
         double p[NP][BLOCK], s[NS][BLOCK];
         for (int i = 0; i < {n_params}; i++) memcpy(p[i], P + i * lanes + b, sizeof p[i]);
         for (int i = 0; i < NS; i++) memcpy(s[i], S + i * lanes + b, sizeof s[i]);

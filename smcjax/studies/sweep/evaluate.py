@@ -45,7 +45,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from smcjax.batch import example_builder, simulate_batch
-from smcjax.batch.engine import Diffrax, Engine, Sampled, engine_key, select_engine
+from smcjax.batch.engine import Diffrax, Engine, FixedStep, Sampled, engine_key, select_engine
 from smcjax.closedloop.implementation import split_drawn
 from smcjax.closedloop.metrics import METRIC_INFO
 from smcjax.errors import ConfigError
@@ -169,7 +169,17 @@ class ChunkEvaluator:
 
     def __init__(self, example, controller, sim, chunk: int, names, *, save_ts=None,
                  method: str | None = None, program_key: str | None = None, reason: str = "given"):
+        if isinstance(sim, Engine):
+            engine, why = sim, reason
+        else:
+            engine, why = select_engine(sim, example.problem(), controller,
+                                        method="auto" if method is None else method, forward_only=True)
         self.devices = jax.local_devices()
+        if isinstance(engine, FixedStep) and engine.backend in ("auto", "c") and save_ts is None:
+            # the generated-C loop runs in a host callback that splits the draws over the cores itself;
+            # JAX places every host device's callback arguments on the first CPU device, and with
+            # several devices two callbacks deadlocked (W1, 1024 draws, 2 devices): one device
+            self.devices = self.devices[:1]
         self.n_devices = len(self.devices)
         per_device = int(math.ceil(chunk / self.n_devices / LANES)) * LANES
         if self.n_devices > 1 and self.devices[0].platform == "cpu" and per_device > CPU_SHARD_WARN:
@@ -183,11 +193,6 @@ class ChunkEvaluator:
         self.mesh = Mesh(np.array(self.devices), ("draws",))
         self.sharding = NamedSharding(self.mesh, PartitionSpec("draws"))
         build = example_builder(example)
-        if isinstance(sim, Engine):
-            engine, why = sim, reason
-        else:
-            engine, why = select_engine(sim, example.problem(), controller,
-                                        method="auto" if method is None else method, forward_only=True)
         if save_ts is not None:
             if not isinstance(engine, Diffrax):
                 raise ConfigError(f"saved trajectories (save_ts) need the diffrax engine, not {engine.kind!r}")
