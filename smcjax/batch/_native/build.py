@@ -69,19 +69,15 @@ def library_path(key: str) -> str | None:
     return os.path.join(cache_dir(), f"step-{digest}.so")
 
 
-def load(key: str, sources: Callable[[], tuple[str, str]]):
-    """The ``smcjax_run`` entry point cached for ``key``; on a miss ``sources()`` gives the C source
-    and the same without libmvec (built when linking ``-lmvec`` fails), compiled and stored.
-    Raises :class:`BuildError`."""
-    return _load(key, sources)
-
-
 @functools.lru_cache(maxsize=64)
 def _entry(lib: str):
     return ctypes.CDLL(lib).smcjax_run
 
 
-def _load(key, sources):
+def load(key: str, sources: Callable[[], tuple[str, str]]):
+    """The ``smcjax_run`` entry point cached for ``key``; on a miss ``sources()`` gives the C source
+    and the same without libmvec (built when linking ``-lmvec`` fails), compiled and stored.
+    Raises :class:`BuildError`."""
     cc = compiler()
     if cc is None:
         raise BuildError("no C compiler (`cc` not on PATH and $CC unset)")
