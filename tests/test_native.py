@@ -158,3 +158,103 @@ def test_forward_only_selection_and_record():
         assert fwd.backend == "auto" and "generated C" in why
     assert "backend" not in fwd.to_dict()
     assert dataclasses.replace(fwd, backend="c").to_dict()["backend"] == "c"
+
+
+# --- the adaptive kernel's loop as generated C ------------------------------------------------------
+
+def _adaptive(system, controller, n, t1, backend, method="dopri5", change=None, **kw):
+    from smcjax.batch import example_builder, simulate_batch
+    from smcjax.control.controllers import make_controller
+    from smcjax.studies.tune import sample_draws
+    from smcjax.systems import get_example
+
+    ex = get_example(system)
+    p = {k: np.array(v) for k, v in sample_draws(system, n, 0).items()}
+    for k, (i, v) in (change or {}).items():
+        p[k][i] = v
+    return simulate_batch(example_builder(ex), {k: jnp.asarray(v) for k, v in p.items()},
+                          make_controller(controller, ex.gains[controller]), method="adaptive",
+                          adaptive_method=method, t1=t1, rtol=kw.pop("rtol", 1e-7), atol=1e-10, backend=backend,
+                          stage_loop=False, **kw)
+
+
+@needs_cc
+def test_adaptive_c_backend_takes_the_xla_loops_steps():
+    """Dormand–Prince 5 with per-draw steps, 6 draws (padded to the vector width), the PID loop
+    (not chattering: round-off is not amplified): the same accepted/rejected steps per draw as
+    XLA's while loop and every metric to round-off; a step cap hit in C is reported per draw as
+    in XLA; another tolerance reuses the build (tolerances, t1 and the cap are inputs)."""
+    import os
+
+    from smcjax.batch._native.build import cache_dir
+
+    c = _adaptive("spherical-pendulum", "pid", 6, 0.3, "c")
+    x = _adaptive("spherical-pendulum", "pid", 6, 0.3, "xla")
+    for f in ("num_steps", "num_accepted_steps", "num_rejected_steps", "status"):
+        np.testing.assert_array_equal(np.asarray(getattr(c, f)), np.asarray(getattr(x, f)), err_msg=f)
+    for q in _NAMES:  # libmvec's vector sin/cos differ from XLA's by a few ulp
+        assert _rel(getattr(c.metrics, q), getattr(x.metrics, q)) < 1e-8, q
+    builds = set(os.listdir(cache_dir()))
+    capped = _adaptive("spherical-pendulum", "pid", 6, 0.4, "c", rtol=1e-9, max_steps=20)
+    capped_x = _adaptive("spherical-pendulum", "pid", 6, 0.4, "xla", rtol=1e-9, max_steps=20)
+    assert set(os.listdir(cache_dir())) == builds  # no new library for a new rtol, t1 or cap
+    np.testing.assert_array_equal(np.asarray(capped.status), np.asarray(capped_x.status))
+    np.testing.assert_array_equal(np.asarray(capped.num_steps), 20)
+    assert np.asarray(capped.diverged).all()
+
+
+@needs_cc
+def test_adaptive_c_backend_flags_a_diverging_draw_and_spares_the_others():
+    """A NaN gravity in one draw: that draw stops at once with status 'nonfinite' and is flagged
+    (as in XLA's loop); its vector's other lanes go on to t1 with the numbers of a batch without it."""
+    from smcjax.closedloop.simulate import STATUS_NAMES
+
+    bad = _adaptive("spherical-pendulum", "pid", 4, 0.05, "c", change={"g": (1, np.nan)})
+    good = _adaptive("spherical-pendulum", "pid", 4, 0.05, "c")
+    div = np.asarray(bad.diverged)
+    assert div[1] and not div[[0, 2, 3]].any()
+    assert STATUS_NAMES[int(bad.status[1])] == "nonfinite"
+    for q in ("max_abs_error", "control_cost"):
+        a, b = np.asarray(getattr(bad.metrics, q)), np.asarray(getattr(good.metrics, q))
+        np.testing.assert_array_equal(a[[0, 2, 3]], b[[0, 2, 3]])
+
+
+def test_adaptive_backend_rules():
+    """Sweeps (forward_only) of an explicit pair get backend 'auto', Rosenbrock methods do not
+    (their scalarised attempt builds for minutes); a differentiated run drops 'auto' and refuses
+    'c'; the kernel names the option on bad values."""
+    from smcjax.batch.engine import differentiated, select_engine
+    from smcjax.control.controllers import make_controller
+    from smcjax.systems import get_example
+
+    ex = get_example("spherical-pendulum")
+    ctrl = make_controller("pid", ex.gains["pid"])
+    kw = dict(t1=0.1, rtol=1e-7, atol=1e-10)
+    fwd, why = select_engine({**kw, "adaptive_method": "dopri5"}, ex.problem(), ctrl, forward_only=True)
+    stiff, _ = select_engine({**kw, "adaptive_method": "rodas5p"}, ex.problem(), ctrl, forward_only=True)
+    assert stiff.backend is None
+    if available()[0]:
+        assert fwd.backend == "auto" and "generated C" in why
+    assert "backend" not in fwd.to_dict()
+    assert differentiated(fwd)[0].backend is None
+    import dataclasses
+    with pytest.raises(ConfigError, match="runs forward only"):
+        differentiated(dataclasses.replace(fwd, backend="c"))
+    with pytest.raises(ConfigError, match="backend must be one of"):
+        _adaptive("spherical-pendulum", "pid", 2, 0.01, "fortran")
+    if available()[0]:
+        with pytest.raises(ConfigError, match="gradients='forward'"):
+            _adaptive("spherical-pendulum", "pid", 2, 0.01, "c", gradients="reverse")
+
+
+@needs_cc
+@pytest.mark.slow
+def test_adaptive_c_backend_rosenbrock_takes_the_xla_loops_steps():
+    """Rodas5P (Jacobian, Gauss–Jordan inverse with pivoting, 8 stages; slow: cc builds ~10⁴
+    statements): the same steps and metrics as XLA's loop on the spherical pendulum's paper gains."""
+    c = _adaptive("spherical-pendulum", "diag-smc", 5, 0.2, "c", method="rodas5p")
+    x = _adaptive("spherical-pendulum", "diag-smc", 5, 0.2, "xla", method="rodas5p")
+    for f in ("num_steps", "num_accepted_steps", "status"):
+        np.testing.assert_array_equal(np.asarray(getattr(c, f)), np.asarray(getattr(x, f)), err_msg=f)
+    for q in _NAMES:
+        assert _rel(getattr(c.metrics, q), getattr(x.metrics, q)) < 1e-7, q

@@ -88,7 +88,8 @@ import numpy as np
 
 from smcjax._validation import is_concrete
 from smcjax.batch._lowering import lower_small_linalg
-from smcjax.batch.fixed_step import build_batch
+from smcjax.batch._native import BuildError, Unsupported, available
+from smcjax.batch.fixed_step import SCALARISE_MAX_N, build_batch, native_loop
 from smcjax.batch.linsolve import SOLVERS as LINEAR_SOLVERS
 from smcjax.batch.rosenbrock import ROSENBROCK, RosenbrockTableau, rosenbrock_step
 from smcjax.batch.stepping import (
@@ -537,7 +538,7 @@ def _final_state(problem, lane: _Lane) -> ClosedLoopState:
 
 @eqx.filter_jit
 def _kernel(problems, axes, controller, ctrl_axis, method, ctrl, t1, dt0, max_steps, lower_linalg,
-            linsolve, extrema, stage_loop, reverse_steps, checkpoints, fixed_nominal):
+            linsolve, extrema, stage_loop, reverse_steps, checkpoints, fixed_nominal, backend="xla"):
     tab = _tableau(method)
     t0 = problems.t0
     # the small linear algebra scalar by scalar for the paper's sizes, whole-vector formulas for
@@ -563,7 +564,18 @@ def _kernel(problems, axes, controller, ctrl_axis, method, ctrl, t1, dt0, max_st
     def attempt_all(ls):
         return step(problems, controller, ls)
 
-    if reverse_steps is None:
+    native = None
+    if backend in ("c", "auto") and _native_applies(problems, lower_linalg, reverse_steps):
+        try:
+            native = _native_attempts(problems, axes, controller, ctrl_axis, lanes, tab=tab, ctrl=ctrl,
+                                      t1=t1, dt0=dt0, max_steps=max_steps, rhs=rhs, linsolve=linsolve,
+                                      extrema=extrema)
+        except (BuildError, Unsupported):
+            if backend == "c":
+                raise  # "auto": XLA's loop below
+    if native is not None:
+        lanes = native
+    elif reverse_steps is None:
         lanes = jax.lax.while_loop(unfinished, attempt_all, lanes)
     else:
         # bounded by max_steps with online checkpointing (the loop diffrax's
@@ -582,6 +594,69 @@ def _kernel(problems, axes, controller, ctrl_axis, method, ctrl, t1, dt0, max_st
         metrics=metrics, final_state=final, trajectory=None, num_steps=lanes.num_steps,
         num_accepted_steps=lanes.num_accepted, num_rejected_steps=lanes.num_rejected,
         status=verdict.status, diverged=verdict.diverged, divergence_reason=verdict.reason)
+
+
+#: ``backend`` values of the adaptive kernel: XLA's while loop, or the attempt as generated C
+BACKENDS = ("xla", "c", "auto")
+
+
+def _native_applies(problems, lower_linalg, reverse_steps) -> bool:
+    """The generated-C loop applies: the scalarised attempt (≤ SCALARISE_MAX_N joints), forward
+    runs (no checkpointed reverse loop), a C compiler."""
+    return (bool(lower_linalg) and problems.n <= SCALARISE_MAX_N and reverse_steps is None
+            and available()[0])
+
+
+def _check_backend(backend, problems, lower_linalg, gradients) -> None:
+    """``backend`` is one of :data:`BACKENDS`; ``"c"`` needs a forward run of the scalarised
+    attempt and a C compiler."""
+    if backend not in BACKENDS:
+        raise ConfigError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
+    if backend != "c":
+        return
+    if not lower_linalg or problems.n > SCALARISE_MAX_N or gradients != "forward":
+        raise ConfigError(f"backend='c' runs the scalarised attempt of a forward run only (lower_linalg=True, "
+                          f"at most {SCALARISE_MAX_N} joints, gradients='forward'), got lower_linalg={lower_linalg}, "
+                          f"{problems.n} joints, gradients={gradients!r}")
+    ok, why = available()
+    if not ok:
+        raise ConfigError(f"backend='c': {why}")
+
+
+def _traced_tolerances(ctrl: StepController, rtol, atol) -> StepController:
+    """``ctrl`` with rtol/atol as (traced) values: the generated code takes them as inputs, so
+    another tolerance reuses the build (they come from a validated controller)."""
+    out = object.__new__(StepController)
+    for f in dataclasses.fields(StepController):
+        object.__setattr__(out, f.name, getattr(ctrl, f.name))
+    object.__setattr__(out, "rtol", rtol)
+    object.__setattr__(out, "atol", atol)
+    return out
+
+
+def _native_attempts(problems, axes, controller, ctrl_axis, lanes: _Lane, *, tab, ctrl, t1, dt0,
+                     max_steps, rhs, linsolve, extrema) -> _Lane:
+    """Every draw's attempts until it is done, as one generated C loop
+    (:func:`~smcjax.batch.fixed_step.native_loop`): the same :func:`_attempt` (stages unrolled,
+    the small algebra scalar by scalar), four draws per vector stepping together until all four are
+    done (a finished draw's attempts are masked, as in XLA's loop).  t₁, the tolerances, the step
+    cap and ``dt0`` are inputs of the generated code, not constants.  Forward only."""
+    dtype = lanes.x.dtype
+    shared = [jnp.asarray(t1, dtype), jnp.asarray(clip_floor(t1, dtype)),
+              jnp.asarray(DT_MIN_FRACTION * (t1 - problems.t0), dtype), jnp.asarray(max_steps),
+              jnp.asarray(ctrl.rtol, dtype), jnp.asarray(ctrl.atol, dtype)]
+    if dt0 is not None:
+        shared.append(jnp.asarray(dt0, dtype))
+
+    def step(problem, c, k, lane, t1_, floor_, hmin_, max_steps_, rtol_, atol_, *dt0_):
+        return _attempt(problem, c, lane, tab=tab, ctrl=_traced_tolerances(ctrl, rtol_, atol_), t1=t1_,
+                        floor=floor_, hmin=hmin_, max_steps=max_steps_, rhs=rhs, linsolve=linsolve,
+                        extrema=extrema, stage_loop=False, dt0=dt0_[0] if dt0_ else None)
+
+    # at most max_steps attempts per draw, plus a Rosenbrock draw's first (linearising) iteration
+    k1 = int(np.iinfo(np.int64).max // 2)
+    return native_loop(problems, axes, controller, ctrl_axis, lanes, step, k1, shared=shared,
+                       until=lanes.done)
 
 
 def state_bytes(lanes) -> int:
@@ -632,6 +707,7 @@ def simulate_adaptive_batch(
     gradients: str = "forward",
     checkpoints: int | None = None,
     fixed_nominal: bool = False,
+    backend: str = "xla",
 ) -> SimulationResult:
     """Integrate a batch of closed loops with per-draw adaptive steps (one compiled call).
 
@@ -669,6 +745,13 @@ def simulate_adaptive_batch(
     Rosenbrock Jacobian keeps their columns).  Same numbers and the same gradient; the
     differentiated program then holds no derivative of the nominal FECM side (measured on the
     4-joint arm, benchmarks/fixed_nominal.py).  Wrong if a nominal parameter is differentiated.
+
+    ``backend``: ``"xla"`` (default) runs the loop in XLA; ``"c"`` runs every draw's attempts as
+    one generated C loop (the attempt scalarised and translated to vector C, compiled by the
+    system's C compiler and cached on disk by its jaxpr, called once through
+    ``jax.pure_callback``: forward runs only, no ``jax.jvp``/``grad`` through it, at most
+    :data:`~smcjax.batch.fixed_step.SCALARISE_MAX_N` joints, ``lower_linalg=True``,
+    ``gradients="forward"``); ``"auto"``: C where it applies, else XLA.  Same steps and numbers.
     (Over 80 lines: one validation per keyword.)
     """
     method = _check_method(method)
@@ -693,6 +776,7 @@ def simulate_adaptive_batch(
         raise ConfigError(f"fixed_nominal must be True or False, got {fixed_nominal!r}")
     if linsolve not in LINEAR_SOLVERS:
         raise ConfigError(f"linsolve must be one of {', '.join(LINEAR_SOLVERS)}, got {linsolve!r}")
+    _check_backend(backend, problems, lower_linalg, gradients)
     ctrl_axis = 0 if batch_controller else None
     if method == "auto":
         if not all(is_concrete(x) for x in jax.tree_util.tree_leaves((problems, controller))):
@@ -705,7 +789,7 @@ def simulate_adaptive_batch(
                    None if dt0 is None else jnp.asarray(float(dt0)),
                    jnp.asarray(int(max_steps)), bool(lower_linalg), linsolve, extrema,
                    bool(stage_loop), int(max_steps) if gradients == "reverse" else None,
-                   None if checkpoints is None else int(checkpoints), fixed_nominal)
+                   None if checkpoints is None else int(checkpoints), fixed_nominal, backend)
 
 
 def simulate_adaptive_batch_from_params(
@@ -755,6 +839,7 @@ def choose_method(problem: TrackingProblem, controller: Controller, t1: float,
 
 __all__ = [
     "ADAPTIVE_METHODS",
+    "BACKENDS",
     "CHECKPOINT_BYTES",
     "MAX_CHECKPOINTS",
     "MIN_CHECKPOINTS",

@@ -65,7 +65,7 @@ FORWARD_MODE_MAX_INPUTS = 8
 _COMMON = frozenset({"t1", "dt", "solver", "max_steps"})
 _FIXED_ONLY = frozenset({"unroll", "chunk_size", "checkpoint_every", "lower_linalg", "backend"})
 _ADAPTIVE_ONLY = frozenset({"rtol", "atol", "adaptive_method", "pcoeff", "icoeff", "linsolve", "extrema",
-                            "stage_loop", "gradients", "checkpoints", "lower_linalg", "fixed_nominal"})
+                            "stage_loop", "gradients", "checkpoints", "lower_linalg", "fixed_nominal", "backend"})
 
 
 def _given(kw: Mapping) -> set[str]:
@@ -210,7 +210,10 @@ class Adaptive(Engine):
     ``method``: ``"dopri5"``, ``"tsit5"``, ``"rodas5p"``, ``"rodas4"`` or ``"ros3p"``;
     ``rtol``/``atol``: the error tolerances; ``dt0``: the first step (None: diffrax's estimate);
     ``gradients``: ``"forward"`` (a ``lax.while_loop``, ``jax.jacfwd``) or ``"reverse"`` (the
-    loop bounded by ``max_steps`` with ``checkpoints`` stored states); the other fields as the kernel.
+    loop bounded by ``max_steps`` with ``checkpoints`` stored states); ``backend``: the loop in
+    ``"xla"`` (default), as generated C (``"c"``, forward runs only) or ``"auto"`` (C where it
+    applies and builds: what :func:`select_engine` picks for a never-differentiated run of an
+    explicit pair); the other fields as the kernel.
     """
 
     kind: ClassVar[str] = "adaptive"
@@ -223,6 +226,7 @@ class Adaptive(Engine):
     mode: str = eqx.field(static=True, default="forward")
     checkpoints: int | None = eqx.field(static=True, default=None)
     options: tuple = eqx.field(static=True, default=())  # (name, value) pairs: pcoeff, icoeff, linsolve, ...
+    backend: str | None = eqx.field(static=True, default=None)
 
     def __check_init__(self):
         if self.method not in ADAPTIVE_METHODS or self.method == "auto":
@@ -230,6 +234,8 @@ class Adaptive(Engine):
                               f"{', '.join(m for m in ADAPTIVE_METHODS if m != 'auto')}, got {self.method!r}")
         if self.mode not in ("forward", "reverse"):
             raise ConfigError(f"Adaptive: gradients must be 'forward' or 'reverse', got {self.mode!r}")
+        if self.backend is not None and self.backend not in BACKENDS:
+            raise ConfigError(f"Adaptive: backend must be one of {', '.join(BACKENDS)}, got {self.backend!r}")
 
     @property
     def gradients(self) -> str:
@@ -237,14 +243,17 @@ class Adaptive(Engine):
 
     def run(self, build, params, controller, *, batch_controller=False, draw_index=None) -> SimulationResult:
         kw = _record({"t1": self.t1, "rtol": self.rtol, "atol": self.atol, "dt0": self.dt0,
-                      "max_steps": self.max_steps, "gradients": self.mode, "checkpoints": self.checkpoints})
+                      "max_steps": self.max_steps, "gradients": self.mode, "checkpoints": self.checkpoints,
+                      "backend": self.backend})
         return simulate_adaptive_batch_from_params(build, params, controller, batch_controller=batch_controller,
                                                    method=self.method, **kw, **dict(self.options))
 
     def to_dict(self) -> dict:
         return _record({"engine": self.kind, "method": self.method, "t1": self.t1, "rtol": self.rtol,
                         "atol": self.atol, "dt0": self.dt0, "max_steps": self.max_steps, "gradients": self.mode,
-                        "checkpoints": self.checkpoints, **dict(self.options)})
+                        "checkpoints": self.checkpoints, **dict(self.options),
+                        # the loop's code generator changes round-off only: recorded when forced
+                        "backend": None if self.backend in (None, "auto") else self.backend})
 
 
 class Diffrax(Engine):
@@ -368,7 +377,8 @@ def select_engine(settings, problem: TrackingProblem | None = None, controller: 
       :class:`Sampled`, sub-steps of at most the set-up's ``dt`` (:func:`sampled_sub_step`) with its
       explicit ``solver``; ``method`` must then be ``"auto"`` or ``"sampled"``;
     * ``forward_only`` (a run that is never differentiated, e.g. a sweep): the fixed-step kernel's
-      loop as generated C (``backend="auto"``) on a CPU backend where a C compiler exists, the system has at most
+      loop, or the adaptive kernel's loop for an explicit pair, as generated C (``backend="auto"``)
+      on a CPU backend where a C compiler exists, the system has at most
       :data:`~smcjax.batch.fixed_step.SCALARISE_MAX_N` joints and no backend is given.
     """
     kw = _keywords(settings)
@@ -399,7 +409,7 @@ def select_engine(settings, problem: TrackingProblem | None = None, controller: 
     if method == "adaptive":
         engine, why = _adaptive(kw, problem, controller, why)
     else:
-        bad = sorted(_given(kw) & (_ADAPTIVE_ONLY - _COMMON - {"rtol", "atol", "lower_linalg"}))
+        bad = sorted(_given(kw) & (_ADAPTIVE_ONLY - _COMMON - {"rtol", "atol", "lower_linalg", "backend"}))
         if bad:
             raise ConfigError(f"method {method!r}: {', '.join(bad)} only apply to 'adaptive'")
         if method == "fixed-step":
@@ -409,7 +419,7 @@ def select_engine(settings, problem: TrackingProblem | None = None, controller: 
             if bad:
                 raise ConfigError(f"method 'diffrax': {', '.join(bad)} only apply to 'fixed-step'")
             engine = Diffrax(float(kw.pop("t1", 10.0)), kw)
-    if forward_only and purpose == "simulate" and isinstance(engine, FixedStep):
+    if forward_only and purpose == "simulate" and isinstance(engine, (FixedStep, Adaptive)):
         engine, why = _native_choice(engine, problem, why)
     if purpose == "gradient":
         if gradients == "auto" and isinstance(engine, Adaptive) and given_mode is not None:
@@ -440,12 +450,22 @@ def _sampled(kw: dict, implementation, method: str, purpose: str, gradients: str
     return Sampled(float(kw.get("t1", 10.0)), dt, implementation, solver), why
 
 
-def _native_choice(engine: FixedStep, problem, why: str) -> tuple[FixedStep, str]:
-    """``backend="auto"`` for a forward-only fixed-step run where the generated-C loop applies."""
+def _native_choice(engine, problem, why: str):
+    """``backend="auto"`` for a forward-only fixed-step run, or an adaptive run of an explicit
+    pair, where the generated-C loop applies.  Not for the Rosenbrock methods: their scalarised
+    attempt (Jacobian, factorisation, stages unrolled) is ~10⁵ statements on the triple
+    pendulum — cc builds it in 1.5-3 min and it ran only ~1.8x XLA's loop (front-end bound:
+    ~1 MB of straight-line code per attempt; benchmarks/engine.py, engine smcjax-auto-c)."""
     ok, _ = native_available()
     ok = ok and jax.default_backend() == "cpu"  # on an accelerator XLA's loop stays on the device
-    if (engine.backend is not None or engine.lower_linalg is False or engine.checkpoint_every is not None
-            or not ok or (problem is not None and problem.n > SCALARISE_MAX_N)):
+    if isinstance(engine, Adaptive):
+        opts = dict(engine.options)
+        fits = (engine.method in EXPLICIT and engine.mode == "forward" and opts.get("lower_linalg", True)
+                is not False)
+    else:
+        fits = engine.lower_linalg is not False and engine.checkpoint_every is None
+    if (engine.backend is not None or not fits or not ok
+            or (problem is not None and problem.n > SCALARISE_MAX_N)):
         return engine, why
     return (dataclasses.replace(engine, backend="auto"),
             f"{why}; its loop as generated C (the system's cc; XLA where the translation does not apply)")
@@ -483,7 +503,7 @@ def _adaptive(kw, problem, controller, why) -> tuple[Adaptive, str]:
     mode = kw.pop("gradients", None) or "forward"
     engine = Adaptive(t1=float(kw.pop("t1", 10.0)), rtol=float(kw.pop("rtol")), atol=float(kw.pop("atol")),
                       method=name, dt0=kw.pop("dt", None), max_steps=kw.pop("max_steps", None), mode=mode,
-                      checkpoints=kw.pop("checkpoints", None),
+                      checkpoints=kw.pop("checkpoints", None), backend=kw.pop("backend", None),
                       options=tuple(sorted((k, v) for k, v in kw.items() if v is not None)))
     return engine, why
 
@@ -509,6 +529,10 @@ def differentiated(engine: Engine, *, inputs: int | None = None, gradients: str 
         raise ConfigError(f"gradients must be 'auto', 'forward' or 'reverse', got {gradients!r}")
     _check_checkpoints(checkpoints)
     if isinstance(engine, Adaptive):
+        if engine.backend == "c":
+            raise ConfigError("backend 'c' (the generated-C loop) runs forward only: a differentiated run "
+                              "needs backend 'xla' (or None)")
+        engine = dataclasses.replace(engine, backend=None)  # "auto": XLA's loop, which JAX differentiates
         if gradients == "auto":
             few = inputs is not None and inputs <= FORWARD_MODE_MAX_INPUTS
             mode = "forward" if few else "reverse"

@@ -265,24 +265,29 @@ def _soa_step(problems, axes, controller, ctrl_axis, carry0, step_kw):
 BACKENDS = ("xla", "c", "auto")
 
 
-def _native_loop(problems, axes, controller, ctrl_axis, y0, step_kw):
-    """The scalarised step (:func:`_soa_step`'s per-draw jaxpr evaluated scalar by scalar) as one
-    C function over blocks of lanes (:mod:`smcjax.batch._native`), all steps in one host call:
-    ``(dyn, monitors)`` after the last step, draws on axis 0.  Forward only (no derivative)."""
-    dyn0 = tuple(getattr(y0, f) for f in DYNAMIC_FIELDS)
-    t0 = jnp.asarray(step_kw["t0"], y0.q.dtype)
-    k1_0, _ = eqx.filter_vmap(lane_rhs, in_axes=(axes, ctrl_axis, None, 0))(problems, controller, t0, dyn0)
-    carry0 = (dyn0, y0.monitors, k1_0)
+def native_loop(problems, axes, controller, ctrl_axis, carry0, lane_step, k1: int, *, shared=(),
+                until=None):
+    """The per-draw ``lane_step(problem, controller, k, carry, *shared) -> carry`` for k = 0 …
+    k1 − 1 as one generated C function over blocks of lanes (:mod:`smcjax.batch._native`), all
+    steps in one host call; the step's jaxpr is evaluated scalar by scalar first.  ``carry0``:
+    the draws' carry (a pytree, draws on axis 0); ``shared``: arrays passed to every draw (values
+    that must not be baked into the generated code, e.g. tolerances: the build is cached by the
+    step's jaxpr); ``until``: a boolean leaf of ``carry0`` (the leaf itself) — a group of lanes
+    stops once it is set in all of them.  Returns the carry after the last step (forward only:
+    no derivative).  Raises ``Unsupported``/``BuildError``."""
     leaves, batched, rebuild = _param_leaves(problems, axes, controller, ctrl_axis)
+    shared = [jnp.asarray(x) for x in shared]
     c_leaves, c_def = jax.tree_util.tree_flatten(carry0)
     p_specs = [_per_draw(x, b) for x, b in zip(leaves, batched, strict=True)]
+    p_specs += [jax.ShapeDtypeStruct(x.shape, x.dtype) for x in shared]
     c_specs = [_per_draw(x, True) for x in c_leaves]
+    n_leaves = len(leaves)
 
     def flat_step(k, *flat):
-        problem, ctrl = rebuild(flat[: len(leaves)])
-        carry = jax.tree_util.tree_unflatten(c_def, flat[len(leaves):])
-        return jax.tree_util.tree_leaves(  # no fusion barrier: it only steers XLA
-            _lane_step(problem, ctrl, k, carry, barrier=False, **step_kw))
+        problem, ctrl = rebuild(flat[:n_leaves])
+        extra = flat[n_leaves:len(p_specs)]
+        carry = jax.tree_util.tree_unflatten(c_def, flat[len(p_specs):])
+        return jax.tree_util.tree_leaves(lane_step(problem, ctrl, k, carry, *extra))
 
     k_spec = jax.ShapeDtypeStruct((), jnp.asarray(0).dtype)
     closed = jax.make_jaxpr(flat_step)(k_spec, *p_specs, *c_specs)
@@ -300,10 +305,32 @@ def _native_loop(problems, axes, controller, ctrl_axis, y0, step_kw):
                                                                        strict=True) for _ in range(m)]
     nb = c_leaves[0].shape[0]
     p_rows = [jnp.broadcast_to(s, (nb,)) for x, b in zip(leaves, batched, strict=True) for s in _scalars(x, b)]
+    p_rows += [jnp.broadcast_to(s, (nb,)) for x in shared for s in _scalars(x, False)]
     c_rows = [e for x in c_leaves for e in _scalars(x, True)]
-    key = step_key(closed, len(p_rows), len(c_rows))
-    rows = native_steps(key, lambda: jax.make_jaxpr(lane)(k_spec, *scalar_specs), p_rows, c_rows, 0, step_kw["n"])
-    dyn, mon, _ = _join(list(rows), specs=c_specs, treedef=c_def, nb=nb)
+    row = None
+    if until is not None:
+        at = [i for i, x in enumerate(c_leaves) if x is until]
+        if len(at) != 1 or c_sizes[at[0]] != 1:
+            raise Unsupported("until must be one scalar-per-draw leaf of the carry")
+        row = sum(c_sizes[:at[0]])
+    key = step_key(closed, len(p_rows), len(c_rows), until=row)
+    rows = native_steps(key, lambda: jax.make_jaxpr(lane)(k_spec, *scalar_specs), p_rows, c_rows, 0, k1,
+                        until=row)
+    return _join(list(rows), specs=c_specs, treedef=c_def, nb=nb)
+
+
+def _native_loop(problems, axes, controller, ctrl_axis, y0, step_kw):
+    """The scalarised fixed step as generated C (:func:`native_loop`): ``(dyn, monitors)`` after
+    the last step, draws on axis 0.  Forward only (no derivative)."""
+    dyn0 = tuple(getattr(y0, f) for f in DYNAMIC_FIELDS)
+    t0 = jnp.asarray(step_kw["t0"], y0.q.dtype)
+    k1_0, _ = eqx.filter_vmap(lane_rhs, in_axes=(axes, ctrl_axis, None, 0))(problems, controller, t0, dyn0)
+
+    def step(problem, ctrl, k, carry):  # no fusion barrier: it only steers XLA
+        return _lane_step(problem, ctrl, k, carry, barrier=False, **step_kw)
+
+    dyn, mon, _ = native_loop(problems, axes, controller, ctrl_axis, (dyn0, y0.monitors, k1_0), step,
+                              step_kw["n"])
     return dyn, mon
 
 

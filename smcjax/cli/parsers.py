@@ -177,8 +177,9 @@ def add_sweep(subparsers) -> None:
     p.add_argument("--max-steps", type=int, default=None, help="solver step cap per draw")
     p.add_argument("--method", default=None, help="simulate_batch method (when available)")
     p.add_argument("--backend", default=None, choices=("xla", "c"),
-                   help="the fixed-step kernel's loop: 'c' generated C compiled by the system's cc, 'xla' "
-                        "XLA's (default: C where it applies, i.e. a C compiler and at most 3 joints)")
+                   help="the fixed-step or adaptive kernel's loop: 'c' generated C compiled by the system's cc, "
+                        "'xla' XLA's (default: C where it applies, i.e. a C compiler, at most 3 joints, and a "
+                        "fixed step or an explicit adaptive pair; Rosenbrock methods keep XLA's unless 'c')")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--cpu-devices", default="auto", metavar="N",
                    help="on a CPU-only machine, split the host into N JAX devices so the draws are "

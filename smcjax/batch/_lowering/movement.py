@@ -21,6 +21,9 @@ MOVEMENT = frozenset({
 })
 #: data movement over several operands (all of them selected from)
 MULTI_MOVEMENT = frozenset({"concatenate", "stack"})
+#: writes into an array at known positions: the operand's position of each index operand
+#: (``x.at[k].set(v)``: a scatter; ``lax.dynamic_update_slice``)
+UPDATES = {"scatter": (1,), "dynamic_update_slice": None}
 
 
 def concrete_array(o: np.ndarray, dtype) -> jax.Array:
@@ -67,4 +70,32 @@ def join_elements(eqn, ops: list[np.ndarray]) -> list[np.ndarray]:
                    for i, o in enumerate(ops)]
         outs = bind_primitive(eqn, *numbers)
     src = np.concatenate([o.reshape(-1) for o in ops])
+    return [_pick(src, o) for o in outs]
+
+
+def update_indices(eqn) -> list[int]:
+    """The operand positions of an :data:`UPDATES` equation's indices."""
+    if eqn.primitive.name == "scatter":
+        return [1]
+    return list(range(2, len(eqn.invars)))  # dynamic_update_slice(operand, update, *starts)
+
+
+def update_elements(eqn, ops: list[np.ndarray]) -> list[np.ndarray]:
+    """An :data:`UPDATES` equation whose indices are known, on object arrays: each output scalar
+    is the operand's or the update's (a replacing scatter's duplicate indices: the one XLA
+    picks for the numbered operands, as for any value)."""
+    name, at = eqn.primitive.name, update_indices(eqn)
+    data = [i for i in range(len(ops)) if i not in at]  # operand, updates
+    offsets = np.cumsum([0] + [ops[i].size for i in data])
+    with jax.ensure_compile_time_eval():
+        args = list(ops)
+        for j, i in enumerate(data):
+            args[i] = jnp.arange(offsets[j], offsets[j + 1], dtype=jnp.int32).reshape(ops[i].shape)
+        for i in at:
+            args[i] = concrete_array(ops[i], eqn.invars[i].aval.dtype)
+        if name == "scatter":
+            outs = bind_primitive(eqn, *args)
+        else:
+            outs = [jax.lax.dynamic_update_slice(args[0], args[1], args[2:])]
+    src = np.concatenate([ops[i].reshape(-1) for i in data])
     return [_pick(src, o) for o in outs]

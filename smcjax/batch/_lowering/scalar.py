@@ -23,9 +23,12 @@ from smcjax.batch._lowering.linalg import RULES, linalg_rule
 from smcjax.batch._lowering.movement import (
     MOVEMENT,
     MULTI_MOVEMENT,
+    UPDATES,
     concrete_array,
     join_elements,
     select_elements,
+    update_elements,
+    update_indices,
 )
 from smcjax.batch._lowering.trace import (
     bind_primitive,
@@ -46,6 +49,7 @@ ELEMENTWISE = frozenset({
     "erf", "erfc", "erf_inv", "square", "floor", "ceil", "round", "is_finite", "nextafter",
     "eq", "ne", "lt", "le", "gt", "ge", "and", "or", "not", "xor", "select_n", "clamp",
     "convert_element_type", "copy", "copy_p", "real", "imag",
+    "add_any",  # forward mode's tangent accumulation (jacfwd of a per-draw function)
 })
 #: reductions over ``axes``, as chains of this binary op
 REDUCTIONS = {
@@ -152,6 +156,8 @@ def _fold(name, args, dtype):
     structural zeros of small matrices (M = m I, ...) from the per-draw arithmetic.  A diverging
     draw still shows non-finite values in the entries that do depend on x.
     """
+    if name == "add_any":
+        name = "add"
     if name in ("mul", "div", "add", "sub"):
         a, b = args
     if name == "mul":
@@ -204,6 +210,26 @@ def _reduce(eqn, ops):
     return [r]
 
 
+def _arg_extremum(eqn, ops):
+    """``argmax``/``argmin`` along one axis as a chain of compares and selects: the first index
+    of the extremum, a NaN counting as the extremum (its first occurrence), as XLA's."""
+    (axis,), o = eqn.params["axes"], ops[0]
+    idx_dt = eqn.params["index_dtype"]
+    better_than = jax.lax.gt if eqn.primitive.name == "argmax" else jax.lax.lt
+    moved = np.moveaxis(o, axis, -1)
+    out = np.empty(moved.shape[:-1], object)
+    for pos in np.ndindex(out.shape):
+        best, arg = moved[pos + (0,)], np.zeros((), idx_dt)[()]
+        for j in range(1, moved.shape[-1]):
+            x = moved[pos + (j,)]
+            take = jax.lax.bitwise_or(better_than(x, best),
+                                      jax.lax.bitwise_and(jax.lax.ne(x, x), jax.lax.eq(best, best)))
+            best = jax.lax.select(take, x, best)
+            arg = jax.lax.select(take, np.asarray(j, idx_dt)[()], arg)
+        out[pos] = arg
+    return [out]
+
+
 def _fold_concrete(eqn, ops):
     with jax.ensure_compile_time_eval():
         vals = [concrete_array(o, v.aval.dtype) for o, v in zip(ops, eqn.invars, strict=True)]
@@ -243,8 +269,12 @@ def _evaluate_equation(eqn, ops: list[np.ndarray]) -> list[np.ndarray]:
         return select_elements(eqn, ops)
     if name in MULTI_MOVEMENT:
         return join_elements(eqn, ops)
+    if name in UPDATES and _known([ops[i] for i in update_indices(eqn)]):
+        return update_elements(eqn, ops)
     if name in REDUCTIONS:
         return _reduce(eqn, ops)
+    if name in ("argmax", "argmin") and len(eqn.params["axes"]) == 1:
+        return _arg_extremum(eqn, ops)
     rule = linalg_rule(eqn)
     if rule is not None:
         return _linalg(eqn, rule, ops)

@@ -17,6 +17,7 @@ import numpy as np
 
 from smcjax.batch._native.build import BuildError as BuildError
 from smcjax.batch._native.build import compiler, load, run_steps
+from smcjax.batch._native import codegen, vector
 from smcjax.batch._native.codegen import Unsupported as Unsupported
 from smcjax.batch._native.codegen import c_source
 from smcjax.batch._native.vector import vector_source
@@ -29,28 +30,43 @@ def available() -> tuple[bool, str]:
     return True, ""
 
 
-def step_key(closed, n_params: int, n_carry: int) -> str:
-    """A key of the step a ``closed`` per-draw jaxpr generates (its text and constants)."""
+def _generator_digest() -> str:
+    """A digest of the code generators' own source (a changed generator never reuses a build)."""
+    h = hashlib.sha256()
+    for mod in (codegen, vector):
+        with open(mod.__file__, "rb") as f:
+            h.update(f.read())
+    return h.hexdigest()
+
+
+#: part of every cache key
+GENERATOR = _generator_digest()
+
+
+def step_key(closed, n_params: int, n_carry: int, until: int | None = None) -> str:
+    """A key of the step a ``closed`` per-draw jaxpr generates (its text and constants, the
+    signature, ``until``, :data:`GENERATOR`)."""
     h = hashlib.sha256(str(closed.jaxpr).encode())
     for cst in closed.consts:
         a = np.asarray(cst)
         h.update(repr((a.dtype.str, a.shape)).encode() + a.tobytes())
-    h.update(repr((n_params, n_carry, __file__)).encode())
+    h.update(repr((n_params, n_carry, until, GENERATOR, __file__)).encode())
     return h.hexdigest()
 
 
-def native_steps(key: str, make_step, p_rows, c_rows, k0: int, k1: int) -> list:
+def native_steps(key: str, make_step, p_rows, c_rows, k0: int, k1: int, until: int | None = None) -> list:
     """Steps k0 … k1 − 1 of the scalar step jaxpr ``make_step()`` (inputs k, the parameters, the
     carry; outputs the new carry; called only when no library is cached for ``key``) over the
     lanes of the (N,) vectors ``p_rows`` and ``c_rows``; returns the carry rows in their dtypes.
-    Raises :class:`Unsupported` or :class:`BuildError`."""
+    ``until``: the row of a boolean carry scalar that ends a group of lanes' steps once set in all
+    of them.  Raises :class:`Unsupported` or :class:`BuildError`."""
     def sources():  # the vector code with libmvec; else the scalar code with libm only
         step = make_step()
         try:
-            first = vector_source(step, len(p_rows), len(c_rows))
+            first = vector_source(step, len(p_rows), len(c_rows), until=until)
         except Unsupported:  # e.g. float32: the scalar translation
-            first = c_source(step, len(p_rows), len(c_rows))
-        return first, c_source(step, len(p_rows), len(c_rows), simd_math=False)
+            first = c_source(step, len(p_rows), len(c_rows), until=until)
+        return first, c_source(step, len(p_rows), len(c_rows), simd_math=False, until=until)
 
     fn = load(key, sources)
     dtypes = [r.dtype for r in c_rows]

@@ -4,7 +4,7 @@
 (no ``-ffast-math``: IEEE results, NaN and infinities kept; ``-ffp-contract=off``: no fused
 multiply-adds XLA would not make), cached under a key of what the source is generated from (the
 per-draw step's jaxpr), so a later process skips the scalarisation, the code generation and the
-compiler (linked to
+compiler (the source is kept beside the library as ``step-<key>.c``; linked to
 glibc's vector math library ``libmvec`` where the source declares it; without it if that link
 fails), under ``$SMCJAX_NATIVE_DIR`` (default: the user cache folder,
 ``$XDG_CACHE_HOME/smcjax/native`` or ``~/.cache/smcjax/native``), and returns the ``ctypes``
@@ -98,6 +98,7 @@ def load(key: str, sources: Callable[[], tuple[str, str]]):
                     proc = _compile(cc, src, part, ())
                 if proc.returncode != 0:
                     raise BuildError(f"{cc} failed on the generated step:\n{proc.stderr[-2000:]}")
+                os.replace(src, lib[:-3] + ".c")  # kept beside the library, for reading
                 os.replace(part, lib)
         fn = _entry(lib)
     fn.restype = None

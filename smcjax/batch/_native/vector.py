@@ -13,6 +13,8 @@ truncating toward zero; integer widths are widened to 64 bits (an int32 overflow
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 
 from smcjax.batch._native.codegen import (
@@ -222,13 +224,107 @@ def _to_vd(x: str, dtype) -> str:
     return f"__builtin_convertvector({x}, vd)"
 
 
-def vector_source(closed, n_params: int, n_carry: int, *, mvec: bool = True) -> str:
+#: statements per generated function: a longer body is cut into functions of about this many
+#: statements, the values that cross a cut passed through a frame array — gcc's register
+#: allocation and value numbering grow faster than linearly with a function's length (the
+#: triple pendulum's Rodas5P attempt, 34k statements in one function: 137 s at -O3, 59 % in
+#: tree FRE, 30 % in register allocation)
+CHUNK_STATEMENTS = 1500
+
+_DEF = re.compile(r"const (vd|vl) (v\d+) = (.*);$")
+_NAME = re.compile(r"\b(?:v\d+|[ps]\d+|kv)\b")
+
+
+def _chunks(lines: list[str], outs: list[str], size: int) -> tuple[list[str], str]:
+    """The statements ``lines`` (and the output expressions ``outs``) as functions of at most
+    ``size`` statements: (function definitions, the calls).  A value used after the function that
+    defines it goes through a frame slot (``FD``/``FL`` for vd/vl); the inputs are the arrays
+    ``PV``/``SV`` (parameters, carry) and ``kv``; the outputs are written to ``OUT``."""
+    defs = []
+    for ln in lines:
+        m = _DEF.match(ln)
+        if m is None:
+            raise Unsupported(f"an unexpected generated statement {ln[:60]!r}")
+        defs.append((m.group(1), m.group(2), m.group(3)))
+    parts = [defs[i:i + size] for i in range(0, len(defs), size)] or [[]]
+    owner, types = {}, {}
+    for c, part in enumerate(parts):
+        for t, name, _ in part:
+            owner[name], types[name] = c, t
+    uses = [set() for _ in parts]
+    for c, part in enumerate(parts):
+        for _, _, expr in part:
+            uses[c].update(_NAME.findall(expr))
+    out_uses = set()
+    for o in outs:
+        out_uses.update(_NAME.findall(o))
+    last = len(parts) - 1
+    uses[last] |= out_uses
+    last_use = {}
+    for c in range(len(parts)):
+        for n in uses[c]:
+            if n in owner and owner[n] < c:
+                last_use[n] = c
+    # frame slots by lifetime (chunk of definition .. chunk of last use): a chunk loads its inputs
+    # first and stores its outputs last, so a slot read for the last time in chunk c takes a
+    # value defined in c — the frame holds the values live across a cut, not all that ever cross
+    slot, count, free = {}, {"vd": 0, "vl": 0}, {"vd": [], "vl": []}
+    expiring: dict[int, list[str]] = {}
+    for n, c in last_use.items():
+        expiring.setdefault(c, []).append(n)
+    for c, part in enumerate(parts):
+        for n in expiring.get(c, ()):
+            free[types[n]].append(slot[n])
+        for t, name, _ in part:
+            if name in last_use:
+                if free[t]:
+                    slot[name] = free[t].pop()
+                else:
+                    slot[name] = count[t]
+                    count[t] += 1
+    funcs, calls = [], []
+    for c, part in enumerate(parts):
+        body = []
+        for n in sorted(uses[c], key=lambda n: (n[0], int(n[1:]) if n[1:].isdigit() else -1)):
+            if n in owner and owner[n] < c:
+                body.append(f"const {types[n]} {n} = {'FD' if types[n] == 'vd' else 'FL'}[{slot[n]}];")
+            elif n[0] in "ps" and n not in owner:
+                body.append(f"const vd {n} = {'PV' if n[0] == 'p' else 'SV'}[{n[1:]}];")
+        body += [f"const {t} {name} = {expr};" for t, name, expr in part]
+        body += [f"{'FD' if types[n] == 'vd' else 'FL'}[{slot[n]}] = {n};"
+                 for _, n, _ in part if n in slot]
+        if c == last:
+            body += [f"OUT[{i}] = {o};" for i, o in enumerate(outs)]
+        funcs.append(f"static __attribute__((noinline)) void part{c}(const vd *restrict PV, const vd *restrict SV, "
+                     f"vl kv, vd *restrict FD, vl *restrict FL, vd *restrict OUT) {{\n    (void)kv; (void)PV; (void)SV; "
+                     f"(void)FD; (void)FL; (void)OUT;\n    " + "\n    ".join(body) + "\n}")
+        calls.append(f"part{c}(PV, SV, kv, FD, FL, OUT);")
+    frame = f"vd FD[{max(count['vd'], 1)}]; vl FL[{max(count['vl'], 1)}];"
+    return funcs, frame + "\n" + "\n".join(calls)
+
+
+def _until_test(until: int | None, carry: str) -> str:
+    """``break`` when every lane's carry scalar ``until`` (a boolean row: 0 or 1) is set."""
+    if until is None:
+        return ""
+    lanes = " && ".join(f"({carry}[{until}][{j}] != 0.0)" for j in range(WIDTH))
+    return f"if ({lanes}) break;"
+
+
+def vector_source(closed, n_params: int, n_carry: int, *, mvec: bool = True, until: int | None = None,
+                  chunk: int = CHUNK_STATEMENTS) -> str:
     """C source of ``smcjax_run`` (see :func:`~smcjax.batch._native.codegen.c_source`) with the
     step as vector code, :data:`WIDTH` lanes at a time (``lanes`` a multiple of it).  ``mvec``:
-    libmvec's vector math under AVX2 (link ``-lmvec``).  Raises :class:`Unsupported`."""
+    libmvec's vector math under AVX2 (link ``-lmvec``).  ``until``: the index of a boolean carry
+    scalar; a group of lanes stops stepping once it is set in all of them (the adaptive kernel's
+    ``done``), at the latest after k1 − k0 steps.  ``chunk``: statements per generated function
+    (:data:`CHUNK_STATEMENTS`).  Raises :class:`Unsupported`."""
     jaxpr = closed.jaxpr
     if len(jaxpr.invars) != 1 + n_params + n_carry or len(jaxpr.outvars) != n_carry:
         raise Unsupported(f"step signature: {len(jaxpr.invars)} inputs, {len(jaxpr.outvars)} outputs")
+    if until is not None and not (0 <= until < n_carry
+                                  and np.dtype(jaxpr.invars[1 + n_params + until].aval.dtype) == np.bool_):
+        raise Unsupported(f"until={until} is not a boolean carry scalar")
     em = _VectorEmitter()
     k_dt = jaxpr.invars[0].aval.dtype
     if np.dtype(k_dt).kind not in "iu":
@@ -238,29 +334,30 @@ def vector_source(closed, n_params: int, n_carry: int, *, mvec: bool = True) -> 
     args += [_from_vd(f"s{i}", v.aval.dtype) for i, v in enumerate(c_vars)]
     outs = [o[()] for o in em.jaxpr(jaxpr, closed.consts, [_scalar(a) for a in args])]
     outs = [_to_vd(em.lit(o, v.aval.dtype), v.aval.dtype) for o, v in zip(outs, jaxpr.outvars, strict=True)]
-    ind = " " * 12
-    loads = "\n".join(f"        const vd p{i} = LD(P + {i} * lanes + b);" for i in range(n_params))
-    loads += "\n" + "\n".join(f"        vd s{i} = LD(S + {i} * lanes + b);" for i in range(n_carry))
-    body = "\n".join(ind + ln for ln in em.lines)
-    temps = "\n".join(f"{ind}const vd t{i} = {o};" for i, o in enumerate(outs))
-    assign = "\n".join(f"{ind}s{i} = t{i};" for i in range(n_carry))
-    stores = "\n".join(f"        ST(S + {i} * lanes + b, s{i});" for i in range(n_carry))
-    return f"""/* generated by smcjax.batch._native.vector: one fixed step, {WIDTH} lanes per vector */
+    np_, ns = max(n_params, 1), max(n_carry, 1)
+    funcs, calls = _chunks(em.lines, outs, chunk)
+    calls = "\n".join(" " * 12 + ln for ln in calls.split("\n"))
+    stop = _until_test(until, "SV")
+    return f"""/* generated by smcjax.batch._native.vector: one step, {WIDTH} lanes per vector, {len(funcs)} parts */
 {_prelude(mvec)}
+
+{chr(10).join(funcs)}
 
 void smcjax_run(int64_t lanes, int64_t b0, int64_t b1, int64_t k0, int64_t k1, const double *P, double *S) {{
     for (int64_t b = b0; b < b1; b += {WIDTH}) {{
-{loads}
+        vd PV[{np_}], SV[{ns}], OUT[{ns}];
+        for (int i = 0; i < {n_params}; i++) PV[i] = LD(P + i * lanes + b);
+        for (int i = 0; i < {n_carry}; i++) SV[i] = LD(S + i * lanes + b);
         for (int64_t k = k0; k < k1; k++) {{
+            {stop}
             const vl kv = VL(k);
-{body}
-{temps}
-{assign}
+{calls}
+            memcpy(SV, OUT, sizeof SV);
         }}
-{stores}
+        for (int i = 0; i < {n_carry}; i++) ST(S + i * lanes + b, SV[i]);
     }}
 }}
 """
 
 
-__all__ = ["WIDTH", "vector_source"]
+__all__ = ["CHUNK_STATEMENTS", "WIDTH", "vector_source"]

@@ -18,7 +18,7 @@ from collections.abc import Mapping
 
 import numpy as np
 
-from smcjax.batch.engine import BACKENDS, Engine, FixedStep, select_engine
+from smcjax.batch.engine import BACKENDS, Adaptive, Engine, FixedStep, select_engine
 from smcjax.closedloop.implementation import DRAWN_PARAMETERS, Implementation
 from smcjax.closedloop.metrics import METRIC_INFO
 from smcjax.closedloop.settings import SolverSettings
@@ -307,11 +307,12 @@ def _implementation_of(engine: Mapping | None) -> Implementation | str:
 
 
 def _forced_backend(engine, why: str, backend: str):
-    """``engine`` with the fixed-step loop's ``backend`` (``"xla"``/``"c"``) as given."""
+    """``engine`` with the kernel loop's ``backend`` (``"xla"``/``"c"``) as given."""
     if backend not in BACKENDS[:2]:
         raise ConfigError(f"backend (--backend) must be one of {', '.join(BACKENDS[:2])}, got {backend!r}")
-    if not isinstance(engine, FixedStep):
-        raise ConfigError(f"backend (--backend) applies to the fixed-step kernel, not the {engine.kind!r} engine")
+    if not isinstance(engine, (FixedStep, Adaptive)):
+        raise ConfigError(f"backend (--backend) applies to the fixed-step and adaptive kernels, not the "
+                          f"{engine.kind!r} engine")
     return dataclasses.replace(engine, backend=backend), f"{why}; loop backend {backend!r} (given)"
 
 

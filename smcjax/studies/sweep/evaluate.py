@@ -45,7 +45,7 @@ import numpy as np
 from jax.sharding import Mesh, NamedSharding, PartitionSpec
 
 from smcjax.batch import example_builder, simulate_batch
-from smcjax.batch.engine import Diffrax, Engine, FixedStep, Sampled, engine_key, select_engine
+from smcjax.batch.engine import Adaptive, Diffrax, Engine, FixedStep, Sampled, engine_key, select_engine
 from smcjax.closedloop.implementation import split_drawn
 from smcjax.closedloop.metrics import METRIC_INFO
 from smcjax.errors import ConfigError
@@ -175,7 +175,7 @@ class ChunkEvaluator:
             engine, why = select_engine(sim, example.problem(), controller,
                                         method="auto" if method is None else method, forward_only=True)
         self.devices = jax.local_devices()
-        if isinstance(engine, FixedStep) and engine.backend in ("auto", "c") and save_ts is None:
+        if isinstance(engine, (FixedStep, Adaptive)) and engine.backend in ("auto", "c") and save_ts is None:
             # the generated-C loop runs in a host callback that splits the draws over the cores itself;
             # JAX places every host device's callback arguments on the first CPU device, and with
             # several devices two callbacks deadlocked (W1, 1024 draws, 2 devices): one device

@@ -120,8 +120,9 @@ def run_sweep(
       keyed by the draw's index (chunking never changes it); ``saturation_fraction_any`` per draw.
     * ``client``: a ``distributed.Client``; every chunk is a Dask task, tried ``retries`` more
       times after an error (:mod:`~smcjax.studies.sweep.distributed`).
-    * ``backend``: the fixed-step kernel's loop, ``"xla"`` or ``"c"`` (generated C); default: C
-      where it applies (:func:`~smcjax.batch.select_engine` with ``forward_only``), else XLA.
+    * ``backend``: the fixed-step or adaptive kernel's loop, ``"xla"`` or ``"c"`` (generated C);
+      default: C where it applies (:func:`~smcjax.batch.select_engine` with ``forward_only``: the
+      fixed step and the adaptive explicit pairs), else XLA.
     """
     setup = make_setup(example, controller, gains, draws=draws, spread=spread, dist=dist, seed=seed,
                        fixed=fixed, params=params, chunk=chunk, settings=settings, method=method,
