@@ -15,9 +15,9 @@ import hashlib
 import jax.numpy as jnp
 import numpy as np
 
+from smcjax.batch._native import codegen, vector
 from smcjax.batch._native.build import BuildError as BuildError
 from smcjax.batch._native.build import compiler, load, run_steps
-from smcjax.batch._native import codegen, vector
 from smcjax.batch._native.codegen import Unsupported as Unsupported
 from smcjax.batch._native.codegen import c_source
 from smcjax.batch._native.vector import vector_source

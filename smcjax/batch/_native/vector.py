@@ -295,9 +295,10 @@ def _chunks(lines: list[str], outs: list[str], size: int) -> tuple[list[str], st
                  for _, n, _ in part if n in slot]
         if c == last:
             body += [f"OUT[{i}] = {o};" for i, o in enumerate(outs)]
-        funcs.append(f"static __attribute__((noinline)) void part{c}(const vd *restrict PV, const vd *restrict SV, "
-                     f"vl kv, vd *restrict FD, vl *restrict FL, vd *restrict OUT) {{\n    (void)kv; (void)PV; (void)SV; "
-                     f"(void)FD; (void)FL; (void)OUT;\n    " + "\n    ".join(body) + "\n}")
+        head = (f"static __attribute__((noinline)) void part{c}(const vd *restrict PV, const vd *restrict SV, "
+                "vl kv, vd *restrict FD, vl *restrict FL, vd *restrict OUT) {")
+        unused = "(void)kv; (void)PV; (void)SV; (void)FD; (void)FL; (void)OUT;"
+        funcs.append(head + "\n    " + unused + "\n    " + "\n    ".join(body) + "\n}")
         calls.append(f"part{c}(PV, SV, kv, FD, FL, OUT);")
     frame = f"vd FD[{max(count['vd'], 1)}]; vl FL[{max(count['vl'], 1)}];"
     return funcs, frame + "\n" + "\n".join(calls)
