@@ -25,6 +25,8 @@ defines them (else rtol = 1e-6, atol = 1e-9).  Engines:
                        (Rodas5P for the paper's SMC loops; the choice and its reason are recorded);
 * ``smcjax-dp5``       ``simulate_batch(method="adaptive", adaptive_method="dopri5")``: the
                        explicit pair with per-draw steps (the C peer's stepping);
+* ``smcjax-auto-c``, ``smcjax-dp5-c``: the same with ``backend="c"``: every draw's attempts as
+                       one generated C loop (a sweep's default for the explicit pairs);
 * ``diffrax``          ``simulate_batch(method="diffrax")``: ``jax.vmap`` of ``smcjax.simulate``
                        (``ConstantStepSize`` or ``PIDController``);
 * ``numba``            ``benchmarks/numba_peer.py`` (W1-fixed only; one core, serial loop);
@@ -111,13 +113,15 @@ ROWS = {
                      adaptive=False, fine_dt=5e-7),
 }
 DEFAULT_ROWS = ("W1-fixed", "W1-adaptive", "W2", "W3")
-ENGINES = ("smcjax-fixed", "smcjax-fixed-c", "smcjax-auto", "smcjax-dp5", "diffrax", "numba", "cpeer", "crodas5p",
+ENGINES = ("smcjax-fixed", "smcjax-fixed-c", "smcjax-auto", "smcjax-auto-c", "smcjax-dp5", "smcjax-dp5-c", "diffrax",
+           "numba", "cpeer", "crodas5p",
            "cvode")
 #: the C program's engines -> its integrator (c_peer.METHODS; fixed rows: the DP5 grid)
 C_ENGINES = {"cpeer": "dopri5", "crodas5p": "rodas5p", "cvode": "cvode-bdf"}
 C_LABELS = {"cpeer": "C DP5", "crodas5p": "C Rodas5P", "cvode": "CVODE BDF"}
-JAX_ENGINES = ("smcjax-fixed", "smcjax-fixed-c", "smcjax-auto", "smcjax-dp5", "diffrax")
-ADAPTIVE_ENGINES = ("smcjax-auto", "smcjax-dp5")
+JAX_ENGINES = ("smcjax-fixed", "smcjax-fixed-c", "smcjax-auto", "smcjax-auto-c", "smcjax-dp5", "smcjax-dp5-c",
+               "diffrax")
+ADAPTIVE_ENGINES = ("smcjax-auto", "smcjax-auto-c", "smcjax-dp5", "smcjax-dp5-c")
 #: draws the C peer times per row by default (its cost per draw does not depend on N)
 CPEER_DRAWS = {"W2": 64, "W3": 16}
 #: the eight per-run metrics compared against the C peer with the same stepping
@@ -277,12 +281,12 @@ def jax_worker(spec_path: str, out_path: str) -> int:
     if engine in ("smcjax-fixed", "smcjax-fixed-c"):
         kw = dict(method="fixed-step", t1=t1, dt=dt, backend="c" if engine == "smcjax-fixed-c" else "xla")
     elif engine in ADAPTIVE_ENGINES:
-        if engine == "smcjax-auto":
+        if engine in ("smcjax-auto", "smcjax-auto-c"):
             first = build({k: jax.numpy.asarray(v[0]) for k, v in p.items()})
             choice = choose_method(first, ctrl, t1, spec["rtol"], spec["atol"])
         name = choice[0] if choice else "dopri5"
         kw = dict(method="adaptive", adaptive_method=name, t1=t1, rtol=spec["rtol"], atol=spec["atol"],
-                  **spec.get("extra", {}))
+                  backend="c" if engine.endswith("-c") else "xla", **spec.get("extra", {}))
     elif row["adaptive"]:
         kw = dict(method="diffrax", t1=t1, dt=None, rtol=spec["rtol"], atol=spec["atol"])
     else:
@@ -489,8 +493,9 @@ def whole_process(row_name: str, n: int, gains: dict, t1: float, rtol, atol, tim
            "--t1", f"{t1:g}", "--no-progress", "--controller", row["controller"]]
     cmd += [x for k, v in gains.items() if k in defaults for x in ("--gain", f"{k}={v!r}")]
     cmd += ["--rtol", f"{rtol!r}", "--atol", f"{atol!r}"] if row["adaptive"] else ["--dt", f"{row['dt']!r}"]
-    env = dict(os.environ, SMCJAX_CACHE_DIR="off")
     with tempfile.TemporaryDirectory(prefix="engine-sweep-") as d:
+        # a new user's first sweep: no program cache, no generated-C build in the cache
+        env = dict(os.environ, SMCJAX_CACHE_DIR="off", SMCJAX_NATIVE_DIR=os.path.join(d, "native"))
         cmd += ["--out", os.path.join(d, "out")]
         before = resource.getrusage(resource.RUSAGE_CHILDREN)
         t = time.perf_counter()
@@ -637,8 +642,8 @@ def measure_cell(a, row_name, n, gains, p, rtol, atol, adaptive_ok, adaptive_why
     recs = []
     for engine in a.engines:
         applies = {"smcjax-fixed": not row["adaptive"], "smcjax-fixed-c": not row["adaptive"],
-                   "smcjax-auto": row["adaptive"],
-                   "smcjax-dp5": row["adaptive"], "diffrax": True, "numba": row_name == "W1-fixed",
+                   "smcjax-auto": row["adaptive"], "smcjax-auto-c": row["adaptive"],
+                   "smcjax-dp5": row["adaptive"], "smcjax-dp5-c": row["adaptive"], "diffrax": True, "numba": row_name == "W1-fixed",
                    "cpeer": True, "crodas5p": row["adaptive"], "cvode": row["adaptive"]}[engine]
         if not applies or n > a.max_n.get(engine, n):
             continue
@@ -676,7 +681,7 @@ def measure_cell(a, row_name, n, gains, p, rtol, atol, adaptive_ok, adaptive_why
             spec = dict(engine=engine, row=row_name, n=n, t1=a.t1, rtol=rtol, atol=atol,
                         repeats=a.repeats, gains=gains, extra=a.adaptive_kw,
                         # the generated-C loop splits the draws over the cores itself (one host device)
-                        devices=1 if engine == "smcjax-fixed-c" else a.devices)
+                        devices=1 if engine.endswith("-c") else a.devices)
             res = run_jax_worker(spec, a.timeout)
         if "error" in res:
             recs.append({**rec, "error": res["error"]})
@@ -715,6 +720,11 @@ def main(argv=None) -> int:
     load0, t_start = os.getloadavg(), time.perf_counter()
     notes = [f"adaptive rows: rtol={rtol:g}, atol={atol:g} ({tol_source if a.rtol is None else 'user'}); "
              "smcjax-auto: choose_method's pick (in brackets), smcjax-dp5 and cpeer: explicit DP5(4)"]
+    if "SMCJAX_NATIVE_DIR" not in os.environ:  # the workers share one empty build cache: a -c engine's
+        # first cell's compile includes the cc build, later cells of the same step reuse it
+        os.environ["SMCJAX_NATIVE_DIR"] = tempfile.mkdtemp(prefix="engine-native-")
+        notes.append("generated-C engines (-c): one empty build cache for the run; the first cell of each "
+                     "step's compile includes its cc build, later cells (other N, rtol) reuse it")
     build = None
     if c_peer.available():
         with tempfile.TemporaryDirectory() as d:
