@@ -89,7 +89,8 @@ import numpy as np
 from smcjax._validation import is_concrete
 from smcjax.batch._lowering import lower_small_linalg
 from smcjax.batch._native import BuildError, Unsupported, available
-from smcjax.batch.fixed_step import SCALARISE_MAX_N, build_batch, native_loop
+from smcjax.batch.fixed_step import BACKENDS as BACKENDS  # the adaptive kernel's too
+from smcjax.batch.fixed_step import SCALARISE_MAX_N, build_batch, check_backend, native_loop
 from smcjax.batch.linsolve import SOLVERS as LINEAR_SOLVERS
 from smcjax.batch.rosenbrock import ROSENBROCK, RosenbrockTableau, rosenbrock_step
 from smcjax.batch.stepping import (
@@ -596,10 +597,6 @@ def _kernel(problems, axes, controller, ctrl_axis, method, ctrl, t1, dt0, max_st
         status=verdict.status, diverged=verdict.diverged, divergence_reason=verdict.reason)
 
 
-#: ``backend`` values of the adaptive kernel: XLA's while loop, or the attempt as generated C
-BACKENDS = ("xla", "c", "auto")
-
-
 def _native_applies(problems, lower_linalg, reverse_steps) -> bool:
     """The generated-C loop applies: the scalarised attempt (≤ SCALARISE_MAX_N joints), forward
     runs (no checkpointed reverse loop), a C compiler."""
@@ -608,19 +605,10 @@ def _native_applies(problems, lower_linalg, reverse_steps) -> bool:
 
 
 def _check_backend(backend, problems, lower_linalg, gradients) -> None:
-    """``backend`` is one of :data:`BACKENDS`; ``"c"`` needs a forward run of the scalarised
-    attempt and a C compiler."""
-    if backend not in BACKENDS:
-        raise ConfigError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
-    if backend != "c":
-        return
-    if not lower_linalg or problems.n > SCALARISE_MAX_N or gradients != "forward":
-        raise ConfigError(f"backend='c' runs the scalarised attempt of a forward run only (lower_linalg=True, "
-                          f"at most {SCALARISE_MAX_N} joints, gradients='forward'), got lower_linalg={lower_linalg}, "
-                          f"{problems.n} joints, gradients={gradients!r}")
-    ok, why = available()
-    if not ok:
-        raise ConfigError(f"backend='c': {why}")
+    fits = lower_linalg and problems.n <= SCALARISE_MAX_N and gradients == "forward"
+    check_backend(backend, None if fits else (
+        f"runs the scalarised attempt of a forward run only (lower_linalg=True, at most {SCALARISE_MAX_N} "
+        f"joints, gradients='forward'), got lower_linalg={lower_linalg}, {problems.n} joints, gradients={gradients!r}"))
 
 
 def _traced_tolerances(ctrl: StepController, rtol, atol) -> StepController:

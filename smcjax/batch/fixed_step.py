@@ -496,19 +496,25 @@ def _native_applies(problems, lower_linalg, checkpoint_every) -> bool:
             and available()[0])
 
 
-def _check_backend(backend, problems, lower_linalg, checkpoint_every) -> None:
-    """``backend`` is one of :data:`BACKENDS`; ``"c"`` needs the scalarised body and a compiler."""
+def check_backend(backend, unfit: str | None = None) -> None:
+    """``backend`` is one of :data:`BACKENDS`; ``"c"`` needs a C compiler and a run the
+    generated loop applies to (``unfit``: what it runs and what was given, else None)."""
     if backend not in BACKENDS:
         raise ConfigError(f"backend must be one of {', '.join(BACKENDS)}, got {backend!r}")
     if backend != "c":
         return
-    if not lower_linalg or problems.n > SCALARISE_MAX_N or checkpoint_every is not None:
-        raise ConfigError(f"backend='c' runs the scalarised loop body only (lower_linalg=True, at most "
-                          f"{SCALARISE_MAX_N} joints, no checkpoint_every), got lower_linalg={lower_linalg}, "
-                          f"{problems.n} joints")
+    if unfit is not None:
+        raise ConfigError(f"backend='c' {unfit}")
     ok, why = available()
     if not ok:
         raise ConfigError(f"backend='c': {why}")
+
+
+def _check_backend(backend, problems, lower_linalg, checkpoint_every) -> None:
+    fits = lower_linalg and problems.n <= SCALARISE_MAX_N and checkpoint_every is None
+    check_backend(backend, None if fits else (
+        f"runs the scalarised loop body only (lower_linalg=True, at most {SCALARISE_MAX_N} joints, no "
+        f"checkpoint_every), got lower_linalg={lower_linalg}, {problems.n} joints"))
 
 
 def _leading_size(tree) -> int:

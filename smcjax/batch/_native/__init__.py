@@ -1,10 +1,12 @@
-"""The fixed-step kernel's scalarised step as generated C (internal to :mod:`smcjax.batch`).
+"""The fixed-step kernel's scalarised step, and the adaptive kernel's attempt, as generated C
+(internal to :mod:`smcjax.batch`).
 
 * :mod:`.codegen`: a scalar jaxpr -> C source of a loop over steps and blocks of lanes;
 * :mod:`.vector`: the same as explicit SIMD code (vector extensions, libmvec), the default;
 * :mod:`.build`: the system compiler, the shared-library cache, the host call from JAX.
 
-:func:`native_steps` is what :mod:`smcjax.batch.fixed_step` calls (``backend="c"``);
+:func:`native_steps` is what :func:`smcjax.batch.fixed_step.native_loop` calls (``backend="c"`` of
+both kernels);
 :func:`available` says whether it can run here (a C compiler) and why not.
 """
 
