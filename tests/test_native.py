@@ -1,8 +1,10 @@
-"""The fixed-step kernel's loop as generated C (``backend="c"``, smcjax/batch/_native).
+"""The fixed-step and adaptive kernels' loops as generated C (``backend="c"``, smcjax/batch/_native).
 
 Oracles: the C translation of a scalar jaxpr gives what JAX computes for the same jaxpr (every
-translated primitive, NaN/±0 edge cases, ``cond``, a gather with a traced index), and the whole
-kernel with ``backend="c"`` gives the XLA loop's metrics to round-off on both paper systems.
+translated primitive, NaN/±0 edge cases, ``cond``, a gather with a traced index); the fixed-step
+kernel with ``backend="c"`` gives the XLA loop's metrics to round-off on both paper systems; the
+adaptive kernel's C loop takes the XLA loop's steps per draw (explicit pair; Rodas5P in the slow
+tier), reports a step cap and a NaN draw per draw, and reuses its build for new tolerances.
 """
 
 import jax

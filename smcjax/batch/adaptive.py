@@ -641,7 +641,8 @@ def _native_attempts(problems, axes, controller, ctrl_axis, lanes: _Lane, *, tab
                         floor=floor_, hmin=hmin_, max_steps=max_steps_, rhs=rhs, linsolve=linsolve,
                         extrema=extrema, stage_loop=False, dt0=dt0_[0] if dt0_ else None)
 
-    # at most max_steps attempts per draw, plus a Rosenbrock draw's first (linearising) iteration
+    # no bound of the loop's own: every draw is done after at most max_steps attempts (status
+    # max_steps_reached), plus a Rosenbrock draw's first (linearising) iteration
     k1 = int(np.iinfo(np.int64).max // 2)
     return native_loop(problems, axes, controller, ctrl_axis, lanes, step, k1, shared=shared,
                        until=lanes.done)
@@ -739,7 +740,8 @@ def simulate_adaptive_batch(
     system's C compiler and cached on disk by its jaxpr, called once through
     ``jax.pure_callback``: forward runs only, no ``jax.jvp``/``grad`` through it, at most
     :data:`~smcjax.batch.fixed_step.SCALARISE_MAX_N` joints, ``lower_linalg=True``,
-    ``gradients="forward"``); ``"auto"``: C where it applies, else XLA.  Same steps and numbers.
+    ``gradients="forward"``); ``"auto"``: C where it applies, else XLA.  The same steps, and the
+    numbers to round-off (tests/test_native.py).
     (Over 80 lines: one validation per keyword.)
     """
     method = _check_method(method)

@@ -454,8 +454,9 @@ def _native_choice(engine, problem, why: str):
     """``backend="auto"`` for a forward-only fixed-step run, or an adaptive run of an explicit
     pair, where the generated-C loop applies.  Not for the Rosenbrock methods: their scalarised
     attempt (Jacobian, factorisation, stages unrolled) is ~10⁵ statements on the triple
-    pendulum — cc builds it in 1.5-3 min and it ran only ~1.8x XLA's loop (front-end bound:
-    ~1 MB of straight-line code per attempt; benchmarks/engine.py, engine smcjax-auto-c)."""
+    pendulum: cc builds it in ~2 min (more than the whole XLA sweep of 1,024 × 10 s) for a loop
+    2.7-3.2x XLA's (front-end bound: ~1 MB of straight-line code per attempt; benchmarks/engine.py,
+    engine smcjax-auto-c); ``backend="c"`` asks for it."""
     ok, _ = native_available()
     ok = ok and jax.default_backend() == "cpu"  # on an accelerator XLA's loop stays on the device
     if isinstance(engine, Adaptive):
