@@ -181,7 +181,7 @@ def _adaptive(system, controller, n, t1, backend, method="dopri5", change=None, 
 
 
 @needs_cc
-def test_adaptive_c_backend_takes_the_xla_loops_steps():
+def test_adaptive_c_backend_takes_the_xla_loops_steps(monkeypatch, tmp_path):
     """Dormand–Prince 5 with per-draw steps, 6 draws (padded to the vector width), the PID loop
     (not chattering: round-off is not amplified): the same accepted/rejected steps per draw as
     XLA's while loop and every metric to round-off; a step cap hit in C is reported per draw as
@@ -190,6 +190,8 @@ def test_adaptive_c_backend_takes_the_xla_loops_steps():
 
     from smcjax.batch._native.build import cache_dir
 
+    # a build cache of its own: tests in the other worker may add libraries to the shared one
+    monkeypatch.setenv("SMCJAX_NATIVE_DIR", str(tmp_path))
     c = _adaptive("spherical-pendulum", "pid", 6, 0.3, "c")
     x = _adaptive("spherical-pendulum", "pid", 6, 0.3, "xla")
     for f in ("num_steps", "num_accepted_steps", "num_rejected_steps", "status"):
@@ -197,6 +199,7 @@ def test_adaptive_c_backend_takes_the_xla_loops_steps():
     for q in _NAMES:  # libmvec's vector sin/cos differ from XLA's by a few ulp
         assert _rel(getattr(c.metrics, q), getattr(x.metrics, q)) < 1e-8, q
     builds = set(os.listdir(cache_dir()))
+    assert builds  # the first call built into this test's cache
     capped = _adaptive("spherical-pendulum", "pid", 6, 0.4, "c", rtol=1e-9, max_steps=20)
     capped_x = _adaptive("spherical-pendulum", "pid", 6, 0.4, "xla", rtol=1e-9, max_steps=20)
     assert set(os.listdir(cache_dir())) == builds  # no new library for a new rtol, t1 or cap
