@@ -644,7 +644,8 @@ def measure_cell(a, row_name, n, gains, p, rtol, atol, adaptive_ok, adaptive_why
         applies = {"smcjax-fixed": not row["adaptive"], "smcjax-fixed-c": not row["adaptive"],
                    "smcjax-auto": row["adaptive"], "smcjax-auto-c": row["adaptive"],
                    "smcjax-dp5": row["adaptive"], "smcjax-dp5-c": row["adaptive"], "diffrax": True,
-                   "numba": row_name == "W1-fixed", "cpeer": True, "crodas5p": row["adaptive"], "cvode": row["adaptive"]}[engine]
+                   "numba": row_name == "W1-fixed", "cpeer": True, "crodas5p": row["adaptive"],
+                   "cvode": row["adaptive"]}[engine]
         if not applies or n > a.max_n.get(engine, n):
             continue
         rec = dict(row=row_name, N=n, engine=engine, t1=a.t1, rtol=rtol if row["adaptive"] else None,
