@@ -328,7 +328,7 @@ class _Emitter:
 
     def _integer_pow(self, a: str, y: int, dtype) -> str:
         if y == 0:
-            return _literal(1, dtype)
+            return self.lit(1, dtype)
         base, n = a, abs(y)
         acc = None
         while n:  # square-and-multiply, as XLA lowers integer_pow
@@ -337,7 +337,7 @@ class _Emitter:
             n >>= 1
             if n:
                 base = self.define(dtype, f"({base} * {base})")
-        return f"(1.0 / {acc})" if y < 0 else acc
+        return f"({self.lit(1.0, np.float64)} / {acc})" if y < 0 else acc
 
 
 def c_source(closed, n_params: int, n_carry: int, *, simd_math: bool = True, until: int | None = None) -> str:

@@ -159,18 +159,6 @@ class _VectorEmitter(_Emitter):
             expr = a
         return [self.define(out_dt, expr)]
 
-    def _integer_pow(self, a: str, y: int, dtype) -> str:
-        if y == 0:
-            return _vlit(1, dtype)
-        base, n, acc = a, abs(y), None
-        while n:
-            if n & 1:
-                acc = base if acc is None else self.define(dtype, f"({acc} * {base})")
-            n >>= 1
-            if n:
-                base = self.define(dtype, f"({base} * {base})")
-        return f"(VD(1.0) / {acc})" if y < 0 else acc
-
 
 def _prelude(mvec: bool) -> str:
     lines = [
