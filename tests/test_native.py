@@ -66,6 +66,113 @@ def test_generated_c_computes_what_jax_computes(simd_math, vector):
     np.testing.assert_allclose(out[ok], want[ok], rtol=1e-13, atol=1e-14)
 
 
+def _looped(k, p, s0, s1, s2):
+    """A made-up step with loops: a fori_loop over a dynamic row update (float and integer carry),
+    a scan with xs and ys run in reverse, nested in an outer scan, and a map over constants."""
+    basis = jnp.eye(3)
+
+    def body(i, c):
+        rows, n = c
+        row = jnp.stack([s0 * i, s1 + i, jnp.sin(s2 * i)])
+        return jax.lax.dynamic_update_index_in_dim(rows, row * p, i, 0), n + (s0 > i).astype(jnp.int32)
+
+    rows, n = jax.lax.fori_loop(0, 4, body, (jnp.zeros((4, 3)), jnp.int32(0)))
+
+    def outer(c, x):
+        def inner(a, y):
+            return a * 0.5 + y * x, a - y
+        a, ys = jax.lax.scan(inner, c, rows[:, 1], reverse=True)
+        return a + jnp.sum(ys), jnp.cos(a)
+
+    acc, zs = jax.lax.scan(outer, s1, rows[:, 0])
+    cols = jax.lax.map(lambda e: jnp.sum(e * rows[1:, :], axis=1), basis)  # (3, 3)
+    return [acc + k.astype(jnp.float64), jnp.sum(zs) + n.astype(jnp.float64), jnp.sum(cols * cols.T) + s2]
+
+
+@needs_cc
+@pytest.mark.parametrize("vector", [False, True])
+def test_generated_loops_compute_what_jax_computes(vector):
+    """``lax.scan``/``fori_loop`` kept as loops (the scalar evaluator's ``loops=True``): C loops in
+    the vector code, unrolled in the scalar code — both equal ``jax.vmap`` of the step."""
+    from smcjax.batch._lowering import scalarize
+
+    f64 = jax.ShapeDtypeStruct((), jnp.float64)
+    closed = jax.make_jaxpr(scalarize(_looped, loops=True))(jax.ShapeDtypeStruct((), jnp.int64), f64, f64, f64, f64)
+    assert "scan" in str(closed.jaxpr)
+    src = vector_source(closed, 1, 3) if vector else c_source(closed, 1, 3)
+    if vector:
+        assert "loop0(" in src and "for (int64_t it" in src
+    fn = load("test-loops-" + src, lambda: (src, None))
+    lanes = BLOCK
+    rng = np.random.default_rng(7)
+    P = rng.normal(size=(1, lanes))
+    S = rng.normal(size=(3, lanes))
+    out = S.copy()
+    fn(lanes, 0, lanes, 0, 2, P.ctypes.data, out.ctypes.data)
+    want = [jnp.asarray(S[i]) for i in range(3)]
+    for k in range(2):
+        want = jax.vmap(lambda p, a, b, c, k=k: _looped(jnp.int64(k), p, a, b, c))(jnp.asarray(P[0]), *want)
+    np.testing.assert_allclose(out, np.stack([np.asarray(w) for w in want]), rtol=1e-12, atol=1e-13)
+
+
+def _numpy_gauss_jordan(a):
+    """linsolve.gauss_jordan_inverse's steps in NumPy (IEEE operations one at a time)."""
+    n = a.shape[0]
+    m = np.concatenate([a, np.eye(n)], axis=1)
+    rows = np.arange(n)
+    with np.errstate(all="ignore"):
+        for k in range(n):
+            p = np.argmax(np.where(rows >= k, np.abs(m[:, k]), -1.0))
+            row_p = np.sum(np.where((rows == p)[:, None], m, 0.0), axis=0)
+            m[p] = m[k]
+            m[k] = row_p
+            pivot = row_p / row_p[k]
+            m = m - np.where(rows == k, 0.0, m[:, k])[:, None] * pivot[None, :]
+            m[k] = pivot
+    return m[:, n:]
+
+
+@needs_cc
+@pytest.mark.parametrize("vector", [False, True])
+def test_gauss_jordan_kernel_equals_the_jax_elimination_bit_for_bit(vector):
+    """The pivoted inverse as a C kernel (smcjax/batch/_native/kernels.py): per lane (each with its
+    own pivot order: random, a row exchange forced at every pivot, a singular matrix, tiny
+    entries) the same bits as ``linsolve.gauss_jordan_inverse``'s steps in NumPy — the same
+    arithmetic in the same order; through ``jit(vmap)`` the primitive and the scalarised JAX
+    version give it to round-off (XLA may turn x / broadcast(y) into x · (1/y))."""
+    from smcjax.batch._lowering import scalarize
+    from smcjax.batch._native.kernels import gauss_jordan_inverse as kernel_inverse
+    from smcjax.batch.linsolve import gauss_jordan_inverse
+
+    n = 5
+
+    def step(k, *s):
+        a = jnp.stack(s).reshape(n, n) + jnp.eye(n) * k.astype(jnp.float64)
+        return list(kernel_inverse(a).reshape(-1))
+
+    f64 = jax.ShapeDtypeStruct((), jnp.float64)
+    closed = jax.make_jaxpr(scalarize(step))(jax.ShapeDtypeStruct((), jnp.int64), *[f64] * (n * n))
+    assert "smcjax_gj_inverse" in str(closed.jaxpr)
+    src = vector_source(closed, 0, n * n) if vector else c_source(closed, 0, n * n)
+    fn = load("test-gj-" + src, lambda: (src, None))
+    lanes = BLOCK
+    rng = np.random.default_rng(5)
+    mats = rng.normal(size=(lanes, n, n))
+    mats[1] = np.flipud(np.diag(np.arange(1.0, n + 1)))  # an exchange at every pivot
+    mats[2, :, 0] = 0.0  # singular: a zero column
+    mats[3] *= 1e-300
+    S = np.ascontiguousarray(mats.reshape(lanes, n * n).T)
+    out = S.copy()
+    fn(lanes, 0, lanes, 0, 1, np.zeros(1).ctypes.data, out.ctypes.data)
+    want = np.stack([_numpy_gauss_jordan(m).reshape(-1) for m in mats]).T
+    np.testing.assert_array_equal(out, want)
+    for f in (kernel_inverse, scalarize(gauss_jordan_inverse)):  # XLA: to round-off
+        via_jax = np.asarray(jax.jit(jax.vmap(f))(jnp.asarray(mats))).reshape(lanes, n * n).T
+        np.testing.assert_array_equal(np.isnan(via_jax), np.isnan(want))
+        ok = np.isfinite(want)
+        np.testing.assert_allclose(via_jax[ok], want[ok], rtol=1e-12)
+
+
 def test_unsupported_primitive_is_named():
     closed = jax.make_jaxpr(lambda k, p, a: [jax.lax.erf_inv(a) * p])(jnp.int64(0), 0.5, 0.5)
     with pytest.raises(Unsupported, match="erf_inv"):

@@ -89,6 +89,7 @@ import numpy as np
 from smcjax._validation import is_concrete
 from smcjax.batch._lowering import lower_small_linalg
 from smcjax.batch._native import BuildError, Unsupported, available
+from smcjax.batch._native import kernels as native_kernels
 from smcjax.batch.fixed_step import BACKENDS as BACKENDS  # the adaptive kernel's too
 from smcjax.batch.fixed_step import SCALARISE_MAX_N, build_batch, check_backend, native_loop
 from smcjax.batch.linsolve import SOLVERS as LINEAR_SOLVERS
@@ -428,7 +429,7 @@ def _attempt(problem, controller, lane: _Lane, *, tab, ctrl: StepController, t1,
     x, quad = lane.x, lane.quad
     if isinstance(tab, RosenbrockTableau):
         jd, jq, ft, ftq = lane.lin
-        factor, solve = LINEAR_SOLVERS[linsolve]
+        factor, solve = LINEAR_SOLVERS[linsolve] if isinstance(linsolve, str) else linsolve
         x1, q1, err = rosenbrock_step(tab, lambda s, y: f(s, y)[:2], t, h, x, quad, lane.f,
                                       jd, jq, ft, ftq, factor=factor, solve=solve,
                                       stage_loop=stage_loop)
@@ -636,9 +637,13 @@ def _native_attempts(problems, axes, controller, ctrl_axis, lanes: _Lane, *, tab
     if dt0 is not None:
         shared.append(jnp.asarray(dt0, dtype))
 
+    # the pivoted inverse as one C kernel (loops) instead of ~2n³ scalar statements with selects
+    solver = (native_kernels.gauss_jordan_inverse, LINEAR_SOLVERS[linsolve][1]) if linsolve == "inverse" \
+        else linsolve
+
     def step(problem, c, k, lane, t1_, floor_, hmin_, max_steps_, rtol_, atol_, *dt0_):
         return _attempt(problem, c, lane, tab=tab, ctrl=_traced_tolerances(ctrl, rtol_, atol_), t1=t1_,
-                        floor=floor_, hmin=hmin_, max_steps=max_steps_, rhs=rhs, linsolve=linsolve,
+                        floor=floor_, hmin=hmin_, max_steps=max_steps_, rhs=rhs, linsolve=solver,
                         extrema=extrema, stage_loop=False, dt0=dt0_[0] if dt0_ else None)
 
     # no bound of the loop's own: every draw is done after at most max_steps attempts (status

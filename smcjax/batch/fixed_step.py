@@ -298,7 +298,7 @@ def native_loop(problems, axes, controller, ctrl_axis, carry0, lane_step, k1: in
         ps, cs = scalars[:sum(p_sizes)], scalars[sum(p_sizes):]
         ins = [pack_scalars(part, sp.shape) for part, sp in zip(_parts(ps, p_sizes), p_specs, strict=True)]
         ins += [pack_scalars(part, sp.shape) for part, sp in zip(_parts(cs, c_sizes), c_specs, strict=True)]
-        outs = evaluate_scalar(closed.jaxpr, closed.consts, scalar_objects(k), *ins)
+        outs = evaluate_scalar(closed.jaxpr, closed.consts, scalar_objects(k), *ins, loops=True)
         return [jnp.asarray(e, sp.dtype) for o, sp in zip(outs, c_specs, strict=True) for e in o.reshape(-1)]
 
     scalar_specs = [jax.ShapeDtypeStruct((), sp.dtype) for sp, m in zip(p_specs + c_specs, p_sizes + c_sizes,

@@ -12,6 +12,8 @@ batched program holds only elementwise operations on vectors of one shape.
 
 from __future__ import annotations
 
+import functools
+import itertools
 import math
 from collections.abc import Callable, Sequence
 
@@ -103,24 +105,84 @@ def _unflat(vals, shapes) -> list[np.ndarray]:
 
 # --- structural primitives -----------------------------------------------------------------------
 
-def _cond(eqn, ops):
+def _cond(eqn, ops, loops=False):
     """A known index picks its branch; a traced one stays one ``lax.switch`` over the scalars."""
     branches = cond_branches(eqn)
     index, rest = ops[0][()], ops[1:]
     if is_concrete(index):
         b = branches[int(np.clip(int(index), 0, len(branches) - 1))]
-        return evaluate_scalar(b.jaxpr, b.consts, *rest)
+        return evaluate_scalar(b.jaxpr, b.consts, *rest, loops=loops)
     out_avals = [v.aval for v in eqn.outvars]
 
     def branch(b):
         def f(*xs):
-            outs = evaluate_scalar(b.jaxpr, b.consts, *_unflat(xs, [o.shape for o in rest]))
+            outs = evaluate_scalar(b.jaxpr, b.consts, *_unflat(xs, [o.shape for o in rest]), loops=loops)
             return _flat(outs, out_avals)
         return f
 
     vals = jax.lax.switch(index, [branch(b) for b in branches],
                           *_flat(rest, [v.aval for v in eqn.invars[1:]]))
     return _unflat(vals, [a.shape for a in out_avals])
+
+
+def _scan(eqn, ops):
+    """``lax.scan`` kept a loop, its body evaluated scalar by scalar: the carry as scalars, each
+    element of the per-iteration slice of ``xs`` (and ``ys``) as an (L,) array of its iterations
+    (what :func:`smcjax.batch._native` emits as a C loop)."""
+    prm = eqn.params
+    body, nc, ncar, length = prm["jaxpr"], prm["num_consts"], prm["num_carry"], prm["length"]
+    consts, init, xs = ops[:nc], ops[nc:nc + ncar], ops[nc + ncar:]
+    avals = [v.aval for v in eqn.invars]
+    c_avals, x_avals = avals[nc:nc + ncar], avals[nc + ncar:]
+    y_avals = [v.aval for v in eqn.outvars[ncar:]]
+    cols = []
+    for o, a in zip(xs, x_avals, strict=True):
+        for idx in np.ndindex(a.shape[1:]):
+            col = [o[(i,) + idx] for i in range(length)]
+            cols.append(np.asarray(col, a.dtype) if all(is_concrete(e) for e in col)
+                        else jnp.stack([jnp.asarray(e, a.dtype) for e in col]))
+    x_shapes = [a.shape[1:] for a in x_avals]
+    y_elem = [jax.core.ShapedArray(a.shape[1:], a.dtype) for a in y_avals]
+
+    def step(carry, x):
+        c = _unflat(list(carry), [a.shape for a in c_avals])
+        outs = evaluate_scalar(body.jaxpr, body.consts, *consts, *c, *_unflat(list(x), x_shapes), loops=True)
+        return _flat(outs[:ncar], c_avals), _flat(outs[ncar:], y_elem)
+
+    carry, ys = jax.lax.scan(step, _flat(init, c_avals), cols, length=length, reverse=prm["reverse"])
+    res = _unflat(list(carry), [a.shape for a in c_avals])
+    k = 0
+    for a in y_avals:
+        arr = np.empty(a.shape, object)
+        for idx in np.ndindex(a.shape[1:]):
+            for i in range(length):
+                arr[(i,) + idx] = jax.lax.index_in_dim(ys[k], i, keepdims=False)
+            k += 1
+        res.append(arr)
+    return res
+
+
+def _dynamic_update(eqn, ops):
+    """``lax.dynamic_update_slice`` at traced start indices: each element a select over the
+    starts that would cover it (starts clamped so that the update fits, as XLA)."""
+    operand, update, starts = ops[0], ops[1], [o[()] for o in ops[2:]]
+    out = operand.copy()
+    ranges = [range(n - u + 1) if not is_concrete(st) else [int(np.clip(int(st), 0, n - u))]
+              for n, u, st in zip(operand.shape, update.shape, starts, strict=True)]
+    idx_dt = [eqn.invars[2 + d].aval.dtype for d in range(operand.ndim)]
+    clamped = [st if is_concrete(st) else jax.lax.clamp(np.zeros((), dt)[()], st, np.asarray(n - u, dt)[()])
+               for st, n, u, dt in zip(starts, operand.shape, update.shape, idx_dt, strict=True)]
+    dt = eqn.outvars[0].aval.dtype
+    for combo in itertools.product(*ranges):
+        test = None
+        for d, (c, st) in enumerate(zip(combo, clamped, strict=True)):
+            if not is_concrete(st):
+                eq = jax.lax.eq(st, np.asarray(c, idx_dt[d])[()])
+                test = eq if test is None else jax.lax.bitwise_and(test, eq)
+        for pos in np.ndindex(update.shape):
+            at = tuple(c + p for c, p in zip(combo, pos, strict=True))
+            out[at] = jax.lax.select(test, jnp.asarray(update[pos], dt), jnp.asarray(out[at], dt))
+    return [out]
 
 
 def _optimization_barrier(eqn, ops):
@@ -135,7 +197,7 @@ def _platform_index(eqn, ops):
     return None if i is None else [scalar_objects(np.asarray(i, np.int32))]
 
 
-_STRUCTURAL = {"cond": _cond, "optimization_barrier": _optimization_barrier,
+_STRUCTURAL = {"optimization_barrier": _optimization_barrier,
                "platform_index": _platform_index}
 
 
@@ -237,10 +299,10 @@ def _fold_concrete(eqn, ops):
     return [scalar_objects(np.asarray(o)) for o in outs]
 
 
-def _linalg(eqn, rule, ops):
+def _linalg(eqn, rule, ops, loops=False):
     specs = [jax.ShapeDtypeStruct(v.aval.shape, v.aval.dtype) for v in eqn.invars]
     closed = jax.make_jaxpr(lambda *xs: rule.formula(eqn, *xs))(*specs)
-    return evaluate_scalar(closed.jaxpr, closed.consts, *ops)
+    return evaluate_scalar(closed.jaxpr, closed.consts, *ops, loops=loops)
 
 
 def _bind_materialised(eqn, ops):
@@ -253,11 +315,15 @@ def _known(ops) -> bool:
     return all(is_concrete(e) for o in ops for e in o.reshape(-1))
 
 
-def _evaluate_equation(eqn, ops: list[np.ndarray]) -> list[np.ndarray]:
+def _evaluate_equation(eqn, ops: list[np.ndarray], loops: bool = False) -> list[np.ndarray]:
     name = eqn.primitive.name
     inner = inlined_jaxpr(eqn)
     if inner is not None:
-        return evaluate_scalar(inner.jaxpr, inner.consts, *ops)
+        return evaluate_scalar(inner.jaxpr, inner.consts, *ops, loops=loops)
+    if loops and name == "scan":
+        return _scan(eqn, ops)
+    if name == "cond":
+        return _cond(eqn, ops, loops)
     if name in _STRUCTURAL:
         out = _STRUCTURAL[name](eqn, ops)
         return _bind_materialised(eqn, ops) if out is None else out
@@ -271,13 +337,15 @@ def _evaluate_equation(eqn, ops: list[np.ndarray]) -> list[np.ndarray]:
         return join_elements(eqn, ops)
     if name in UPDATES and _known([ops[i] for i in update_indices(eqn)]):
         return update_elements(eqn, ops)
+    if loops and name == "dynamic_update_slice":
+        return _dynamic_update(eqn, ops)
     if name in REDUCTIONS:
         return _reduce(eqn, ops)
     if name in ("argmax", "argmin") and len(eqn.params["axes"]) == 1:
         return _arg_extremum(eqn, ops)
     rule = linalg_rule(eqn)
     if rule is not None:
-        return _linalg(eqn, rule, ops)
+        return _linalg(eqn, rule, ops, loops)
     return _bind_materialised(eqn, ops)
 
 
@@ -285,25 +353,27 @@ def _literal(lit) -> np.ndarray:
     return scalar_objects(np.asarray(lit.val, dtype=lit.aval.dtype))
 
 
-def evaluate_scalar(jaxpr, consts: Sequence, *args) -> list[np.ndarray]:
+def evaluate_scalar(jaxpr, consts: Sequence, *args, loops: bool = False) -> list[np.ndarray]:
     """Evaluate ``jaxpr`` on object arrays of scalars (arrays are split with
-    :func:`scalar_objects`); returns one object array per output."""
-    return interpret(jaxpr, consts, args, _evaluate_equation, convert=scalar_objects,
-                     literal=_literal)
+    :func:`scalar_objects`); returns one object array per output.  ``loops``: a ``lax.scan``
+    stays a loop over a scalarised body (:func:`_scan`; else it is bound on the re-assembled
+    arrays) and a ``dynamic_update_slice`` at a traced start becomes selects."""
+    return interpret(jaxpr, consts, args, functools.partial(_evaluate_equation, loops=loops),
+                     convert=scalar_objects, literal=_literal)
 
 
-def scalarize(fun: Callable) -> Callable:
+def scalarize(fun: Callable, loops: bool = False) -> Callable:
     """``fun`` evaluated scalar by scalar (see the module docstring).
 
     Under ``jax.vmap`` each element is one vector over the draw axis, so the batched program has
     only elementwise operations on vectors of one shape (no slices, concatenations, transposes
     or small batched matrices), which XLA fuses into a few loops.  Non-array arguments are
-    static; inputs and outputs are pytrees of arrays.
+    static; inputs and outputs are pytrees of arrays.  ``loops``: see :func:`evaluate_scalar`.
     """
 
     def wrapped(*args):
         closed, flat, out_shape = trace_flat(fun, args)
-        out = evaluate_scalar(closed.jaxpr, closed.consts, *flat)
+        out = evaluate_scalar(closed.jaxpr, closed.consts, *flat, loops=loops)
         out_flat, out_tree = jax.tree_util.tree_flatten(out_shape)
         res = [materialise(o, s.dtype) for o, s in zip(out, out_flat, strict=True)]
         return jax.tree_util.tree_unflatten(out_tree, res)

@@ -3,6 +3,7 @@
 
 * :mod:`.codegen`: a scalar jaxpr -> C source of a loop over steps and blocks of lanes;
 * :mod:`.vector`: the same as explicit SIMD code (vector extensions, libmvec), the default;
+* :mod:`.kernels`: small dense algebra as C loops (the pivoted inverse of the Rosenbrock W);
 * :mod:`.build`: the system compiler, the shared-library cache, the host call from JAX.
 
 :func:`native_steps` is what :func:`smcjax.batch.fixed_step.native_loop` calls (``backend="c"`` of
@@ -17,7 +18,7 @@ import hashlib
 import jax.numpy as jnp
 import numpy as np
 
-from smcjax.batch._native import codegen, vector
+from smcjax.batch._native import codegen, kernels, vector
 from smcjax.batch._native.build import BuildError as BuildError
 from smcjax.batch._native.build import compiler, load, run_steps
 from smcjax.batch._native.codegen import Unsupported as Unsupported
@@ -35,7 +36,7 @@ def available() -> tuple[bool, str]:
 def _generator_digest() -> str:
     """A digest of the code generators' own source (a changed generator never reuses a build)."""
     h = hashlib.sha256()
-    for mod in (codegen, vector):
+    for mod in (codegen, kernels, vector):
         with open(mod.__file__, "rb") as f:
             h.update(f.read())
     return h.hexdigest()

@@ -31,6 +31,7 @@ import numpy as np
 from smcjax.batch._lowering.movement import MOVEMENT, MULTI_MOVEMENT, join_elements, select_elements
 from smcjax.batch._lowering.scalar import scalar_objects
 from smcjax.batch._lowering.trace import cond_branches
+from smcjax.batch._native.kernels import KERNELS, scalar_kernels
 
 #: lanes per block: the carry of a block lives in a (scalars × BLOCK) array, the step body is
 #: vectorised over the block (4 doubles per AVX2 register, two registers)
@@ -48,7 +49,7 @@ _COMPARE = {"eq": "==", "ne": "!=", "lt": "<", "le": "<=", "gt": ">", "ge": ">="
 _STRUCTURAL = {"cond", "pjit", "jit", "closed_call", "core_call", "custom_jvp_call", "custom_vjp_call",
                "custom_vjp_call_jaxpr", "remat", "checkpoint"}
 #: the primitives :func:`c_source` translates
-SUPPORTED = frozenset({*_UNARY_F, *_BINARY_F, *_INFIX, *_COMPARE, *_STRUCTURAL, *MOVEMENT, *MULTI_MOVEMENT,
+SUPPORTED = frozenset({*_UNARY_F, *_BINARY_F, *_INFIX, *_COMPARE, *_STRUCTURAL, *MOVEMENT, *MULTI_MOVEMENT, *KERNELS,
                        "div", "rem", "neg", "abs",
                        "sign", "max", "min", "integer_pow", "rsqrt", "logistic", "square", "round",
                        "is_finite", "and", "or", "not", "xor", "select_n", "clamp", "convert_element_type",
@@ -122,14 +123,56 @@ class _Emitter:
     def __init__(self):
         self.lines: list[str] = []
         self.count = 0
+        self.functions: list[str] = []  # top-level C functions the lines call (loops)
 
     def define(self, dtype, expr: str) -> str:
         self.count += 1
         name = f"v{self.count}"
-        self.lines.append(f"const {_ctype(dtype)} {name} = {expr};")
+        self.lines.append(f"const {self.tname(dtype)} {name} = {expr};")
         return name
 
+    def kernel(self, eqn, ins: list[np.ndarray]) -> list[np.ndarray]:
+        """A library kernel (:mod:`.kernels`) on scalar operands: one statement that fills an
+        array of its inputs, calls the C function and names its outputs.  The statement starts
+        with ``/*defs T:name ...*/``, the names it defines (read by the vector code's chunking)."""
+        name = eqn.primitive.name
+        dt = eqn.outvars[0].aval.dtype
+        if np.dtype(dt) != np.float64 or any(x.shape != () for x in ins):
+            raise Unsupported(f"{name} on non-scalar or non-float64 operands")
+        t = self.tname(dt)
+        self.count += 1
+        tag = self.count
+        args = ", ".join(self.lit(x[()], dt) for x in ins)
+        outs = [f"v{self.count + 1 + i}" for i in range(len(eqn.outvars))]
+        self.count += len(outs)
+        head = "/*defs " + " ".join(f"{t}:{o}" for o in outs) + "*/ "
+        self.lines.append(head + f"{t} KI{tag}[{len(ins)}] = {{{args}}}; {t} KO{tag}[{len(outs)}]; "
+                          f"{KERNELS[name]}({int(eqn.params['n'])}, KI{tag}, KO{tag}); "
+                          + " ".join(f"const {t} {o} = KO{tag}[{i}];" for i, o in enumerate(outs)))
+        return [_scalar(o) for o in outs]
+
+    def scan(self, eqn, ins: list[np.ndarray]) -> list[np.ndarray]:
+        """A scalarised ``lax.scan`` (:func:`smcjax.batch._lowering.scalar._scan`: scalar carry,
+        (L,) xs and ys), unrolled here; the vector code emits a loop."""
+        prm = eqn.params
+        body, nc, ncar, length = prm["jaxpr"], prm["num_consts"], prm["num_carry"], prm["length"]
+        consts, carry, xs = ins[:nc], ins[nc:nc + ncar], ins[nc + ncar:]
+        if any(o.shape != () for o in consts + carry) or any(o.shape != (length,) for o in xs):
+            raise Unsupported("a scan that is not scalarised")
+        ys = [np.empty((length,), object) for _ in eqn.outvars[ncar:]]
+        order = range(length - 1, -1, -1) if prm["reverse"] else range(length)
+        for i in order:
+            outs = self.jaxpr(body.jaxpr, body.consts, [*consts, *carry, *[_scalar(x[i]) for x in xs]])
+            carry = outs[:ncar]
+            for y, o in zip(ys, outs[ncar:], strict=True):
+                y[i] = o[()]
+        return [*carry, *ys]
+
     # the hooks the vector emitter (:class:`_VectorEmitter`) overrides
+    def tname(self, dtype) -> str:
+        """The C type of a value of ``dtype``."""
+        return _ctype(dtype)
+
     def lit(self, x, dtype) -> str:
         return _c(x, dtype)
 
@@ -170,6 +213,10 @@ class _Emitter:
                 outs = self.movement(eqn, ins)
             elif name in _STRUCTURAL:
                 outs = self.structural(eqn, ins)
+            elif name in KERNELS:
+                outs = self.kernel(eqn, ins)
+            elif name == "scan":
+                outs = self.scan(eqn, ins)
             else:
                 for x, v in zip(ins, eqn.invars, strict=True):
                     if x.shape != ():
@@ -377,6 +424,7 @@ def c_source(closed, n_params: int, n_carry: int, *, simd_math: bool = True, unt
 #include <stdint.h>
 #include <string.h>
 {simd}
+{scalar_kernels()}
 
 #define NP {np_}
 #define NS {n_carry}

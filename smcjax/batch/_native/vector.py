@@ -28,6 +28,7 @@ from smcjax.batch._native.codegen import (
     _is_float,
     _scalar,
 )
+from smcjax.batch._native.kernels import vector_kernels
 
 #: lanes per vector (four doubles: one AVX2 register)
 WIDTH = 4
@@ -65,14 +66,66 @@ def _vlit(x, dtype) -> str:
 
 
 class _VectorEmitter(_Emitter):
-    def define(self, dtype, expr: str) -> str:
-        self.count += 1
-        name = f"v{self.count}"
-        self.lines.append(f"const {_vt(dtype)} {name} = {expr};")
-        return name
+    def tname(self, dtype) -> str:
+        return _vt(dtype)
 
     def lit(self, x, dtype) -> str:
         return x if isinstance(x, str) else _vlit(x, dtype)
+
+    def scan(self, eqn, ins: list[np.ndarray]) -> list[np.ndarray]:
+        """A scalarised ``lax.scan`` as a C loop: a function ``loopK(IN, OUT)`` whose body is the
+        scan body's code (the constants and the carry's start in ``IN``, then each xs row of L
+        values; ``OUT``: the final carry, then each ys row), called by one statement here."""
+        prm = eqn.params
+        body, nc, ncar, length = prm["jaxpr"], prm["num_consts"], prm["num_carry"], prm["length"]
+        consts, carry, xs = ins[:nc], ins[nc:nc + ncar], ins[nc + ncar:]
+        if any(o.shape != () for o in consts + carry) or any(o.shape != (length,) for o in xs):
+            raise Unsupported("a scan that is not scalarised")
+        fid = len(self.functions)
+        self.functions.append("")  # reserved: nested loops are appended while the body is emitted
+        sub = _VectorEmitter()
+        sub.functions = self.functions
+        in_avals = [v.aval for v in body.jaxpr.invars]
+        types = [_vt(a.dtype) for a in in_avals]
+        head = [f"const {t} c{i} = ({t})IN[{i}];" for i, t in enumerate(types[:nc])]
+        head += [f"{t} r{i} = ({t})IN[{nc + i}];" for i, t in enumerate(types[nc:nc + ncar])]
+        base = nc + ncar
+        loads = [f"const {t} x{j} = ({t})IN[{base + j * length} + ix];" for j, t in enumerate(types[base:])]
+        args = ([f"c{i}" for i in range(nc)] + [f"r{i}" for i in range(ncar)]
+                + [f"x{j}" for j in range(len(xs))])
+        outs = sub.jaxpr(body.jaxpr, body.consts, [_scalar(a) for a in args])
+        o_types = [v.aval.dtype for v in body.jaxpr.outvars]
+        vals = [sub.lit(o[()], dt) for o, dt in zip(outs, o_types, strict=True)]
+        stores = [f"OUT[{ncar + j * length} + ix] = (vd){v};" for j, v in enumerate(vals[ncar:])]
+        moves = [f"const {_vt(dt)} n{i} = {v};" for i, (v, dt) in enumerate(zip(vals[:ncar], o_types[:ncar],
+                                                                               strict=True))]
+        moves += [f"r{i} = n{i};" for i in range(ncar)]
+        ix = f"{length - 1} - it" if prm["reverse"] else "it"
+        lines = "\n        ".join([*loads, *sub.lines, *stores, *moves])
+        self.functions[fid] = (
+            f"static __attribute__((noinline)) void loop{fid}(const vd *restrict IN, vd *restrict OUT) {{\n    "
+            + "\n    ".join(head) + f"\n    for (int64_t it = 0; it < {length}; it++) {{\n        "
+            + f"const int64_t ix = {ix};\n        (void)ix;\n        " + lines + "\n    }\n    "
+            + "\n    ".join(f"OUT[{i}] = (vd)r{i};" for i in range(ncar)) + "\n}")
+        in_dts = [v.aval.dtype for v in eqn.invars]
+        in_exprs = [f"(vd){self.lit(o[()], dt)}" for o, dt in zip(consts + carry, in_dts[:base], strict=True)]
+        in_exprs += [f"(vd){self.lit(e, dt)}" for x, dt in zip(xs, in_dts[base:], strict=True) for e in x]
+        res, defs, k = [], [], 0
+        for o in eqn.outvars:
+            dt = o.aval.dtype
+            arr = np.empty(o.aval.shape, object)
+            for pos in np.ndindex(arr.shape):
+                self.count += 1
+                name = f"v{self.count}"
+                defs.append((_vt(dt), name, k))
+                arr[pos] = name
+                k += 1
+            res.append(arr)
+        head_c = "/*defs " + " ".join(f"{t}:{n}" for t, n, _ in defs) + "*/ "
+        self.lines.append(head_c + f"vd LI{fid}[{max(len(in_exprs), 1)}] = {{{', '.join(in_exprs) or 'VD(0.0)'}}}; "
+                          f"vd LO{fid}[{max(k, 1)}]; loop{fid}(LI{fid}, LO{fid}); "
+                          + " ".join(f"const {t} {n} = ({t})LO{fid}[{i}];" for t, n, i in defs))
+        return res
 
     def sel(self, test: str, a: str, b: str, dtype) -> str:
         return f"{'SELD' if _is_float(dtype) else 'SELL'}({test}, {a}, {b})"
@@ -190,6 +243,7 @@ def _prelude(mvec: bool) -> str:
                      f"r[l] = {fn}(a[l], b[l]); return r; }}")
     lines.append("static inline vd LD(const double *p) { vd v; memcpy(&v, p, sizeof v); return v; }")
     lines.append("static inline void ST(double *p, vd v) { memcpy(p, &v, sizeof v); }")
+    lines.append(vector_kernels(WIDTH))
     return "\n".join(lines)
 
 
@@ -220,6 +274,7 @@ def _to_vd(x: str, dtype) -> str:
 CHUNK_STATEMENTS = 1500
 
 _DEF = re.compile(r"const (vd|vl) (v\d+) = (.*);$")
+_DEFS = re.compile(r"/\*defs ((?:(?:vd|vl):v\d+ ?)*)\*/")
 _NAME = re.compile(r"\b(?:v\d+|[ps]\d+|kv)\b")
 
 
@@ -228,17 +283,22 @@ def _chunks(lines: list[str], outs: list[str], size: int) -> tuple[list[str], st
     ``size`` statements: (function definitions, the calls).  A value used after the function that
     defines it goes through a frame slot (``FD``/``FL`` for vd/vl); the inputs are the arrays
     ``PV``/``SV`` (parameters, carry) and ``kv``; the outputs are written to ``OUT``."""
-    defs = []
+    stmts = []  # (the (type, name)s a statement defines, its text, its expression)
     for ln in lines:
         m = _DEF.match(ln)
+        if m is not None:
+            stmts.append(([(m.group(1), m.group(2))], ln, m.group(3)))
+            continue
+        m = _DEFS.match(ln)  # a kernel call (codegen._Emitter.kernel)
         if m is None:
             raise Unsupported(f"an unexpected generated statement {ln[:60]!r}")
-        defs.append((m.group(1), m.group(2), m.group(3)))
-    parts = [defs[i:i + size] for i in range(0, len(defs), size)] or [[]]
+        stmts.append(([tuple(d.split(":")) for d in m.group(1).split()], ln, ln[m.end():]))
+    parts = [stmts[i:i + size] for i in range(0, len(stmts), size)] or [[]]
     owner, types = {}, {}
     for c, part in enumerate(parts):
-        for t, name, _ in part:
-            owner[name], types[name] = c, t
+        for tn, _, _ in part:
+            for t, name in tn:
+                owner[name], types[name] = c, t
     uses = [set() for _ in parts]
     for c, part in enumerate(parts):
         for _, _, expr in part:
@@ -263,7 +323,7 @@ def _chunks(lines: list[str], outs: list[str], size: int) -> tuple[list[str], st
     for c, part in enumerate(parts):
         for n in expiring.get(c, ()):
             free[types[n]].append(slot[n])
-        for t, name, _ in part:
+        for t, name in (d for tn, _, _ in part for d in tn):
             if name in last_use:
                 if free[t]:
                     slot[name] = free[t].pop()
@@ -278,9 +338,9 @@ def _chunks(lines: list[str], outs: list[str], size: int) -> tuple[list[str], st
                 body.append(f"const {types[n]} {n} = {'FD' if types[n] == 'vd' else 'FL'}[{slot[n]}];")
             elif n[0] in "ps" and n not in owner:
                 body.append(f"const vd {n} = {'PV' if n[0] == 'p' else 'SV'}[{n[1:]}];")
-        body += [f"const {t} {name} = {expr};" for t, name, expr in part]
+        body += [text for _, text, _ in part]
         body += [f"{'FD' if types[n] == 'vd' else 'FL'}[{slot[n]}] = {n};"
-                 for _, n, _ in part if n in slot]
+                 for tn, _, _ in part for _, n in tn if n in slot]
         if c == last:
             body += [f"OUT[{i}] = {o};" for i, o in enumerate(outs)]
         head = (f"static __attribute__((noinline)) void part{c}(const vd *restrict PV, const vd *restrict SV, "
@@ -325,6 +385,8 @@ def vector_source(closed, n_params: int, n_carry: int, *, mvec: bool = True, unt
     outs = [_to_vd(em.lit(o, v.aval.dtype), v.aval.dtype) for o, v in zip(outs, jaxpr.outvars, strict=True)]
     np_, ns = max(n_params, 1), max(n_carry, 1)
     funcs, calls = _chunks(em.lines, outs, chunk)
+    protos = [f"static void loop{i}(const vd *restrict IN, vd *restrict OUT);" for i in range(len(em.functions))]
+    funcs = protos + em.functions + funcs
     calls = "\n".join(" " * 12 + ln for ln in calls.split("\n"))
     stop = _until_test(until, "SV")
     return f"""/* generated by smcjax.batch._native.vector: one step, {WIDTH} lanes per vector, {len(funcs)} parts */
