@@ -90,18 +90,21 @@ def _looped(k, p, s0, s1, s2):
 
 
 @needs_cc
-@pytest.mark.parametrize("vector", [False, True])
+@pytest.mark.parametrize("vector", [False, True, "parts"])
 def test_generated_loops_compute_what_jax_computes(vector):
     """``lax.scan``/``fori_loop`` kept as loops (the scalar evaluator's ``loops=True``): C loops in
-    the vector code, unrolled in the scalar code — both equal ``jax.vmap`` of the step."""
+    the vector code (also cut into functions of 7 statements, loop calls and values crossing the
+    cuts), unrolled in the scalar code — all equal ``jax.vmap`` of the step."""
     from smcjax.batch._lowering import scalarize
 
     f64 = jax.ShapeDtypeStruct((), jnp.float64)
     closed = jax.make_jaxpr(scalarize(_looped, loops=True))(jax.ShapeDtypeStruct((), jnp.int64), f64, f64, f64, f64)
     assert "scan" in str(closed.jaxpr)
-    src = vector_source(closed, 1, 3) if vector else c_source(closed, 1, 3)
+    src = (vector_source(closed, 1, 3, chunk=7 if vector == "parts" else None) if vector
+           else c_source(closed, 1, 3))
     if vector:
         assert "loop0(" in src and "for (int64_t it" in src
+    assert ("part3(" in src) == (vector == "parts")
     fn = load("test-loops-" + src, lambda: (src, None))
     lanes = BLOCK
     rng = np.random.default_rng(7)

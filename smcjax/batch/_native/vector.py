@@ -272,6 +272,11 @@ def _to_vd(x: str, dtype) -> str:
 #: triple pendulum's Rodas5P attempt, 34k statements in one function: 137 s at -O3, 59 % in
 #: tree FRE, 30 % in register allocation)
 CHUNK_STATEMENTS = 1500
+#: a body of at most this many statements stays one function: the cuts cost frame loads and
+#: stores (measured on the spherical pendulum's fixed DP5 step, 3.1k statements, 1,024 draws:
+#: 2.43–3.0 s one function against 2.85–4.15 s in three parts, four alternating runs each); the
+#: build of a longer function grows faster than linearly (see CHUNK_STATEMENTS)
+SINGLE_FUNCTION_STATEMENTS = 8000
 
 _DEF = re.compile(r"const (vd|vl) (v\d+) = (.*);$")
 _DEFS = re.compile(r"/\*defs ((?:(?:vd|vl):v\d+ ?)*)\*/")
@@ -361,13 +366,14 @@ def _until_test(until: int | None, carry: str) -> str:
 
 
 def vector_source(closed, n_params: int, n_carry: int, *, mvec: bool = True, until: int | None = None,
-                  chunk: int = CHUNK_STATEMENTS) -> str:
+                  chunk: int | None = None) -> str:
     """C source of ``smcjax_run`` (see :func:`~smcjax.batch._native.codegen.c_source`) with the
     step as vector code, :data:`WIDTH` lanes at a time (``lanes`` a multiple of it).  ``mvec``:
     libmvec's vector math under AVX2 (link ``-lmvec``).  ``until``: the index of a boolean carry
     scalar; a group of lanes stops stepping once it is set in all of them (the adaptive kernel's
     ``done``), at the latest after k1 − k0 steps.  ``chunk``: statements per generated function
-    (:data:`CHUNK_STATEMENTS`).  Raises :class:`Unsupported`."""
+    (default: one function up to :data:`SINGLE_FUNCTION_STATEMENTS`, else :data:`CHUNK_STATEMENTS`).
+    Raises :class:`Unsupported`."""
     jaxpr = closed.jaxpr
     if len(jaxpr.invars) != 1 + n_params + n_carry or len(jaxpr.outvars) != n_carry:
         raise Unsupported(f"step signature: {len(jaxpr.invars)} inputs, {len(jaxpr.outvars)} outputs")
@@ -384,6 +390,8 @@ def vector_source(closed, n_params: int, n_carry: int, *, mvec: bool = True, unt
     outs = [o[()] for o in em.jaxpr(jaxpr, closed.consts, [_scalar(a) for a in args])]
     outs = [_to_vd(em.lit(o, v.aval.dtype), v.aval.dtype) for o, v in zip(outs, jaxpr.outvars, strict=True)]
     np_, ns = max(n_params, 1), max(n_carry, 1)
+    if chunk is None:
+        chunk = CHUNK_STATEMENTS if len(em.lines) > SINGLE_FUNCTION_STATEMENTS else max(len(em.lines), 1)
     funcs, calls = _chunks(em.lines, outs, chunk)
     protos = [f"static void loop{i}(const vd *restrict IN, vd *restrict OUT);" for i in range(len(em.functions))]
     funcs = protos + em.functions + funcs
@@ -411,4 +419,4 @@ void smcjax_run(int64_t lanes, int64_t b0, int64_t b1, int64_t k0, int64_t k1, c
 """
 
 
-__all__ = ["CHUNK_STATEMENTS", "WIDTH", "vector_source"]
+__all__ = ["CHUNK_STATEMENTS", "SINGLE_FUNCTION_STATEMENTS", "WIDTH", "vector_source"]
