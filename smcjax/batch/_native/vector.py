@@ -203,7 +203,7 @@ class _VectorEmitter(_Emitter):
             if new == np.bool_:
                 expr = f"({a} != {_vlit(0, in_dt[0])})"
             elif bool_in:
-                expr = f"__builtin_convertvector(-{a}, vd)" if _is_float(new) else f"(-{a})"
+                expr = f"SELD({a}, VD(1.0), VD(0.0))" if _is_float(new) else f"(-{a})"  # a mask: a blend
             elif _is_float(new) == f:
                 expr = a
             else:
@@ -262,7 +262,7 @@ def _to_vd(x: str, dtype) -> str:
     if dt == np.float64:
         return x
     if dt == np.bool_:
-        return f"__builtin_convertvector(-{x}, vd)"
+        return f"SELD({x}, VD(1.0), VD(0.0))"
     return f"__builtin_convertvector({x}, vd)"
 
 
