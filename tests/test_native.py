@@ -335,10 +335,11 @@ def test_adaptive_c_backend_flags_a_diverging_draw_and_spares_the_others():
 
 
 def test_adaptive_backend_rules():
-    """Sweeps (forward_only) of an explicit pair get backend 'auto', Rosenbrock methods do not
-    (their scalarised attempt builds for minutes); a differentiated run drops 'auto' and refuses
-    'c'; the kernel names the option on bad values."""
-    from smcjax.batch.engine import differentiated, select_engine
+    """Sweeps (forward_only) of an explicit pair get backend 'auto'; Rosenbrock methods only from
+    NATIVE_ROSENBROCK_DRAW_SECONDS of work on (their build costs more than XLA's compile), the
+    reason saying why either way; a differentiated run drops 'auto' and refuses 'c'; the kernel
+    names the option on bad values."""
+    from smcjax.batch.engine import NATIVE_ROSENBROCK_DRAW_SECONDS, differentiated, select_engine
     from smcjax.control.controllers import make_controller
     from smcjax.systems import get_example
 
@@ -348,8 +349,17 @@ def test_adaptive_backend_rules():
     fwd, why = select_engine({**kw, "adaptive_method": "dopri5"}, ex.problem(), ctrl, forward_only=True)
     stiff, _ = select_engine({**kw, "adaptive_method": "rodas5p"}, ex.problem(), ctrl, forward_only=True)
     assert stiff.backend is None
+    few = int(NATIVE_ROSENBROCK_DRAW_SECONDS / kw["t1"]) - 1
+    small, why_small = select_engine({**kw, "adaptive_method": "rodas5p"}, ex.problem(), ctrl, forward_only=True,
+                                     draws=few)
+    big, why_big = select_engine({**kw, "adaptive_method": "rodas5p"}, ex.problem(), ctrl, forward_only=True,
+                                 draws=few + 1)
+    assert small.backend is None
     if available()[0]:
         assert fwd.backend == "auto" and "generated C" in why
+        assert f"{few} draws" in why_small and "backend='c' forces it" in why_small
+        assert big.backend == "auto" and "generated C" in why_big
+        assert differentiated(big)[0].backend is None
     assert "backend" not in fwd.to_dict()
     assert differentiated(fwd)[0].backend is None
     import dataclasses

@@ -42,6 +42,7 @@ from smcjax.batch._native import available as native_available
 from smcjax.batch.adaptive import ADAPTIVE_METHODS, EXPLICIT, choose_method, simulate_adaptive_batch_from_params
 from smcjax.batch.fixed_step import BACKENDS as BACKENDS
 from smcjax.batch.fixed_step import SCALARISE_MAX_N, simulate_fixed_step_batch_from_params
+from smcjax.batch.rosenbrock import ROSENBROCK
 from smcjax.batch.sampled import simulate_sampled_batch_from_params
 from smcjax.closedloop.implementation import Implementation
 from smcjax.closedloop.simulate import SimulationResult, simulate
@@ -353,7 +354,8 @@ def _check_checkpoints(checkpoints) -> None:
 def select_engine(settings, problem: TrackingProblem | None = None, controller: Controller | None = None, *,
                   method: str = "auto", purpose: str = "simulate", inputs: int | None = None,
                   gradients: str = "auto", checkpoints: int | None = None,
-                  implementation=None, forward_only: bool = False) -> tuple[Engine, str]:
+                  implementation=None, forward_only: bool = False,
+                  draws: int | None = None) -> tuple[Engine, str]:
     """The engine for ``settings`` and why: the one place that decides.
 
     ``settings``: a :class:`~smcjax.closedloop.settings.SolverSettings` or ``simulate_batch``
@@ -420,7 +422,7 @@ def select_engine(settings, problem: TrackingProblem | None = None, controller: 
                 raise ConfigError(f"method 'diffrax': {', '.join(bad)} only apply to 'fixed-step'")
             engine = Diffrax(float(kw.pop("t1", 10.0)), kw)
     if forward_only and purpose == "simulate" and isinstance(engine, (FixedStep, Adaptive)):
-        engine, why = _native_choice(engine, problem, why)
+        engine, why = _native_choice(engine, problem, why, draws)
     if purpose == "gradient":
         if gradients == "auto" and isinstance(engine, Adaptive) and given_mode is not None:
             gradients = given_mode  # simulate_batch(..., gradients="reverse") is the caller's choice
@@ -450,23 +452,43 @@ def _sampled(kw: dict, implementation, method: str, purpose: str, gradients: str
     return Sampled(float(kw.get("t1", 10.0)), dt, implementation, solver), why
 
 
-def _native_choice(engine, problem, why: str):
+#: a forward Rosenbrock run (a sweep) takes the generated-C loop from this much work on
+#: (draws × t₁ in simulated seconds).  Its first build costs more than XLA's compile (triple
+#: pendulum, Rodas5P: scalarising ~25k statements and cc, ~43 s, against XLA's ~15 s) and its
+#: run is ~1/6 of XLA's (~0.4 against ~2.7 ms per draw and simulated second at rtol 1e-7,
+#: benchmarks/engine.py): the first sweep breaks even near 10⁴ draw-seconds, and later sweeps
+#: of the same system reuse the build (tolerances, t₁ and draws are not part of it)
+NATIVE_ROSENBROCK_DRAW_SECONDS = 10_000.0
+
+
+def _native_choice(engine, problem, why: str, draws: int | None = None):
     """``backend="auto"`` for a forward-only fixed-step run, or an adaptive run of an explicit
-    pair, where the generated-C loop applies.  Not for the Rosenbrock methods: their scalarised
-    attempt (Jacobian, factorisation, stages unrolled) is ~10⁵ statements on the triple
-    pendulum: cc builds it in ~2 min (more than the whole XLA sweep of 1,024 × 10 s) for a loop
-    2.7-3.2x XLA's (front-end bound: ~1 MB of straight-line code per attempt; benchmarks/engine.py,
-    engine smcjax-auto-c); ``backend="c"`` asks for it."""
+    pair, where the generated-C loop applies; for a Rosenbrock method when the run has at least
+    :data:`NATIVE_ROSENBROCK_DRAW_SECONDS` of work (``draws`` × t₁; unknown ``draws``: XLA's
+    loop).  ``backend="c"`` forces it."""
     ok, _ = native_available()
     ok = ok and jax.default_backend() == "cpu"  # on an accelerator XLA's loop stays on the device
+    small_stiff = None
     if isinstance(engine, Adaptive):
         opts = dict(engine.options)
-        fits = (engine.method in EXPLICIT and engine.mode == "forward" and opts.get("lower_linalg", True)
-                is not False)
+        work = None if draws is None else float(draws) * float(engine.t1)
+        stiff = engine.method in ROSENBROCK
+        if stiff and (work is None or work < NATIVE_ROSENBROCK_DRAW_SECONDS):
+            small_stiff = (f"the generated C of a Rosenbrock method pays for its one-off build from "
+                           f"{NATIVE_ROSENBROCK_DRAW_SECONDS:g} draw-seconds on" if work is None else
+                           f"{draws} draws × {engine.t1:g} s = {work:g} draw-seconds < "
+                           f"{NATIVE_ROSENBROCK_DRAW_SECONDS:g}: the generated C's one-off build would cost "
+                           "more than it saves")
+        fits = ((engine.method in EXPLICIT or (stiff and small_stiff is None)) and engine.mode == "forward"
+                and opts.get("lower_linalg", True) is not False)
     else:
         fits = engine.lower_linalg is not False and engine.checkpoint_every is None
-    if (engine.backend is not None or not fits or not ok
+    if (engine.backend is not None or not ok
             or (problem is not None and problem.n > SCALARISE_MAX_N)):
+        return engine, why
+    if not fits:
+        if small_stiff is not None and engine.mode == "forward":
+            why = f"{why}; XLA's loop ({small_stiff}; backend='c' forces it)"
         return engine, why
     return (dataclasses.replace(engine, backend="auto"),
             f"{why}; its loop as generated C (the system's cc; XLA where the translation does not apply)")

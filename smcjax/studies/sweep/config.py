@@ -263,7 +263,7 @@ def make_setup(example, controller=None, gains=None, *, draws=None, spread=None,
     if trajectories and int(traj_points) < 2:
         raise ConfigError(f"traj_points must be >= 2, got {traj_points}")
     engine, why = select_engine(settings, ex.problem(), ctrl, method="auto" if method is None else method,
-                                implementation=implementation, forward_only=backend is None)
+                                implementation=implementation, forward_only=backend is None, draws=n_draws)
     if backend is not None:
         engine, why = _forced_backend(engine, why, backend)
     if implementation is not None and trajectories:
