@@ -579,6 +579,9 @@ def parse_args(argv=None):
                    help="draws timed for numba (serial, cost per draw independent of N; default 16)")
     p.add_argument("--max-n", nargs="*", default=[], metavar="ENGINE=N",
                    help="largest N measured for an engine, e.g. diffrax=1024")
+    p.add_argument("--skip", nargs="*", default=[], metavar="ROW=ENGINE",
+                   help="cells not run, recorded as 'not measured (skipped)', e.g. W2=smcjax-dp5 (explicit DP5 "
+                        "on the stiff row needs ~347k steps per draw)")
     p.add_argument("--adaptive-kw", nargs="*", default=[], metavar="KEY=VALUE",
                    help="extra simulate_batch keywords for smcjax-adaptive (numbers or strings)")
     p.add_argument("--cpeer-draws", nargs="*", default=[], metavar="ROW=K",
@@ -627,6 +630,13 @@ def parse_args(argv=None):
             return v
 
     a.max_n = pairs(a.max_n, "--max-n", int)
+    skips = set()
+    for it in a.skip:
+        row, sep, engine = it.partition("=")
+        if not sep or row not in ROWS or engine not in ENGINES:
+            p.error(f"--skip takes ROW=ENGINE with a row of {', '.join(ROWS)} and an engine, got {it!r}")
+        skips.add((row, engine))
+    a.skip = skips
     a.adaptive_kw = pairs(a.adaptive_kw, "--adaptive-kw", num_or_str)
     a.cpeer_draws = {**CPEER_DRAWS, **pairs(a.cpeer_draws, "--cpeer-draws", int)}
     a.fine_dt = {**{k: v["fine_dt"] for k, v in ROWS.items()}, **pairs(a.fine_dt, "--fine-dt", float)}
@@ -650,6 +660,9 @@ def measure_cell(a, row_name, n, gains, p, rtol, atol, adaptive_ok, adaptive_why
             continue
         rec = dict(row=row_name, N=n, engine=engine, t1=a.t1, rtol=rtol if row["adaptive"] else None,
                    atol=atol if row["adaptive"] else None)
+        if (row_name, engine) in a.skip:
+            recs.append({**rec, "error": "skipped (--skip)"})
+            continue
         if engine in C_ENGINES and not c_peer.available():
             recs.append({**rec, "error": "no C compiler (neither $CC nor cc on PATH)"})
             continue
