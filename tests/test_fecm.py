@@ -140,6 +140,31 @@ def test_symmetric_pinv_matches_numpy_on_rank_deficient():
     np.testing.assert_allclose(symmetric_pinv(G), np.linalg.pinv(np.asarray(G)), rtol=1e-10, atol=1e-12)
 
 
+def test_symmetric_pinv_2x2_closed_form_matches_the_eigendecomposition():
+    """The 2×2 closed form (no eigh) equals ``jnp.linalg.pinv(hermitian=True)`` on PSD, indefinite,
+    rank-1, nearly singular (both sides of the cutoff) and zero matrices; its derivative equals
+    the eigendecomposition's on full-rank ones."""
+    mats = []
+    for _ in range(30):
+        A = RNG.normal(size=(2, 3))
+        mats.append(A @ np.diag(RNG.uniform(0.2, 5.0, 3)) @ A.T)
+        S = RNG.normal(size=(2, 2))
+        mats.append(S + S.T)  # indefinite
+    v = RNG.normal(size=2)
+    mats += [np.outer(v, v), -np.outer(v, v), np.zeros((2, 2)), np.diag([3.0, 0.0]),
+             np.array([[1.0, 1.0], [1.0, 1.0 + 1e-15]]), np.array([[1.0, 1.0], [1.0, 1.0 + 1e-12]]),
+             np.diag([1.0, 1e-300])]
+    for G in mats:  # full rank: both agree to round-off times the condition number
+        ref = np.asarray(jnp.linalg.pinv(jnp.asarray(G), hermitian=True))
+        out = np.asarray(symmetric_pinv(jnp.asarray(G)))
+        cond = np.linalg.cond(G) if np.linalg.matrix_rank(G) == 2 else 1.0
+        np.testing.assert_allclose(out, ref, rtol=0, atol=1e-14 * cond * (np.max(np.abs(ref)) + 1.0))
+    for G in mats[:10]:
+        f = lambda x: jnp.sum(symmetric_pinv(x) * jnp.arange(1.0, 5.0).reshape(2, 2))  # noqa: E731
+        g = lambda x: jnp.sum(jnp.linalg.pinv(x, hermitian=True) * jnp.arange(1.0, 5.0).reshape(2, 2))  # noqa: E731
+        np.testing.assert_allclose(jax.grad(f)(jnp.asarray(G)), jax.grad(g)(jnp.asarray(G)), rtol=1e-7, atol=1e-9)
+
+
 def test_constraint_force_is_invariant_to_row_scaling():
     """Eq. (8) with (cA, cb) equals that with (A, b) — why E₁/m₁ may stand for E₁ in Eq. (64)."""
     sys_ = tp.TriplePendulum()

@@ -453,12 +453,14 @@ def _sampled(kw: dict, implementation, method: str, purpose: str, gradients: str
 
 
 #: a forward Rosenbrock run (a sweep) takes the generated-C loop from this much work on
-#: (draws × t₁ in simulated seconds).  Its first build costs more than XLA's compile (triple
-#: pendulum, Rodas5P: scalarising ~25k statements and cc, ~43 s, against XLA's ~15 s) and its
-#: run is ~1/6 of XLA's (~0.4 against ~2.7 ms per draw and simulated second at rtol 1e-7,
-#: benchmarks/engine.py): the first sweep breaks even near 10⁴ draw-seconds, and later sweeps
+#: (draws × t₁ in simulated seconds).  Its first build costs more than XLA's compile: measured
+#: whole process at 1,024 draws × 10 s (benchmarks/engine.py --whole-process, empty caches) the C
+#: path took 69.2 s on the triple pendulum and 62.4 s on the spherical one against XLA's 53.7 s
+#: and 33.4 s, i.e. ~45 s more of scalarising, cc and compile; its run is 1/4-1/5 of XLA's
+#: (triple pendulum 5.6-7.9 against 24-36 ms per draw and 10 s; spherical 1.7-2.2 against 7.5-12).
+#: Break-even for the first sweep: ~16k-24k draw-seconds (triple), ~80k (spherical); later sweeps
 #: of the same system reuse the build (tolerances, t₁ and draws are not part of it)
-NATIVE_ROSENBROCK_DRAW_SECONDS = 10_000.0
+NATIVE_ROSENBROCK_DRAW_SECONDS = 50_000.0
 
 
 def _native_choice(engine, problem, why: str, draws: int | None = None):

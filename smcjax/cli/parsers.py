@@ -179,7 +179,7 @@ def add_sweep(subparsers) -> None:
     p.add_argument("--backend", default=None, choices=("xla", "c"),
                    help="the fixed-step or adaptive kernel's loop: 'c' generated C compiled by the system's cc, "
                         "'xla' XLA's (default: C where it applies, i.e. a C compiler, at most 3 joints, and a "
-                        "fixed step or an explicit adaptive pair; a Rosenbrock method from draws x t1 >= 10,000 "
+                        "fixed step or an explicit adaptive pair; a Rosenbrock method from draws x t1 >= 50,000 "
                         "simulated seconds on, where its one-off build pays)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("--cpu-devices", default="auto", metavar="N",

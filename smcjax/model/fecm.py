@@ -31,7 +31,35 @@ def symmetric_pinv(G: Float[Array, "p p"], rtol: float | None = None) -> Float[A
         nonzero = jnp.abs(g) > jnp.maximum(tol, jnp.finfo(G.dtype).tiny)
         safe = jnp.where(nonzero, g, 1.0)
         return jnp.where(nonzero, 1.0 / safe, 0.0).reshape(1, 1)
+    if G.shape == (2, 2):
+        return _pinv_2x2(G, 20 * jnp.finfo(G.dtype).eps if rtol is None else rtol)
     return jnp.linalg.pinv(G, rtol=rtol, hermitian=True)
+
+
+def _pinv_2x2(G, rtol):
+    """The 2×2 case of :func:`symmetric_pinv` in closed form, without an eigendecomposition.
+
+    With the symmetric part [[a, b], [b, c]] and its eigenvalues λ± = (a+c)/2 ± √(((a−c)/2)² + b²),
+    the singular values are |λ±|; those ≤ ``rtol``·max|λ| are dropped (as ``jnp.linalg.pinv``):
+    both kept → the inverse [[c, −b], [−b, a]] / (ac − b²); one (λ_k, the other λ_o) →
+    v vᵀ/λ_k with v vᵀ = (G − λ_o I)/(λ_k − λ_o); none → 0.  (The eigenvector form needs
+    atan2, cos and sin: three of the spherical pendulum's six vector-math calls per evaluation.)
+    """
+    a, c = G[0, 0], G[1, 1]
+    b = 0.5 * (G[0, 1] + G[1, 0])
+    half, d = 0.5 * (a + c), 0.5 * (a - c)
+    r = jnp.sqrt(d * d + b * b)
+    lk = jnp.where(half >= 0, half + r, half - r)  # the eigenvalue of largest modulus
+    lo = jnp.where(half >= 0, half - r, half + r)
+    cutoff = rtol * jnp.abs(lk)
+    both = jnp.abs(lo) > cutoff
+    one = ~both & (jnp.abs(lk) > cutoff)
+    det = a * c - b * b
+    inv = jnp.stack([jnp.stack([c, -b]), jnp.stack([-b, a])]) / jnp.where(both, det, 1.0)
+    sym = jnp.stack([jnp.stack([a, b]), jnp.stack([b, c])])
+    denom = jnp.where(one, lk * (lk - lo), 1.0)
+    rank1 = (sym - lo * jnp.eye(2, dtype=G.dtype)) / denom
+    return jnp.where(both, inv, jnp.where(one, rank1, jnp.zeros_like(G)))
 
 
 def constraint_force(
