@@ -358,6 +358,8 @@ def test_adaptive_backend_rules():
     if available()[0]:
         assert fwd.backend == "auto" and "generated C" in why
         assert f"{few} draws" in why_small and "backend='c' forces it" in why_small
+        assert "not known" in select_engine({**kw, "adaptive_method": "rodas5p"}, ex.problem(), ctrl,
+                                            forward_only=True)[1]
         assert big.backend == "auto" and "generated C" in why_big
         assert differentiated(big)[0].backend is None
     assert "backend" not in fwd.to_dict()
@@ -375,11 +377,17 @@ def test_adaptive_backend_rules():
 @needs_cc
 @pytest.mark.slow
 def test_adaptive_c_backend_rosenbrock_takes_the_xla_loops_steps():
-    """Rodas5P (Jacobian, Gauss–Jordan inverse with pivoting, 8 stages; slow: cc builds ~10⁴
-    statements): the same steps and metrics as XLA's loop on the spherical pendulum's paper gains."""
+    """Rodas5P (Jacobian, the Gauss–Jordan kernel, 8 stages; slow: cc builds ~10⁴ statements): the
+    same steps as XLA's loop on the spherical pendulum's paper gains, and metrics within 1e-7 or 5×
+    the spread between XLA's own two formulations of the kernel (scalarised and vmapped, same
+    steps) where that is larger: ΔE = ∫|u| and the total variation amplify round-off (diag-smc's
+    D_i switches sign; measured spread 5.8e-8 in ΔE, C vs XLA 1.45e-7)."""
     c = _adaptive("spherical-pendulum", "diag-smc", 5, 0.2, "c", method="rodas5p")
     x = _adaptive("spherical-pendulum", "diag-smc", 5, 0.2, "xla", method="rodas5p")
+    v = _adaptive("spherical-pendulum", "diag-smc", 5, 0.2, "xla", method="rodas5p", lower_linalg=False)
     for f in ("num_steps", "num_accepted_steps", "status"):
         np.testing.assert_array_equal(np.asarray(getattr(c, f)), np.asarray(getattr(x, f)), err_msg=f)
+        np.testing.assert_array_equal(np.asarray(getattr(v, f)), np.asarray(getattr(x, f)), err_msg=f)
     for q in _NAMES:
-        assert _rel(getattr(c.metrics, q), getattr(x.metrics, q)) < 1e-7, q
+        spread = _rel(getattr(v.metrics, q), getattr(x.metrics, q))
+        assert _rel(getattr(c.metrics, q), getattr(x.metrics, q)) < max(1e-7, 5 * spread), q

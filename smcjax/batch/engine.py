@@ -455,9 +455,9 @@ def _sampled(kw: dict, implementation, method: str, purpose: str, gradients: str
 #: a forward Rosenbrock run (a sweep) takes the generated-C loop from this much work on
 #: (draws × t₁ in simulated seconds).  Its first build costs more than XLA's compile: measured
 #: whole process at 1,024 draws × 10 s (benchmarks/engine.py --whole-process, empty caches) the C
-#: path took 69.2 s on the triple pendulum and 62.4 s on the spherical one against XLA's 53.7 s
-#: and 33.4 s, i.e. ~45 s more of scalarising, cc and compile; its run is 1/4-1/5 of XLA's
-#: (triple pendulum 5.6-7.9 against 24-36 ms per draw and 10 s; spherical 1.7-2.2 against 7.5-12).
+#: path took 69.2 s on the triple pendulum and 62.4 s on the spherical one against XLA's 53.7–58.4 s
+#: and 33.4–34.0 s, i.e. ~45 s more of scalarising, cc and compile; its run is 1/4–1/7 of XLA's
+#: (triple pendulum 4.3–8.6 against 24–36 ms per draw and 10 s; spherical 1.3–2.2 against 6.5–15).
 #: Break-even for the first sweep: ~16k-24k draw-seconds (triple), ~80k (spherical); later sweeps
 #: of the same system reuse the build (tolerances, t₁ and draws are not part of it)
 NATIVE_ROSENBROCK_DRAW_SECONDS = 50_000.0
@@ -470,27 +470,25 @@ def _native_choice(engine, problem, why: str, draws: int | None = None):
     loop).  ``backend="c"`` forces it."""
     ok, _ = native_available()
     ok = ok and jax.default_backend() == "cpu"  # on an accelerator XLA's loop stays on the device
-    small_stiff = None
+    small_stiff = False  # a forward Rosenbrock run below the work threshold
     if isinstance(engine, Adaptive):
         opts = dict(engine.options)
         work = None if draws is None else float(draws) * float(engine.t1)
-        stiff = engine.method in ROSENBROCK
-        if stiff and (work is None or work < NATIVE_ROSENBROCK_DRAW_SECONDS):
-            small_stiff = (f"the generated C of a Rosenbrock method pays for its one-off build from "
-                           f"{NATIVE_ROSENBROCK_DRAW_SECONDS:g} draw-seconds on" if work is None else
-                           f"{draws} draws × {engine.t1:g} s = {work:g} draw-seconds < "
-                           f"{NATIVE_ROSENBROCK_DRAW_SECONDS:g}: the generated C's one-off build would cost "
-                           "more than it saves")
-        fits = ((engine.method in EXPLICIT or (stiff and small_stiff is None)) and engine.mode == "forward"
-                and opts.get("lower_linalg", True) is not False)
+        forward = engine.mode == "forward" and opts.get("lower_linalg", True) is not False
+        small_stiff = forward and engine.method in ROSENBROCK and (work is None
+                                                                     or work < NATIVE_ROSENBROCK_DRAW_SECONDS)
+        fits = forward and (engine.method in EXPLICIT or (engine.method in ROSENBROCK and not small_stiff))
     else:
         fits = engine.lower_linalg is not False and engine.checkpoint_every is None
     if (engine.backend is not None or not ok
             or (problem is not None and problem.n > SCALARISE_MAX_N)):
         return engine, why
+    if small_stiff:
+        size = ("its size is not known here" if work is None else
+                f"{draws} draws × {engine.t1:g} s = {work:g} draw-seconds")
+        return engine, (f"{why}; XLA's loop (a Rosenbrock method's generated C pays for its one-off build "
+                        f"from {NATIVE_ROSENBROCK_DRAW_SECONDS:g} draw-seconds on, {size}; backend='c' forces it)")
     if not fits:
-        if small_stiff is not None and engine.mode == "forward":
-            why = f"{why}; XLA's loop ({small_stiff}; backend='c' forces it)"
         return engine, why
     return (dataclasses.replace(engine, backend="auto"),
             f"{why}; its loop as generated C (the system's cc; XLA where the translation does not apply)")
