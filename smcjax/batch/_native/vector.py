@@ -294,7 +294,7 @@ def _chunks(lines: list[str], outs: list[str], size: int) -> tuple[list[str], st
         if m is not None:
             stmts.append(([(m.group(1), m.group(2))], ln, m.group(3)))
             continue
-        m = _DEFS.match(ln)  # a kernel call (codegen._Emitter.kernel)
+        m = _DEFS.match(ln)  # a kernel or loop call (codegen._Emitter.kernel, _VectorEmitter.scan)
         if m is None:
             raise Unsupported(f"an unexpected generated statement {ln[:60]!r}")
         stmts.append(([tuple(d.split(":")) for d in m.group(1).split()], ln, ln[m.end():]))
