@@ -43,7 +43,8 @@ def _pinv_2x2(G, rtol):
     the singular values are |λ±|; those ≤ ``rtol``·max|λ| are dropped (as ``jnp.linalg.pinv``):
     both kept → the inverse [[c, −b], [−b, a]] / (ac − b²); one (λ_k, the other λ_o) →
     v vᵀ/λ_k with v vᵀ = (G − λ_o I)/(λ_k − λ_o); none → 0.  (The eigenvector form needs
-    atan2, cos and sin: three of the spherical pendulum's six vector-math calls per evaluation.)
+    atan2, cos and sin per evaluation: the only vector-math calls of the spherical pendulum's
+    generated fixed step, none left with this form.)
     """
     a, c = G[0, 0], G[1, 1]
     b = 0.5 * (G[0, 1] + G[1, 0])
