@@ -7,6 +7,7 @@ the tests through the module-scoped ``tuned`` fixture.
 import json
 import math
 import shlex
+import threading
 
 import jax
 import jax.numpy as jnp
@@ -362,6 +363,29 @@ def test_heldout_setup_is_checked_before_training(tmp_path, monkeypatch, heldout
     monkeypatch.setattr("smcjax.studies.tune.evaluation.tune", _must_not_run)
     with pytest.raises(ConfigError, match=option):
         tune_and_evaluate(SYSTEM, out=str(tmp_path / "t"), heldout_sim=heldout_sim, log=lambda *a: None)
+
+
+def test_overlapped_heldout_run_gives_the_sequential_report(tmp_path, monkeypatch):
+    """The initial gains' held-out run in a second thread (overlap, the default) while training compiles:
+    the same numbers as one after the other, and that run starts from tune's start gains (eta moved)."""
+    from smcjax.studies.tune import evaluation
+
+    real, threads = evaluation._heldout_run, []
+
+    def recorded(ex, name, gains, *args):
+        threads.append((threading.current_thread().name, dict(gains)))
+        return real(ex, name, gains, *args)
+
+    monkeypatch.setattr(evaluation, "_heldout_run", recorded)
+    kw = dict(draws=2, heldout_draws=2, steps=1, lr=0.2, t1=0.01, dt=2e-4, heldout_sim={"t1": 0.01},
+              initial_gains={"eta": 0.0}, max_s_gain=CAP, log=lambda *a: None)
+    reps = {o: tune_and_evaluate(SYSTEM, out=str(tmp_path / str(o)), overlap=o, **kw) for o in (True, False)}
+    assert [t[0].startswith("smcjax-heldout") for t in threads] == [True, False, False, False]
+    assert threads[0][1]["eta"] == pytest.approx(1e-3) == reps[True]["heldout"]["initial"]["gains"]["eta"]
+    for label in ("initial", "tuned"):
+        a, b = (reps[o]["heldout"][label] for o in (True, False))
+        assert a["gains"] == b["gains"] and a["metrics"] == b["metrics"]
+    assert reps[True]["loss_curve"] == reps[False]["loss_curve"]
 
 
 @pytest.mark.parametrize("extra, message", [

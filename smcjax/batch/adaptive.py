@@ -87,6 +87,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from smcjax._validation import is_concrete
+from smcjax.batch import tangents
 from smcjax.batch._lowering import lower_small_linalg
 from smcjax.batch._native import BuildError, Unsupported, available
 from smcjax.batch._native import kernels as native_kernels
@@ -135,6 +136,15 @@ DT_MIN_FRACTION = 1e-12
 #: :func:`choose_method` picks a Rosenbrock method when the explicit pair needs more than this
 #: many steps per simulated second for stability alone (see its docstring for the measurement)
 STIFF_RATE = 500.0
+
+#: the loop carries that every derivative reaches (the state, quadratures, monitors, f, the
+#: Rosenbrock linearisation, the extrema's edge values), seeded with the inputs' tangents before the
+#: while loop (:mod:`smcjax.batch.tangents`): the jvp and vmap fixpoints close in one pass.  Measured
+#: (the tune training step, forward mode over 4 gains, 2 draws × 0.1 s, same loss and gradient bit
+#: for bit): trace + lowering 37.5 → 24.9 s on the 4-joint arm, 15.9–17.7 → 9.3–14.6 s on the triple
+#: pendulum, +0.5–1.6 % StableHLO ops; seeding the step controller's history too (it carries no
+#: derivative) made the program bigger and slower
+SEEDED_CARRIES = ("x", "quad", "mon", "f", "lin", "edge")
 
 #: reverse mode (``gradients="reverse"``) stores by default (``checkpoints=None``) at most
 #: MAX_CHECKPOINTS loop states, fewer where they would take more than CHECKPOINT_BYTES, but at
@@ -555,6 +565,10 @@ def _kernel(problems, axes, controller, ctrl_axis, method, ctrl, t1, dt0, max_st
         lambda p, c: _start(p, c, tab=tab, ctrl=ctrl, t0=t0, t1=t1, dt0=dt0, rhs=rhs),
         in_axes=(axes, ctrl_axis))
     lanes = start(problems, controller)
+    # the carries a derivative reaches anyway get its tangent from the start, so that the while
+    # loop's jvp and vmap fixpoints close in one pass (smcjax.batch.tangents; values unchanged)
+    zero = eqx.filter_vmap(tangents.anchor, in_axes=(axes, ctrl_axis))(problems, controller)
+    lanes = lanes._replace(**{k: tangents.seeded(getattr(lanes, k), zero) for k in SEEDED_CARRIES})
     step = eqx.filter_vmap(
         lambda p, c, lane: _attempt(p, c, lane, tab=tab, ctrl=ctrl, t1=t1, floor=floor,
                                     hmin=hmin, max_steps=max_steps, rhs=rhs, linsolve=linsolve,

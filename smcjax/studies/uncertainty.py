@@ -167,6 +167,11 @@ class UncertaintySet:
         return {**self.spread, **{k: tuple(v) for k, v in self.intervals.items()}}
 
 
+#: :func:`unit_uniforms` computes at least this many draws' bits per call (one compiled program for
+#: the small counts of tune's training and held-out sets; measured ~1.5 s per compile on 2 cores)
+DRAW_BUCKET = 64
+
+
 @jax.jit
 def _bits(key, indices, params):
     def one(i):
@@ -185,7 +190,12 @@ def unit_uniforms(seed: int, indices, n_params: int) -> np.ndarray:
     if idx.size == 0:
         return np.zeros((0, n_params))
     key = jax.random.key(seed, impl="threefry2x32")
-    bits = np.asarray(_bits(key, jnp.asarray(idx.astype(np.uint32)), jnp.arange(n_params, dtype=jnp.uint32)))
+    # padded to a power of two (at least DRAW_BUCKET): one compile of _bits serves every count up to it
+    # (draw i's bits depend on (seed, i, j) only, so the padding changes nothing)
+    size = max(DRAW_BUCKET, 1 << (idx.size - 1).bit_length())
+    padded = np.zeros(size, np.uint32)
+    padded[:idx.size] = idx.astype(np.uint32)
+    bits = np.asarray(_bits(key, jnp.asarray(padded), jnp.arange(n_params, dtype=jnp.uint32)))[:idx.size]
     hi = (bits[..., 0] >> np.uint32(5)).astype(np.float64)  # 27 bits
     lo = (bits[..., 1] >> np.uint32(6)).astype(np.float64)  # 26 bits
     return (hi * 2.0**26 + lo + 0.5) / 2.0**53

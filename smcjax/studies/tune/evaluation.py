@@ -20,6 +20,7 @@ set-up) for the initial and for the tuned gains.
 
 from __future__ import annotations
 
+import concurrent.futures
 import os
 import time
 from collections.abc import Callable, Mapping
@@ -40,11 +41,15 @@ from smcjax.studies.tune.training import (
     gains_command,
     reduce_draws,
     sample_draws,
+    start_point,
     tune,
 )
 from smcjax.studies.worst_case_search.search import worst_case
 from smcjax.systems import resolve_system
 from smcjax.systems.actuator_limits import CONTINUOUS, implementation_for
+
+#: the :func:`tune` keywords that decide where training starts (:func:`start_point`)
+_START_KEYS = ("tuned", "initial_gains", "max_s_gain", "per_coordinate")
 
 
 def heldout_settings(example, t1=None, dt=None, rtol=None, atol=None, solver=None,
@@ -82,20 +87,29 @@ def _progress(log) -> Callable[[int, dict], None]:
     return progress
 
 
+def _heldout_run(ex, name: str, gains: Mapping, draws, sim: SolverSettings, ts: np.ndarray,
+                 implementation=None) -> tuple[dict, object, float]:
+    """One gain set on the held-out ``draws``: (per-draw terms, result, wall seconds incl. any compile)."""
+    t0 = time.perf_counter()
+    terms, r = evaluate(ex, name, gains, draws, save_ts=ts, implementation=implementation, **sim.simulate_kwargs())
+    return terms, r, time.perf_counter() - t0
+
+
 def _evaluate_heldout(ex, name: str, candidates: Mapping[str, Mapping], draws, sim: SolverSettings,
-                      ts: np.ndarray, spec: LossSpec, log, implementation=None) -> tuple[dict, dict]:
+                      ts: np.ndarray, spec: LossSpec, log, implementation=None,
+                      ran: Mapping[str, tuple] | None = None) -> tuple[dict, dict]:
     """Simulate each gain set of ``candidates`` on the held-out ``draws``: (evaluations, scales).
 
     The loss is normalised by the *first* candidate's held-out means (the initial gains score 1);
     when some of its draws diverged (e.g. the paper's gains at a sample rate they cannot take), by
-    the first candidate without a diverged draw (``scales_from`` says which).
+    the first candidate without a diverged draw (``scales_from`` says which).  ``ran``: label ->
+    (gains, :func:`_heldout_run` result) of candidates already simulated (the overlapped initial row).
     """
     evals, runs = {}, {}
     for label, gains in candidates.items():
-        t0 = time.perf_counter()
-        terms, r = evaluate(ex, name, gains, draws, save_ts=ts, implementation=implementation,
-                            **sim.simulate_kwargs())
-        runs[label] = (terms, r, time.perf_counter() - t0)
+        done = (ran or {}).get(label)
+        runs[label] = (done[1] if done is not None and done[0] == gains  # else: simulated for other gains
+                       else _heldout_run(ex, name, gains, draws, sim, ts, implementation))
     ok = [label for label, (terms, r, _) in runs.items() if not np.any(np.asarray(r.diverged))
           and all(np.all(np.isfinite(np.asarray(v))) for v in terms.values())]
     scales_from = ok[0] if ok else next(iter(runs))
@@ -204,7 +218,7 @@ def tune_and_evaluate(system, controller_name: str | None = None, *, out: str,
                       draws: int = 8, heldout_draws: int = 16, seed: int = 0,
                       heldout_seed: int | None = None, heldout_sim: Mapping | None = None,
                       band_points: int = 401, log=print, figures: Callable | None = None,
-                      **tune_kwargs) -> dict:
+                      overlap: bool = True, **tune_kwargs) -> dict:
     """Tune on ``draws`` draws, evaluate initial vs tuned gains on held-out draws, write ``out``.
 
     ``heldout_sim``: keyword arguments of :func:`heldout_settings` (``t1``, ``dt``, ``rtol``,
@@ -214,6 +228,9 @@ def tune_and_evaluate(system, controller_name: str | None = None, *, out: str,
     ``figures(report, ts, e_initial, e_tuned, out) -> [paths]`` draws the figures (the command
     line passes :func:`smcjax.plots.tuning.save_tuning_figures`).  ``robust="worst-case"`` (a
     :func:`tune` keyword) adds a fresh worst-case search on the held-out set-up (module docstring).
+    ``overlap``: simulate the initial gains on the held-out draws in a second thread while training
+    compiles and runs (the same numbers: the same programs; training's trace and lowering are Python on
+    one core, so the held-out program's compile fills the other).
     """
     ex = resolve_system(system) if isinstance(system, str) else system
     name = controller_name or ex.default_controller
@@ -226,17 +243,30 @@ def tune_and_evaluate(system, controller_name: str | None = None, *, out: str,
     hd = sample_draws(ex, heldout_draws, heldout_seed, tune_kwargs.get("spread"))
     os.makedirs(out, exist_ok=True)
 
-    t0 = time.perf_counter()
-    res = tune(ex, name, draws=draws, seed=seed, callback=_progress(log), log=log, **tune_kwargs)
-    tune_wall = time.perf_counter() - t0
-
-    spec = LossSpec(**res.settings["loss"])
     ts = np.linspace(ex.problem().t0, sim.t1, band_points)
     # the held-out "initial" row is the point training started from (the system's gains with the initial_gains
-    # overrides, after GainParametrisation.theta's moves such as eta = 0 -> 1e-3), so steps=0 gives tuned == initial
-    paper = {k: _plain(v) for k, v in res.initial_gains.items()}
+    # overrides, after GainParametrisation.theta's moves such as eta = 0 -> 1e-3), so steps=0 gives tuned == initial;
+    # with overlap, it is simulated (its program compiled) in a second thread while training compiles and runs
+    ran, pool, initial = {}, None, None
+    if overlap:
+        start = start_point(ex, name, **{k: tune_kwargs[k] for k in _START_KEYS if k in tune_kwargs})
+        initial = {k: _plain(v) for k, v in start.gains.items()}
+        pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="smcjax-heldout")
+        initial_run = pool.submit(_heldout_run, ex, name, initial, hd, sim, ts, implementation)
+    try:
+        t0 = time.perf_counter()
+        res = tune(ex, name, draws=draws, seed=seed, callback=_progress(log), log=log, **tune_kwargs)
+        tune_wall = time.perf_counter() - t0
+        paper = {k: _plain(v) for k, v in res.initial_gains.items()}
+        if pool is not None:
+            ran["initial"] = (initial, initial_run.result())
+    finally:
+        if pool is not None:
+            pool.shutdown(wait=True, cancel_futures=True)
+
+    spec = LossSpec(**res.settings["loss"])
     evals, scales = _evaluate_heldout(ex, name, {"initial": paper, "tuned": res.gains}, hd, sim, ts, spec, log,
-                                      implementation)
+                                      implementation, ran=ran)
     heldout = {"draws": heldout_draws, "seed": heldout_seed, "sim": sim.to_dict(), "scales": scales,
                "params": {k: np.asarray(v).tolist() for k, v in hd.items()},
                **{k: {kk: vv for kk, vv in v.items() if kk != "e"} for k, v in evals.items()}}
