@@ -148,15 +148,18 @@ def _chain_pose(chain: KinematicChain, q):
             pos = pos + (R @ axis_a) * x
         else:
             world_anchor = pos + R @ anchor_a
-            R = R @ _rotation(axis_a, x)
+            R = R @ _rotation(axis, x)
             pos = world_anchor - R @ anchor_a
     return pos, R
 
 
 def _rotation(axis, angle):
-    """Rodrigues: rotation by ``angle`` about the unit ``axis``."""
-    K = jnp.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]], dtype=axis.dtype)
-    return jnp.eye(3, dtype=axis.dtype) + jnp.sin(angle) * K + (1 - jnp.cos(angle)) * (K @ K)
+    """Rodrigues: rotation by ``angle`` about the unit ``axis`` (a constant: K and K² are NumPy constants)."""
+    a = np.asarray(axis, dtype=float)
+    K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
+    dtype = jnp.result_type(angle)
+    return (jnp.asarray(np.eye(3), dtype) + jnp.sin(angle) * jnp.asarray(K, dtype)
+            + (1 - jnp.cos(angle)) * jnp.asarray(K @ K, dtype))
 
 
 def _vee(S):
