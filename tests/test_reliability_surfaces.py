@@ -265,6 +265,10 @@ def test_tune_hands_every_option_over_unchanged(capsys, monkeypatch, tmp_path):
     kw = started.value.kwargs
     assert kw["steps"] == 0 and kw["tuned"] == ("b", "k") and kw["heldout_draws"] == 3 and kw["draws"] == 2
     assert dict(kw["loss"].weights) == {"ise": 2.0, "effort": 0.5}
+    assert kw["overlap"] is True
+    with pytest.raises(_Started) as started:
+        main(["tune", "spherical-pendulum", "--steps", "0", "--no-overlap", "--out", str(tmp_path / "u")])
+    assert started.value.kwargs["overlap"] is False
 
 
 def test_heldout_initial_row_is_the_training_start(monkeypatch, tmp_path):

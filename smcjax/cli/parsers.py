@@ -270,6 +270,9 @@ def add_tune(subparsers) -> None:
     p.add_argument("--heldout-draws", type=int, default=16)
     p.add_argument("--heldout-seed", type=int, default=None, help="default SEED + 1000")
     p.add_argument("--heldout-t1", type=float, default=None, help="default: the paper's t1")
+    p.add_argument("--no-overlap", action="store_true",
+                   help="simulate the initial gains on the held-out draws after training instead of in a "
+                        "second thread while training compiles (less peak memory; each compile timed alone)")
     p.add_argument("--robust", default="none", metavar="{none,worst-case}",
                    help="worst-case: min-max tuning against adversarial points of the draws' box (inner "
                         "worst-case search of max_t ||e||_inf per step), plus a fresh worst-case search "

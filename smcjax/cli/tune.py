@@ -164,7 +164,7 @@ def tune_command(args) -> int:
         tuned=tuned, initial_gains=initial_gains, max_s_gain=cap, t1=training.t1,
         dt=training.dt, rtol=training.rtol, atol=training.atol, checkpoints=args.checkpoints,
         per_coordinate=per_coordinate, solver=training.solver, figures=save_tuning_figures, spread=spread,
-        implementation=implementation_from_args(args),
+        implementation=implementation_from_args(args), overlap=not args.no_overlap,
         **robust, **engine)
     tr = rep["training"]
     print(f"{tr['seconds_per_step']:.2f} s per optimisation step (compile {tr['compile_seconds']:.1f} s), "

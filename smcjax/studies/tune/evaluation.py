@@ -230,7 +230,10 @@ def tune_and_evaluate(system, controller_name: str | None = None, *, out: str,
     :func:`tune` keyword) adds a fresh worst-case search on the held-out set-up (module docstring).
     ``overlap``: simulate the initial gains on the held-out draws in a second thread while training
     compiles and runs (the same numbers: the same programs; training's trace and lowering are Python on
-    one core, so the held-out program's compile fills the other).
+    one core, so the held-out program's compile fills the other; measured on 2 cores, empty compile cache:
+    ``smcjax tune tests/models/arm4.toml --draws 2 --steps 3 --t1 0.1`` 3 min 10 s → 2 min 47 s, peak RSS
+    2.35 → 3.66 GB; ``smcjax tune triple-pendulum --steps 2 --draws 2 --heldout-draws 1 --heldout-t1 0.01``
+    63.1 → 54.4 s; ``smcjax tune --no-overlap`` runs them one after the other).
     """
     ex = resolve_system(system) if isinstance(system, str) else system
     name = controller_name or ex.default_controller
