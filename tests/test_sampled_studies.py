@@ -347,18 +347,29 @@ def test_sample_rate_refuses_continuous(capsys):
 @pytest.mark.slow
 def test_tuning_for_1khz_against_the_papers_gains(tmp_path):
     """At 1 kHz with 1e-5 m position noise the paper's spherical gains diverge; tuning from a wider
-    boundary layer (eps = 1e-2) gives gains that do not, and the held-out comparison shows both
-    (normalised by the tuned gains, since the paper's are not finite)."""
-    from smcjax.studies.tune.evaluation import tune_and_evaluate
+    boundary layer (eps = 1e-2) gives gains that do not.  The held-out "initial" row is where training
+    started (eps = 1e-2, which holds at that rate), so the paper's gains are simulated on the same held-out
+    draws and set-up here."""
+    import jax.numpy as jnp
+
+    from smcjax.studies.tune.evaluation import heldout_settings, tune_and_evaluate
+    from smcjax.studies.tune.training import evaluate
+    from smcjax.systems import get_example
 
     impl = Implementation(1e-3, noise={"q": 1e-5})
     rep = tune_and_evaluate("spherical-pendulum", out=str(tmp_path), draws=2, heldout_draws=2, steps=1, lr=0.3,
                             t1=0.5, heldout_sim={"t1": 0.5}, initial_gains={"eps": 1e-2}, implementation=impl,
                             log=lambda *_: None)
     held = rep["heldout"]
-    assert held["initial"]["diverged_draws"] == 2 and held["tuned"]["diverged_draws"] == 0
-    assert held["tuned"]["scales_from"] == "tuned" and np.isfinite(held["tuned"]["metrics"]["loss"])
+    assert held["initial"]["gains"]["eps"] == 1e-2
+    assert held["initial"]["diverged_draws"] == 0 and held["tuned"]["diverged_draws"] == 0
+    assert np.isfinite(held["tuned"]["metrics"]["loss"])
     assert "--sample-period 0.001 --noise q=1e-05" in rep["run_command"]
+    ex = get_example("spherical-pendulum")
+    draws = {k: jnp.asarray(v) for k, v in held["params"].items()}
+    _, paper = evaluate(ex, "diag-smc", ex.gains["diag-smc"], draws, implementation=impl,
+                        **heldout_settings(ex, t1=0.5).simulate_kwargs())
+    assert int(np.sum(np.asarray(paper.diverged))) == 2
 
 
 @pytest.mark.slow

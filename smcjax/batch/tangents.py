@@ -34,7 +34,7 @@ def anchor(*trees) -> jax.Array:
     dtype = jnp.result_type(float)
     if not leaves:
         return jnp.zeros((), dtype)
-    total = sum(jnp.sum(jnp.real(x)).astype(dtype) for x in leaves)
+    total = jnp.sum(jnp.concatenate([jnp.ravel(jnp.real(x)).astype(dtype) for x in leaves]))  # one sum
     return jnp.where(_NEVER, total, jnp.zeros((), dtype))
 
 

@@ -85,14 +85,17 @@ def _dot_general(eqn, x, y, vector=False):
         # one multiply and one sum (O(1) operations; the same products, summed by XLA)
         out = jnp.sum(xt[:, :, None, :] * yt[:, None, :, :], axis=-1)
         return [out.reshape(out_aval.shape)]
-    # fully scalarised: after vmap each term is one elementwise op over the draw axis
+    # fully scalarised: after vmap each term is one elementwise op over the draw axis; each scalar of
+    # x and y is sliced once and reused by every product it enters (the same products and sums)
+    xs = [[[xt[b, i, k] for k in range(csize)] for i in range(nl)] for b in range(nb)]
+    ys = [[[yt[b, j, k] for k in range(csize)] for j in range(nr)] for b in range(nb)]
     out = []
     for b in range(nb):
         for i in range(nl):
             for j in range(nr):
-                acc = xt[b, i, 0] * yt[b, j, 0]
+                acc = xs[b][i][0] * ys[b][j][0]
                 for k in range(1, csize):
-                    acc = acc + xt[b, i, k] * yt[b, j, k]
+                    acc = acc + xs[b][i][k] * ys[b][j][k]
                 out.append(acc)
     return [jnp.stack(out).reshape(out_aval.shape)]
 
