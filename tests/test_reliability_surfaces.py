@@ -284,7 +284,7 @@ def test_heldout_initial_row_is_the_training_start(monkeypatch, tmp_path):
         settings = {"engine": {"options": {}}, "loss": {"weights": {"ise": 1.0}},
                     "given_gains": {**start, "eta": 0.0}, "moved_initial_gains": {"eta": [0.0, 1e-3]}}
 
-    seen, overlapped = {}, []
+    seen = {}
 
     def heldout(ex, name, candidates, *args, ran=None):
         seen.update(candidates)
@@ -292,12 +292,9 @@ def test_heldout_initial_row_is_the_training_start(monkeypatch, tmp_path):
 
     monkeypatch.setattr(evaluation, "tune", lambda *a, **k: Res())
     monkeypatch.setattr(evaluation, "_evaluate_heldout", heldout)
-    monkeypatch.setattr(evaluation, "_heldout_run", lambda ex, name, gains, *a: overlapped.append(gains))
     with pytest.raises(_Started):
         evaluation.tune_and_evaluate("spherical-pendulum", out=str(tmp_path / "t"), heldout_draws=2, log=None)
     assert seen["initial"] == start == seen["tuned"]
-    # the overlapped held-out run (a second thread, while training runs) starts from the same point
-    assert len(overlapped) == 1 and overlapped[0] == pytest.approx(start, rel=1e-12)
     from smcjax.studies.tune.training import _moved_gains
 
     assert _moved_gains({"eta": 0.0, "b": 10.0}, {"eta": 1e-3, "b": 10.000000000000002}, ("eta", "b")) == {

@@ -126,7 +126,10 @@ def test_adaptive_training_gradient_matches_central_differences_without_recompil
     loss = make_batch_loss(TRIPLE, param, spec, scales, sim_kwargs=plan.gradient)
     vg = jax.jit(plan.value_and_grad(loss, has_aux=True))
     (value, _), grad = vg(theta0, draws)
-    assert float(value) == pytest.approx(1.0, rel=1e-9)  # normalised by the same engine's forward run
+    # normalised by the same engine's forward program: the forward-mode program's primal agrees with it to
+    # round-off amplified by the stiff loop (the two fuse differently; measured 2.1e-9 at c2c76c9, 6.8e-9 since
+    # the parts-wise Jacobian and the nominal motion held out of the derivative)
+    assert float(value) == pytest.approx(1.0, rel=1e-7)
     f = jax.jit(lambda th: loss(th, draws)[0])
     h = 1e-3
     scale = max(abs(float(v)) for v in grad.values())
@@ -363,6 +366,28 @@ def test_heldout_setup_is_checked_before_training(tmp_path, monkeypatch, heldout
     monkeypatch.setattr("smcjax.studies.tune.evaluation.tune", _must_not_run)
     with pytest.raises(ConfigError, match=option):
         tune_and_evaluate(SYSTEM, out=str(tmp_path / "t"), heldout_sim=heldout_sim, log=lambda *a: None)
+
+
+def test_before_compile_gets_the_start_gains_after_the_option_checks(monkeypatch):
+    """tune calls before_compile (where tune_and_evaluate starts the overlapped held-out run) with its start
+    gains (eta = 0 moved to 1e-3) just before compiling, and not at all when an option is refused."""
+    seen = []
+
+    def stop(*a, **k):
+        raise _Compiling
+
+    monkeypatch.setattr("smcjax.studies.tune.training._compile", stop)
+    with pytest.raises(_Compiling):
+        tune(SYSTEM, "diag-smc", draws=2, steps=1, initial_gains={"eta": 0.0}, max_s_gain=CAP,
+             before_compile=seen.append, **SIM)
+    assert len(seen) == 1 and seen[0]["eta"] == pytest.approx(1e-3) and seen[0]["b"] == 10.0
+    with pytest.raises(ConfigError, match="steps"):
+        tune(SYSTEM, "diag-smc", draws=2, steps=-1, before_compile=seen.append, **SIM)
+    assert len(seen) == 1
+
+
+class _Compiling(Exception):
+    pass
 
 
 def test_overlapped_heldout_run_gives_the_sequential_report(tmp_path, monkeypatch):

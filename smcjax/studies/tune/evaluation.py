@@ -41,15 +41,11 @@ from smcjax.studies.tune.training import (
     gains_command,
     reduce_draws,
     sample_draws,
-    start_point,
     tune,
 )
 from smcjax.studies.worst_case_search.search import worst_case
 from smcjax.systems import resolve_system
 from smcjax.systems.actuator_limits import CONTINUOUS, implementation_for
-
-#: the :func:`tune` keywords that decide where training starts (:func:`start_point`)
-_START_KEYS = ("tuned", "initial_gains", "max_s_gain", "per_coordinate")
 
 
 def heldout_settings(example, t1=None, dt=None, rtol=None, atol=None, solver=None,
@@ -250,19 +246,22 @@ def tune_and_evaluate(system, controller_name: str | None = None, *, out: str,
     # the held-out "initial" row is the point training started from (the system's gains with the initial_gains
     # overrides, after GainParametrisation.theta's moves such as eta = 0 -> 1e-3), so steps=0 gives tuned == initial;
     # with overlap, it is simulated (its program compiled) in a second thread while training compiles and runs
-    ran, pool, initial = {}, None, None
-    if overlap:
-        start = start_point(ex, name, **{k: tune_kwargs[k] for k in _START_KEYS if k in tune_kwargs})
-        initial = {k: _plain(v) for k, v in start.gains.items()}
-        pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="smcjax-heldout")
-        initial_run = pool.submit(_heldout_run, ex, name, initial, hd, sim, ts, implementation)
+    # (started once tune has checked its options, so a bad option is refused at once)
+    ran, started = {}, {}
+    pool = concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="smcjax-heldout") if overlap else None
+
+    def start_heldout(start_gains):
+        started["gains"] = {k: _plain(v) for k, v in start_gains.items()}
+        started["run"] = pool.submit(_heldout_run, ex, name, started["gains"], hd, sim, ts, implementation)
+
     try:
         t0 = time.perf_counter()
-        res = tune(ex, name, draws=draws, seed=seed, callback=_progress(log), log=log, **tune_kwargs)
+        res = tune(ex, name, draws=draws, seed=seed, callback=_progress(log), log=log,
+                   before_compile=start_heldout if overlap else None, **tune_kwargs)
         tune_wall = time.perf_counter() - t0
         paper = {k: _plain(v) for k, v in res.initial_gains.items()}
-        if pool is not None:
-            ran["initial"] = (initial, initial_run.result())
+        if started:
+            ran["initial"] = (started["gains"], started["run"].result())
     finally:
         if pool is not None:
             pool.shutdown(wait=True, cancel_futures=True)

@@ -714,6 +714,7 @@ def tune(
     inner_corners="auto",
     log: Callable[[str], None] | None = None,
     implementation=None,
+    before_compile: Callable[[dict], None] | None = None,
 ) -> TuningResult:
     """Tune ``tuned`` gains of ``controller_name`` on ``draws`` draws (seed ``seed``) with optax.
 
@@ -734,6 +735,8 @@ def tune(
     ``log``: a callable taking one line (the engine and its reason, compile start and end).
     ``implementation``: a digital :class:`~smcjax.closedloop.implementation.Implementation` — train
     through the sampled-data loop (gains that work at that rate, with that noise and force limit).
+    ``before_compile(start_gains)``: called once the options are checked, just before the training step
+    compiles (:func:`~smcjax.studies.tune.evaluation.tune_and_evaluate` starts its held-out run there).
 
     Long: the signature alone, one keyword per ``smcjax tune`` option, takes 32 lines.
     """
@@ -776,6 +779,8 @@ def tune(
     # gains (the scales), so no separate forward program is compiled for them (issue 20: ~17 % of the arm's tune)
     loss_fn = _scaled_batch_loss(ex, param, spec, sim_kwargs=plan.gradient)
     unit = {k: jnp.ones(()) for k in LOSS_TERMS}
+    if before_compile is not None:
+        before_compile(dict(start_gains))
     step_fn, compile_s, xla_temp_mb = _compile(loss_fn, theta, batch, plan, log, scales=unit)
     if scales is None:
         (_, aux0), _ = step_fn(theta, draw_params, unit)
