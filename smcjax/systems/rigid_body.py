@@ -152,9 +152,11 @@ class RigidBodyTree:
         return f"RigidBodyTree(n={self.n}, bodies={len(self.bodies)})"
 
 
-def _rotation(axis: np.ndarray, angle):
-    """Rodrigues: rotation by ``angle`` about the unit ``axis`` (a constant)."""
-    K = np.array([[0.0, -axis[2], axis[1]], [axis[2], 0.0, -axis[0]], [-axis[1], axis[0], 0.0]])
+def rodrigues(axis, angle):
+    """Rodrigues: R = I + sin(θ) K + (1 − cos θ) K² for a rotation by ``angle`` about the unit ``axis``
+    (a constant 3-vector: K = [axis]× and K² are NumPy constants, so only sin θ and cos θ are traced)."""
+    a = np.asarray(axis, dtype=float)
+    K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
     return np.eye(3) + jnp.sin(angle) * K + (1 - jnp.cos(angle)) * (K @ K)
 
 
@@ -206,7 +208,7 @@ def poses(tree: RigidBodyTree, q, origin=None):
             else:
                 if k >= 0:
                     S[k] = (world_axis, _cross(world_anchor, world_axis))
-                Rb = _mm(Rb, _rotation(axis, x))
+                Rb = _mm(Rb, rodrigues(axis, x))
                 p = world_anchor - _mv(Rb, anchor)
         pos.append(p)
         R.append(Rb)
@@ -336,4 +338,4 @@ def mass_matrix_and_forces(tree: RigidBodyTree, q, qd, body_mass, body_inertia, 
 
 
 __all__ = ["HINGE", "SLIDE", "RigidBodyTree", "bias_forces", "mass_matrix", "mass_matrix_and_forces",
-           "passive_forces", "poses", "quat_to_mat", "unsupported"]
+           "passive_forces", "poses", "quat_to_mat", "rodrigues", "unsupported"]

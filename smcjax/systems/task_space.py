@@ -28,7 +28,7 @@ from smcjax.errors import ConfigError
 from smcjax.model.constraints import Gain, HolonomicConstraint
 from smcjax.model.problem import CHECK_COMPILER_OPTIONS
 from smcjax.systems.mjcf import HINGE, MjcfSystem
-from smcjax.systems.rigid_body import quat_to_mat
+from smcjax.systems.rigid_body import quat_to_mat, rodrigues
 
 AXES = "xyz"
 
@@ -148,18 +148,9 @@ def _chain_pose(chain: KinematicChain, q):
             pos = pos + (R @ axis_a) * x
         else:
             world_anchor = pos + R @ anchor_a
-            R = R @ _rotation(axis, x)
+            R = R @ rodrigues(axis, x)
             pos = world_anchor - R @ anchor_a
     return pos, R
-
-
-def _rotation(axis, angle):
-    """Rodrigues: rotation by ``angle`` about the unit ``axis`` (a constant: K and K² are NumPy constants)."""
-    a = np.asarray(axis, dtype=float)
-    K = np.array([[0.0, -a[2], a[1]], [a[2], 0.0, -a[0]], [-a[1], a[0], 0.0]])
-    dtype = jnp.result_type(angle)
-    return (jnp.asarray(np.eye(3), dtype) + jnp.sin(angle) * jnp.asarray(K, dtype)
-            + (1 - jnp.cos(angle)) * jnp.asarray(K @ K, dtype))
 
 
 def _vee(S):
