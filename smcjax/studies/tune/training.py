@@ -80,7 +80,6 @@ import math
 import resource
 import time
 from collections.abc import Callable, Mapping, Sequence
-from typing import NamedTuple
 
 import diffrax
 import equinox as eqx
@@ -645,45 +644,6 @@ def _finite_or_none(x) -> float | None:
     return float(x) if np.isfinite(x) else None
 
 
-class StartPoint(NamedTuple):
-    """Where tuning starts: the tuned gain names, the given gains, θ and the start gains (``moved``:
-    the tuned scalar gains whose start differs from the given value, name -> (given, start))."""
-
-    tuned: tuple[str, ...]
-    given: dict
-    param: GainParametrisation
-    theta: dict
-    gains: dict
-    moved: dict
-
-
-def start_point(system: str | PaperExample, controller_name: str | None = None, *,
-                tuned: Sequence[str] | None = None, initial_gains: Mapping[str, float] | None = None,
-                max_s_gain: float | None | str = "auto", per_coordinate: Sequence[str] = ()) -> StartPoint:
-    """The start of :func:`tune` for these options (its keywords of the same names), without simulating:
-    the system's gains with the ``initial_gains`` overrides, after :meth:`GainParametrisation.theta`'s
-    moves (η = 0 -> 1e-3), the given values exactly where not moved."""
-    ex = _example(system)
-    name = controller_name or ex.default_controller
-    if isinstance(max_s_gain, str):
-        if max_s_gain != "auto":
-            raise ConfigError(f"tune: max_s_gain must be a number, None (no cap) or 'auto', got {max_s_gain!r}")
-        max_s_gain = training_defaults(ex, name).get("max_s_gain")
-    tuned = tuple(DEFAULT_TUNED.get(name, ()) if tuned is None else tuned)
-    if not tuned:
-        raise ConfigError(f"tune: nothing to tune for controller {name!r}")
-    init = {**ex.gains.get(name, {}), **dict(initial_gains or {})}
-    param = GainParametrisation(name, tuned, {k: float(v) for k, v in init.items() if k not in tuned},
-                                max_s_gain)
-    theta = _initial_theta(param, init, per_coordinate, ex.problem().n)
-    start_gains = {k: _to_py(v) for k, v in param.gains(theta).items()}
-    moved = _moved_gains(init, start_gains, tuned)
-    # the start is the given gains exactly (log/exp round trips differ in the last bits), except where moved
-    start_gains = {k: (_to_py(init[k]) if k in init and k not in moved and np.shape(init[k]) == np.shape(v) else v)
-                   for k, v in start_gains.items()}
-    return StartPoint(tuned, init, param, theta, start_gains, moved)
-
-
 def tune(
     system: str,
     controller_name: str | None = None,
@@ -745,19 +705,31 @@ def tune(
     spec = LossSpec() if loss is None else loss
     setup = training_settings(ex, t1=t1, dt=dt, rtol=rtol, atol=atol, solver=solver)
     implementation = implementation_for(ex, implementation)  # + the model's actuator limits
+    if isinstance(max_s_gain, str):
+        if max_s_gain != "auto":
+            raise ConfigError(f"tune: max_s_gain must be a number, None (no cap) or 'auto', got {max_s_gain!r}")
+        max_s_gain = training_defaults(ex, name).get("max_s_gain")
     spread = None if spread is None else check_spread(ex, spread)
+    tuned = tuple(DEFAULT_TUNED.get(name, ()) if tuned is None else tuned)
+    if not tuned:
+        raise ConfigError(f"tune: nothing to tune for controller {name!r}")
     if steps < 0:
         raise ConfigError(f"tune: steps must be >= 0, got {steps}")
     _check_robust(robust, inner_steps, inner_starts)
     opt = _optimizer(optimizer, lr)
-    start = start_point(ex, name, tuned=tuned, initial_gains=initial_gains, max_s_gain=max_s_gain,
-                        per_coordinate=per_coordinate)
-    tuned, init, param, theta = start.tuned, start.given, start.param, start.theta
-    start_gains, moved, max_s_gain = start.gains, start.moved, param.max_s_gain
+    init = {**ex.gains.get(name, {}), **dict(initial_gains or {})}
+    param = GainParametrisation(name, tuned, {k: float(v) for k, v in init.items() if k not in tuned},
+                                max_s_gain)
+    theta = _initial_theta(param, init, per_coordinate, ex.problem().n)
     setup, plan = training_plan(ex, param.controller(theta), t1=setup.t1, dt=setup.dt, rtol=setup.rtol,
                                 atol=setup.atol, solver=solver if solver is not None else setup.solver,
                                 method=method, gradients=gradients, checkpoints=checkpoints,
                                 inputs=sum(int(np.size(v)) for v in theta.values()), implementation=implementation)
+    start_gains = {k: _to_py(v) for k, v in param.gains(theta).items()}
+    moved = _moved_gains(init, start_gains, tuned)
+    # the start is the given gains exactly (log/exp round trips differ in the last bits), except where moved
+    start_gains = {k: (_to_py(init[k]) if k in init and k not in moved and np.shape(init[k]) == np.shape(v) else v)
+                   for k, v in start_gains.items()}
     if moved and log is not None:
         log("note: tune starts from " + ", ".join(f"{k} = {new:g} instead of the given {old:g}" for k, (old, new)
                                                  in moved.items())
@@ -879,8 +851,8 @@ def training_settings(example: PaperExample, *, t1=None, dt=None, rtol=None, ato
 __all__ = [
     "CAPPED_CONTROLLERS", "DEFAULT_TUNED", "DRAW_SPREAD", "LOSS_TERMS", "ROBUST_METRIC", "ROBUST_MODES",
     "TRAINING_DEFAULTS",
-    "GRADIENT_ENGINES", "GainParametrisation", "LossSpec", "StartPoint", "TuningResult", "WorstCaseAdversary",
-    "combine_loss", "draw_box", "evaluate", "gains_command", "make_batch_loss", "per_draw_terms",
+    "GRADIENT_ENGINES", "GainParametrisation", "LossSpec", "TuningResult", "WorstCaseAdversary", "combine_loss",
+    "draw_box", "evaluate", "gains_command", "make_batch_loss", "per_draw_terms",
     "reduce_draws", "reference_scales", "s_gain", "sample_draws", "training_defaults", "training_plan",
-    "start_point", "training_settings", "tune",
+    "training_settings", "tune",
 ]
