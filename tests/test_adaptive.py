@@ -137,6 +137,12 @@ def test_rodas5p_matches_a_converged_fixed_step_reference(sph):
     ros = simulate_batch(sph["build"], sph["params"], sph["ctrl"], method="adaptive",
                          adaptive_method="rodas5p", t1=T1, dt=None, rtol=1e-6, atol=1e-9)
     assert not np.any(np.asarray(ros.diverged))
+    # adaptive_method="auto" asks choose_method on the first draw (the paper's gains are stiff): the same run
+    # (it took the explicit pair before, 300x the steps on the triple pendulum and max|u| 2 % off)
+    auto = simulate_batch(sph["build"], sph["params"], sph["ctrl"], method="adaptive",
+                          adaptive_method="auto", t1=T1, dt=None, rtol=1e-6, atol=1e-9)
+    for key in METRIC_INFO:
+        np.testing.assert_array_equal(getattr(auto.metrics, key), getattr(ros.metrics, key))
     # stiff-accurate: an order of magnitude fewer steps than the explicit pair
     assert np.all(np.asarray(ros.num_steps) * 5 < np.asarray(sph["dp5"].num_steps))
     for key in METRIC_INFO:
@@ -233,6 +239,9 @@ def test_bad_arguments_raise_clear_errors(sph):
         simulate_batch(b, p, c, method="adaptive", t1=T1, dt=1e-4)
     with pytest.raises(ConfigError, match="concrete inputs"):
         jax.jit(lambda q: simulate_adaptive_batch_from_params(b, q, c, method="auto", t1=T1).metrics)(p)
+    with pytest.raises(ConfigError, match="adaptive_method='auto' needs concrete inputs"):
+        jax.jit(lambda q: simulate_batch(b, q, c, method="adaptive", adaptive_method="auto", t1=T1,
+                                         rtol=1e-6, atol=1e-9).metrics)(p)
 
 
 # ---------------------------------------------------------------------------------------------

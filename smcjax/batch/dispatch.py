@@ -18,6 +18,9 @@ import dataclasses
 from collections.abc import Callable, Mapping
 from typing import Any
 
+import jax
+
+from smcjax._validation import is_concrete
 from smcjax.batch.engine import ENGINE_METHODS as ENGINE_METHODS
 from smcjax.batch.engine import FORWARD_MODE_MAX_INPUTS as FORWARD_MODE_MAX_INPUTS
 from smcjax.batch.engine import METHODS as METHODS
@@ -44,14 +47,18 @@ def simulate_batch(
     """Vectorised :func:`simulate` over the leading axis of ``params`` on ``engine``; results are batched.
 
     ``engine``: an :class:`~smcjax.batch.engine.Engine` value; without one, ``method`` and the
-    ``simulate`` keywords go to :func:`~smcjax.batch.engine.select_engine` (no problem is given,
-    so an adaptive request takes the explicit pair of ``solver``, Dormand–Prince 5 by default).
+    ``simulate`` keywords go to :func:`~smcjax.batch.engine.select_engine`.  An adaptive request
+    takes the explicit pair of ``solver`` (Dormand–Prince 5 by default) unless it names
+    ``adaptive_method="auto"``: then :func:`~smcjax.batch.adaptive.choose_method` picks the pair
+    or Rodas5P on the first draw's closed loop (concrete inputs only: it runs on the host).
     A draw that diverges is flagged in ``result.diverged[i]`` and does not affect the others
     (each draw is an independent lane).  ``draw_index``: the draws' global indices (the sampled
     loop keys its measurement noise by them; default 0, 1, ...).
     """
     if engine is None:
-        engine, _ = select_engine(simulate_kwargs, method=method)
+        problem, ctrl0 = (_first_draw(build, params, controller, batch_controller)
+                          if str(simulate_kwargs.get("adaptive_method")).lower() == "auto" else (None, None))
+        engine, _ = select_engine(simulate_kwargs, problem, ctrl0, method=method)
     elif not isinstance(engine, Engine):
         raise ConfigError(f"simulate_batch: engine must be an Engine (FixedStep, Adaptive, Diffrax), "
                           f"got {type(engine).__name__}")
@@ -59,6 +66,16 @@ def simulate_batch(
         raise ConfigError("simulate_batch: give an engine or method/simulate keywords, not both "
                           f"(got {', '.join(sorted(simulate_kwargs)) or 'method'} with the engine)")
     return engine.run(build, params, controller, batch_controller=batch_controller, draw_index=draw_index)
+
+
+def _first_draw(build, params, controller: Controller, batch_controller: bool) -> tuple[TrackingProblem, Controller]:
+    """The closed loop of draw 0 (``adaptive_method="auto"``: :func:`choose_method` needs it, on the host)."""
+    if not all(is_concrete(x) for x in jax.tree_util.tree_leaves((params, controller))):
+        raise ConfigError("adaptive_method='auto' needs concrete inputs (the step-stability guard runs on the "
+                          "host): call smcjax.batch.adaptive.choose_method() outside jit and pass its choice "
+                          "as adaptive_method")
+    first = lambda tree: jax.tree_util.tree_map(lambda x: x[0], tree)  # noqa: E731
+    return build(first(params)), first(controller) if batch_controller else controller
 
 
 def example_builder(example, nominal: dict | None = None) -> Callable[[dict], TrackingProblem]:
