@@ -4,6 +4,7 @@ Small problems only (2 draws, 0.2 s horizon, dt = 2e-4): one value_and_grad comp
 the tests through the module-scoped ``tuned`` fixture.
 """
 
+import dataclasses
 import json
 import math
 import shlex
@@ -477,3 +478,23 @@ def test_cli_robust_worst_case_tuning(tmp_path, capsys):
         assert math.isfinite(wc[label]["value"]) and not wc[label]["diverged"]
         assert all(box["lo"][k] - 1e-9 <= v <= box["hi"][k] + 1e-9 for k, v in wc[label]["params"].items())
     assert "fresh worst case" in capsys.readouterr().out
+
+
+def test_a_bare_adaptive_setup_trains_on_the_engine_tune_picks():
+    """make_batch_loss/reference_scales with bare tolerances (no method) ask choose_method on the system's
+    loop, as tune does: the triple pendulum's paper gains are stiff, so Rodas5P (the explicit pair needed
+    ~300x the attempts at its stability edge); a fixed step keeps the fixed-step kernel."""
+    from smcjax.studies.tune.training import _engine, _given_controller
+
+    ex = get_example(TRIPLE)
+    param = GainParametrisation("matrix-smc", ("b", "k"), {k: v for k, v in ex.gains["matrix-smc"].items()
+                                                           if k not in ("b", "k")})
+    ctrl = _given_controller(ex, param)
+    bare = dict(t1=0.1, rtol=1e-7, atol=1e-10)
+    assert _engine(bare, "gradient", ex, ctrl).method == "rodas5p"
+    assert _engine(bare, "forward", ex, ctrl).method == "rodas5p"
+    assert _engine(bare, "gradient").method == "dopri5"  # no system given: the solver's pair
+    assert _engine(dict(t1=0.1, dt=1e-4), "gradient", ex, ctrl).kind == "fixed-step"
+    assert _given_controller(ex, GainParametrisation("pid", ("kp",), {})) is not None
+    bare_ex = dataclasses.replace(ex, gains={})  # a system that gives no gains: the solver's pair
+    assert _given_controller(bare_ex, GainParametrisation("diag-smc", ("b",), {})) is None

@@ -92,7 +92,7 @@ from smcjax.batch import example_builder, simulate_batch
 from smcjax.batch.dispatch import GRADIENT_ENGINES, GradientPlan, plan_gradients
 from smcjax.batch.engine import Engine, Sampled, select_engine
 from smcjax.closedloop.settings import SolverSettings
-from smcjax.control.controllers import controller_gain_keys, make_controller
+from smcjax.control.controllers import Controller, controller_gain_keys, make_controller
 from smcjax.errors import ConfigError
 from smcjax.studies.cache import timed_compile
 from smcjax.studies.uncertainty import (
@@ -153,16 +153,29 @@ def _simulate_draws(build, params, controller, **simulate_kwargs):
     return simulate_batch(build, params, controller, method="diffrax", **simulate_kwargs)
 
 
-def _engine(sim: Engine | Mapping, which: str) -> Engine:
+def _engine(sim: Engine | Mapping, which: str, example: PaperExample | None = None,
+            controller: Controller | None = None) -> Engine:
     """``sim`` when it is an :class:`~smcjax.batch.engine.Engine`; keywords naming a ``method`` on
     that engine as given; else the :func:`plan_gradients` choice (``which``: ``"forward"`` or
-    ``"gradient"``), so a bare set-up runs on the engine ``smcjax tune`` trains on."""
+    ``"gradient"``) with ``example``'s nominal problem and ``controller``, so a bare set-up runs on
+    the engine ``smcjax tune`` trains on (tolerances on a stiff loop: Rodas5P, not the explicit pair)."""
     if isinstance(sim, Engine):
         return sim
     if "method" in sim:
         return select_engine(sim)[0]
-    plan = plan_gradients(sim, fixed_nominal=True)  # tuning and its adversary: gains, actual parameters
+    problem = None if example is None or controller is None else example.problem()
+    plan = plan_gradients(sim, problem, controller, fixed_nominal=True)  # tuning and its adversary
     return plan.forward if which == "forward" else plan.gradient
+
+
+def _given_controller(example: PaperExample, param: GainParametrisation) -> Controller | None:
+    """The controller of ``param`` at the example's gains (its stiffness picks a bare set-up's engine);
+    ``None`` when the example does not give every gain of it."""
+    try:
+        return make_controller(param.controller_name, {**example.gains.get(param.controller_name, {}),
+                                                       **param.fixed})
+    except ConfigError:
+        return None
 
 
 def _example(system: str | PaperExample) -> PaperExample:
@@ -394,10 +407,12 @@ def make_batch_loss(system: str | PaperExample, param: GainParametrisation, spec
                     sim_kwargs: Mapping | None = None):
     """``loss(θ, draws) -> (scalar, aux)``: simulate the batch (Eqs. (13), (16)) and combine terms.
 
-    ``sim_kwargs``: ``simulate_batch`` keywords; without a ``method`` those of
-    :func:`~smcjax.batch.dispatch.plan_gradients` for reverse mode (the fixed-step kernel for a
-    fixed step).  Not jitted; wrap with ``jax.jit(jax.value_and_grad(loss, has_aux=True))`` (or
-    the plan's :meth:`~smcjax.batch.dispatch.GradientPlan.value_and_grad` for forward mode).
+    ``sim_kwargs``: ``simulate_batch`` keywords; without a ``method`` the engine of
+    :func:`~smcjax.batch.dispatch.plan_gradients` (the fixed-step kernel in reverse mode for a
+    fixed step; for tolerances the adaptive kernel with the method that
+    :func:`~smcjax.batch.adaptive.choose_method` picks for the system at its given gains, as
+    :func:`tune`).  Not jitted; wrap with ``jax.jit(jax.value_and_grad(loss, has_aux=True))``
+    (or the plan's :meth:`~smcjax.batch.dispatch.GradientPlan.value_and_grad` for forward mode).
     """
     scaled = _scaled_batch_loss(system, param, spec, sim_kwargs=sim_kwargs)
     return lambda theta, draws: scaled(theta, draws, scales)
@@ -406,8 +421,11 @@ def make_batch_loss(system: str | PaperExample, param: GainParametrisation, spec
 def _scaled_batch_loss(system, param: GainParametrisation, spec: LossSpec, *, sim_kwargs: Mapping | None = None):
     """``loss(θ, draws, scales)``: :func:`make_batch_loss` with the reference scales an argument, so one
     compiled step serves the first evaluation (unit scales: the raw terms that become the scales) and training."""
-    build = example_builder(_example(system))
-    engine = _engine(sim_kwargs or {}, "gradient")
+    ex = _example(system)
+    build = example_builder(ex)
+    sim = sim_kwargs or {}
+    engine = _engine(sim, "gradient", ex, None if isinstance(sim, Engine) or "method" in sim
+                     else _given_controller(ex, param))
 
     def loss(theta, draws, scales):
         res = simulate_batch(build, draws, param.controller(theta), engine)
@@ -422,8 +440,9 @@ def _scaled_batch_loss(system, param: GainParametrisation, spec: LossSpec, *, si
 def reference_scales(system: str | PaperExample, controller_name: str, gains, draws, sim_kwargs) -> dict:
     """Batch means of the loss terms for ``gains`` (the normalisation; also 'before' numbers);
     ``sim_kwargs`` as :func:`make_batch_loss` (forward keywords)."""
-    engine = _engine(sim_kwargs, "forward")
-    res = simulate_batch(example_builder(_example(system)), draws, make_controller(controller_name, gains), engine)
+    ex, controller = _example(system), make_controller(controller_name, gains)
+    engine = _engine(sim_kwargs, "forward", ex, controller)
+    res = simulate_batch(example_builder(ex), draws, controller, engine)
     return _scales_of(per_draw_terms(res.metrics), res.diverged, engine)
 
 
