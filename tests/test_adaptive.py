@@ -132,6 +132,21 @@ def test_auto_dispatch_uses_the_adaptive_kernel(sph):
                                   adaptive_method="rodas5p"))[0]
 
 
+def test_auto_asks_choose_method_on_the_first_draw(sph, monkeypatch):
+    """adaptive_method="auto" builds draw 0's closed loop and asks choose_method (the spherical pendulum's
+    paper gains are stiff: Rodas5P); without it the solver's explicit pair, as documented.  (Since the
+    engine-value change "auto" had silently become the pair: 300x the attempts on the triple pendulum.)"""
+    from smcjax.batch.engine import Adaptive
+
+    seen = []
+    monkeypatch.setattr(Adaptive, "run", lambda self, *a, **k: seen.append(self.method) or "ran")
+    kw = dict(method="adaptive", t1=T1, dt=None, rtol=1e-6, atol=1e-9)
+    assert simulate_batch(sph["build"], sph["params"], sph["ctrl"], adaptive_method="auto", **kw) == "ran"
+    assert simulate_batch(sph["build"], sph["params"], sph["ctrl"], **kw) == "ran"
+    assert seen == [choose_method(sph["ex"].problem(), sph["ctrl"], T1, 1e-6, 1e-9)[0], "dopri5"]
+    assert seen[0] == "rodas5p"
+
+
 def test_rodas5p_matches_a_converged_fixed_step_reference(sph):
     ref = simulate_batch(sph["build"], sph["params"], sph["ctrl"], method="fixed-step", t1=T1, dt=1e-5)
     ros = simulate_batch(sph["build"], sph["params"], sph["ctrl"], method="adaptive",

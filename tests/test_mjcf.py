@@ -56,7 +56,8 @@ MODELS = [
      [0.1, 0.3, -0.2, -1.0, 0.3, -0.5, 0.2]),
     ("dm-control-reacher", "dm_control", "suite/reacher.xml", {}, "finger", [0.3, 1.0]),
     ("kinova-jaco", "dm_control", "third_party/kinova/jaco_arm.xml",
-     {"contacts": "disable", "frictionloss": "ignore"}, "wristsite", [0.0, 3.0, 1.5, 0.5, 1.0, 0.0]),
+     {"contacts": "disable", "frictionloss": "ignore", "actuation": "all"}, "wristsite",
+     [0.0, 3.0, 1.5, 0.5, 1.0, 0.0]),  # the model has no <actuator>: every joint an ideal motor
 ]
 
 
@@ -311,7 +312,7 @@ def test_jaco_one_step_closed_loop_signals_are_finite():
     """A 6-DOF arm (Kinova Jaco, dm_control) with a 3-D fingertip circle (p = 3 < n = 6: the FECM's
     minimum-norm force, Eq. (8)) builds and its closed-loop signals at t0 are finite."""
     path = package_model("dm_control", "third_party/kinova/jaco_arm.xml")
-    ex = mjcf_example(path, system_options=dict(contacts="disable", frictionloss="ignore"),
+    ex = mjcf_example(path, system_options=dict(contacts="disable", frictionloss="ignore", actuation="all"),
                       q0=[0.0, 3.0, 1.5, 0.5, 1.0, 0.0], t1=0.5)
     problem = ex.problem()
     controller = smcjax.make_controller("matrix-smc", ex.gains["matrix-smc"])

@@ -166,7 +166,9 @@ def test_planted_diverging_draw_is_flagged_and_spoils_nothing(base):
     assert s["within_tolerance"]["max_abs_error"]["fraction"] == pytest.approx(frac)
 
 
-def test_two_devices_equal_one(base, tmp_path):
+def test_two_devices_equal_one(tmp_path):
+    """The XLA kernel sharded over two host devices against one device.  (The default forward sweep of a
+    small system runs the generated-C loop, which splits the draws over the cores itself on one device.)"""
     script = textwrap.dedent(f"""
         import os, sys, json
         import numpy as np
@@ -174,10 +176,12 @@ def test_two_devices_equal_one(base, tmp_path):
         jax.config.update("jax_enable_x64", True)
         assert jax.device_count() == 2, jax.devices()
         from smcjax.studies.sweep import run_sweep
-        r = run_sweep({SYSTEM!r}, {CONTROLLER!r}, **{SETUP!r})
-        assert len(r.metadata["timing"]["devices"]) == 2
+        r = run_sweep({SYSTEM!r}, {CONTROLLER!r}, backend="xla", **{SETUP!r})
+        assert len(r.metadata["timing"]["devices"]) == 2, r.metadata["timing"]["devices"]
         np.savez(sys.argv[1], **r.arrays)
     """)
+    base = run_sweep(SYSTEM, CONTROLLER, backend="xla", **SETUP)
+    assert len(base.metadata["timing"]["devices"]) == 1
     path = str(tmp_path / "two.npz")
     env = {**os.environ, "XLA_FLAGS": "--xla_force_host_platform_device_count=2",
            "JAX_PLATFORMS": "cpu"}
