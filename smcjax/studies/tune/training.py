@@ -163,7 +163,8 @@ def _engine(sim: Engine | Mapping, which: str, example: PaperExample | None = No
         return sim
     if "method" in sim:
         return select_engine(sim)[0]
-    problem = None if example is None or controller is None else example.problem()
+    adaptive = sim.get("rtol") is not None and sim.get("atol") is not None  # choose_method needs the loop
+    problem = example.problem() if adaptive and example is not None and controller is not None else None
     plan = plan_gradients(sim, problem, controller, fixed_nominal=True)  # tuning and its adversary
     return plan.forward if which == "forward" else plan.gradient
 
