@@ -424,9 +424,7 @@ def _scaled_batch_loss(system, param: GainParametrisation, spec: LossSpec, *, si
     compiled step serves the first evaluation (unit scales: the raw terms that become the scales) and training."""
     ex = _example(system)
     build = example_builder(ex)
-    sim = sim_kwargs or {}
-    engine = _engine(sim, "gradient", ex, None if isinstance(sim, Engine) or "method" in sim
-                     else _given_controller(ex, param))
+    engine = _engine(sim_kwargs or {}, "gradient", ex, _given_controller(ex, param))
 
     def loss(theta, draws, scales):
         res = simulate_batch(build, draws, param.controller(theta), engine)
